@@ -1,0 +1,89 @@
+"""The typed batch every model, trainer and metric consumes.
+
+Shape legend: B batch, V camera views (6, order `constants.CAMERA_NAMES`), C=3 colour channels,
+H/W image size of the backbone, X/Y/Z the model's occupancy grid, L a text length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+
+
+@dataclass
+class DrivingBatch:
+    """One collated batch of key frames.
+
+    Images
+      images_BVCHW       float32 (B, V, 3, H, W): RGB resized to the backbone's image size and
+                         normalised as the backbone expects (SigLIP: (x/255 - 0.5) / 0.5 -> [-1, 1]).
+    Occupancy (at the model's grid; pooled from the 200x200x16 label when coarser)
+      occ_labels_BXYZ    int64 (B, X, Y, Z): class ids in [0, 18); 17 = free / unobserved.
+      occ_mask_BXYZ      bool  (B, X, Y, Z): True where the loss/metric may look (camera mask by
+                         default; all-True when the config masks nothing).
+    Ego state, current ego frame (x forward, y left), metres and seconds
+      ego_history_BT2    float32 (B, 4, 2): positions at t = -2.0, -1.5, -1.0, -0.5 s, oldest first.
+      ego_future_BT2     float32 (B, 6, 2): positions at t = +0.5 ... +3.0 s.
+      future_valid_BT    bool    (B, 6): False where the scene ended before that waypoint.
+      velocity_B2        float32 (B, 2): current velocity, m/s, ego frame.
+      acceleration_B2    float32 (B, 2): current acceleration, m/s^2, ego frame.
+    Meta-action labels (ids of `meta_action.VelocityAction` / `DirectionAction`)
+      meta_velocity_B    int64 (B,)
+      meta_direction_B   int64 (B,)
+    Text, training layout (right-padded): [image tokens][bos prompt \\n][target eos][pad]
+      input_ids_BL       int64 (B, L)
+      attention_mask_BL  int64 (B, L): 1 for real tokens.
+      token_type_ids_BL  int64 (B, L): 0 for image + prompt (the bidirectional prefix), 1 for target.
+      labels_BL          int64 (B, L): target token ids, -100 on image, prompt and padding.
+    Text, generation layout (left-padded prompt only: [pad][image tokens][bos prompt \\n])
+      prompt_ids_BP      int64 (B, P)
+      prompt_mask_BP     int64 (B, P)
+    Bookkeeping (not tensors)
+      sample_tokens      list[str]: nuScenes sample token of each frame.
+      prompt_texts       list[str]: the prompt without image tokens.
+      target_texts       list[str]: the target text (CoT ending in the meta-action line, or an answer).
+      tasks              list[str]: which text task each row is ("cot", "qa", "description").
+    """
+
+    images_BVCHW: torch.Tensor
+    occ_labels_BXYZ: torch.Tensor
+    occ_mask_BXYZ: torch.Tensor
+    ego_history_BT2: torch.Tensor
+    ego_future_BT2: torch.Tensor
+    future_valid_BT: torch.Tensor
+    velocity_B2: torch.Tensor
+    acceleration_B2: torch.Tensor
+    meta_velocity_B: torch.Tensor
+    meta_direction_B: torch.Tensor
+    input_ids_BL: torch.Tensor
+    attention_mask_BL: torch.Tensor
+    token_type_ids_BL: torch.Tensor
+    labels_BL: torch.Tensor
+    prompt_ids_BP: torch.Tensor
+    prompt_mask_BP: torch.Tensor
+    sample_tokens: list[str]
+    prompt_texts: list[str]
+    target_texts: list[str]
+    tasks: list[str]
+
+    @property
+    def batch_size(self) -> int:
+        return self.images_BVCHW.shape[0]
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> DrivingBatch:
+        moved = {
+            f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
+            for f in fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+        }
+        return replace(self, **moved)
+
+    def pin_memory(self) -> DrivingBatch:
+        """Called by DataLoader(pin_memory=True) on custom batch types."""
+        pinned = {
+            f.name: getattr(self, f.name).pin_memory()
+            for f in fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+        }
+        return replace(self, **pinned)
