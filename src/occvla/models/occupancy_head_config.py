@@ -1,0 +1,100 @@
+"""Configuration of the occupancy head: occupancy-query hidden states -> VQ-VAE latent -> logits.
+
+Each of the Q = qx * qy occupancy queries projects to a p x p patch of latent cells, so the query
+grid times the patch size must equal the VQ-VAE latent grid (e.g. 25 x 25 queries, p = 2 -> 50 x 50,
+the paper's ~600 queries over the Occ3D latent).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+from occvla.constants import NUM_OCC_CLASSES
+from occvla.models.vqvae_config import VQVAEConfig
+
+
+class OccLossMask(enum.Enum):
+    """Which voxels the occupancy cross-entropy looks at.
+
+    CAMERA: only where the batch's `occ_mask_BXYZ` is True (the camera-visibility mask; default,
+    because Occ3D stores unobserved voxels as "free" and an unmasked loss teaches "unobserved = free").
+    NONE: every voxel.
+    """
+
+    CAMERA = "camera"
+    NONE = "none"
+
+    @classmethod
+    def parse(cls, value: str) -> OccLossMask:
+        for mode in cls:
+            if value == mode.value:
+                return mode
+        raise ValueError(f"unknown occupancy loss mask {value!r}; allowed: {', '.join(m.value for m in cls)}")
+
+
+@dataclass(frozen=True)
+class OccupancyHeadConfig:
+    hidden_size: int  # D: the VLM text hidden size the occupancy queries carry
+    query_grid: tuple[int, int]  # (qx, qy); queries are row-major: q = ix * qy + iy
+    patch_size: int  # p: each query projects to a p x p patch of latent cells
+    latent_dim: int  # F: the VQ-VAE latent channels
+    num_classes: int = NUM_OCC_CLASSES
+    loss_mask: OccLossMask = OccLossMask.CAMERA
+    class_weights: tuple[float, ...] | None = None  # per-class CE weights, None = uniform
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_size", "patch_size", "latent_dim", "num_classes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"OccupancyHeadConfig.{name} must be a positive int, got {value!r}")
+        if len(self.query_grid) != 2 or not all(isinstance(n, int) and n > 0 for n in self.query_grid):
+            raise ValueError(
+                f"OccupancyHeadConfig.query_grid must be two positive ints (qx, qy), got {self.query_grid!r}"
+            )
+        if not isinstance(self.loss_mask, OccLossMask):
+            raise ValueError(
+                f"OccupancyHeadConfig.loss_mask must be an OccLossMask "
+                f"({', '.join(m.value for m in OccLossMask)}), got {self.loss_mask!r}"
+            )
+        if self.class_weights is not None:
+            if len(self.class_weights) != self.num_classes or not all(
+                isinstance(w, (int, float)) and w >= 0 for w in self.class_weights
+            ):
+                raise ValueError(
+                    f"OccupancyHeadConfig.class_weights must be None or {self.num_classes} non-negative "
+                    f"numbers, got {self.class_weights!r}"
+                )
+
+    @property
+    def num_queries(self) -> int:
+        return self.query_grid[0] * self.query_grid[1]
+
+    @property
+    def latent_xy(self) -> tuple[int, int]:
+        return (self.query_grid[0] * self.patch_size, self.query_grid[1] * self.patch_size)
+
+    @classmethod
+    def for_vqvae(
+        cls,
+        vqvae: VQVAEConfig,
+        hidden_size: int,
+        patch_size: int,
+        loss_mask: OccLossMask = OccLossMask.CAMERA,
+        class_weights: tuple[float, ...] | None = None,
+    ) -> OccupancyHeadConfig:
+        """The head that fills `vqvae`'s latent grid with p x p patches per query."""
+        lx, ly = vqvae.latent_xy
+        if lx % patch_size or ly % patch_size:
+            raise ValueError(
+                f"patch_size={patch_size} must divide the VQ-VAE latent grid {vqvae.latent_xy}"
+            )
+        return cls(
+            hidden_size=hidden_size,
+            query_grid=(lx // patch_size, ly // patch_size),
+            patch_size=patch_size,
+            latent_dim=vqvae.latent_dim,
+            num_classes=vqvae.num_classes,
+            loss_mask=loss_mask,
+            class_weights=class_weights,
+        )
