@@ -1,0 +1,43 @@
+"""The paper's metrics as standalone accumulators: update(batch tensors) ... compute() -> result.
+
+Each accumulator sums per-frame quantities and all-reduces the sums in `compute()` when
+`torch.distributed` is initialised, so the result is the dataset-level value whatever the number
+of processes. Results are frozen dataclasses (percent for rates/accuracies/IoUs, metres for L2).
+"""
+
+from occvla.eval.metrics.collision import AGENT_BOX_FIELDS, CollisionConfig, CollisionMetric, CollisionResult
+from occvla.eval.metrics.horizons import HORIZON_NAMES, HORIZON_WAYPOINTS, HorizonValues
+from occvla.eval.metrics.meta_action import MetaActionAccuracyMetric, MetaActionResult
+from occvla.eval.metrics.occupancy import OccupancyMetric, OccupancyResult
+from occvla.eval.metrics.planning import (
+    PlanningL2Metric,
+    PlanningL2Result,
+    l2_at_horizon,
+    l2_mean_upto_horizon,
+    l2_per_waypoint,
+)
+from occvla.eval.metrics.qa import QA_HOPS, QA_TEMPLATE_TYPES, QAAccuracyMetric, QAResult, normalize_answer
+
+__all__ = [
+    "AGENT_BOX_FIELDS",
+    "HORIZON_NAMES",
+    "HORIZON_WAYPOINTS",
+    "QA_HOPS",
+    "QA_TEMPLATE_TYPES",
+    "CollisionConfig",
+    "CollisionMetric",
+    "CollisionResult",
+    "HorizonValues",
+    "MetaActionAccuracyMetric",
+    "MetaActionResult",
+    "OccupancyMetric",
+    "OccupancyResult",
+    "PlanningL2Metric",
+    "PlanningL2Result",
+    "QAAccuracyMetric",
+    "QAResult",
+    "l2_at_horizon",
+    "l2_mean_upto_horizon",
+    "l2_per_waypoint",
+    "normalize_answer",
+]

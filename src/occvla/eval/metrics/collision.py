@@ -1,0 +1,171 @@
+"""Collision rate of the planned ego box against the other agents' ground-truth future boxes.
+
+Shape legend: B frames, T future waypoints (6 at 0.5 s), N agents per frame (padded), 5 = box fields
+`AGENT_BOX_FIELDS`, all in the *current* ego frame (x forward, y left, metres, yaw radians).
+
+What is computed, per frame b and waypoint t:
+  c[b, t] = the ego box (length x width from `CollisionConfig`, centred at the planned waypoint
+            t, yaw from the planned trajectory's direction of travel) overlaps the box of any valid
+            agent at the same future time t (exact oriented-rectangle test, not a raster).
+  With `exclude_steps_where_gt_collides` (default, as ST-P3 and UniAD do): c[b, t] is forced to 0
+  where the recorded (ground-truth) ego trajectory itself overlaps an agent at t — annotation noise
+  — while frame b still counts in the denominator, exactly like both reference implementations.
+
+Conventions, over the N_f frames with a full valid future (the frames L2 scores):
+  * **UniAD style** `rate_at_horizon`: (1/N_f) sum_b c[b, T] — the per-step rate at waypoint T.
+    (UniAD `planning_metrics.py`: `obj_box_col / total` per step, reported at 1.0/2.0/3.0 s.)
+  * **ST-P3 style** `rate_mean_of_steps_upto_horizon`: (1/T) sum_{t<=T} (1/N_f) sum_b c[b, t] — the
+    mean of the per-step rates up to T. (ST-P3 `metrics.py` / VAD `metric_stp3.py` evaluate the
+    slice `[:cur_time]` and take the mean of the per-step collision indicators.) This is *not*
+    "any collision up to T": one frame colliding at one step contributes 1/T, not 1.
+  * **Any-collision** `rate_any_upto_horizon`: (1/N_f) sum_b max_{t<=T} c[b, t] — BEV-Planner's
+    corrected definition (one collision anywhere on the horizon is one collided frame); reported
+    beside the two legacy conventions because it is the one that reads as a probability.
+
+Where this deliberately differs from the legacy code (and why): the legacy code rasterises agents
+into a 0.5 m BEV grid and uses an axis-aligned (never rotated) ego footprint, which makes even
+the recorded human trajectory "collide" (PARA-Drive measured 0.36-0.96 %). The project design asks
+for the ego heading from the trajectory and exact boxes; the ego box centre sits on the waypoint
+unless `ego_center_offset_m` shifts it forward (UniAD adds 0.5 m from the rear axle).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M, FUTURE_STEPS
+from occvla.eval.metrics.accumulator import SumAccumulator
+from occvla.eval.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
+from occvla.eval.metrics.horizons import HORIZON_WAYPOINTS, HorizonValues
+from occvla.eval.metrics.planning import check_trajectories, full_future_frames
+
+AGENT_BOX_FIELDS: tuple[str, ...] = ("x", "y", "length", "width", "yaw")
+_X, _Y, _LENGTH, _WIDTH, _YAW = range(len(AGENT_BOX_FIELDS))
+PERCENT = 100.0
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    ego_length_m: float = EGO_LENGTH_M
+    ego_width_m: float = EGO_WIDTH_M
+    # Forward shift of the box centre from the trajectory point (0: the point is the box centre).
+    ego_center_offset_m: float = 0.0
+    # A step shorter than this between waypoints keeps the previous heading (vehicle standing).
+    min_motion_for_heading_m: float = 0.05
+    exclude_steps_where_gt_collides: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("ego_length_m", "ego_width_m", "min_motion_for_heading_m"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"CollisionConfig.{name} must be > 0, got {value}")
+        if not isinstance(self.exclude_steps_where_gt_collides, bool):
+            raise ValueError(
+                "CollisionConfig.exclude_steps_where_gt_collides must be True or False, "
+                f"got {self.exclude_steps_where_gt_collides!r}"
+            )
+
+
+def ego_collisions(
+    traj_BT2: torch.Tensor, agent_boxes_BTN5: torch.Tensor, agent_valid_BTN: torch.Tensor, config: CollisionConfig
+) -> torch.Tensor:
+    """(B, T) bool: the ego box driven along `traj_BT2` overlaps a valid agent box at step t."""
+    yaw_BT = headings_from_trajectory(traj_BT2, config.min_motion_for_heading_m)
+    heading_BT2 = torch.stack([torch.cos(yaw_BT), torch.sin(yaw_BT)], dim=-1)
+    center_BT2 = traj_BT2 + config.ego_center_offset_m * heading_BT2
+    size_BT = torch.ones_like(yaw_BT)
+    ego_BT42 = box_corners(center_BT2, size_BT * config.ego_length_m, size_BT * config.ego_width_m, yaw_BT)
+    agents_BTN42 = box_corners(
+        agent_boxes_BTN5[..., [_X, _Y]],
+        agent_boxes_BTN5[..., _LENGTH],
+        agent_boxes_BTN5[..., _WIDTH],
+        agent_boxes_BTN5[..., _YAW],
+    )
+    overlap_BTN = boxes_overlap(ego_BT42.unsqueeze(2), agents_BTN42) & agent_valid_BTN
+    return overlap_BTN.any(dim=-1)
+
+
+def _check_agents(agent_boxes_BTN5: torch.Tensor, agent_valid_BTN: torch.Tensor, batch: int) -> None:
+    if agent_boxes_BTN5.ndim != 4 or tuple(agent_boxes_BTN5.shape[:2]) != (batch, FUTURE_STEPS) or (
+        agent_boxes_BTN5.shape[-1] != len(AGENT_BOX_FIELDS)
+    ):
+        raise ValueError(
+            f"agent_boxes_BTN5 must have shape ({batch}, {FUTURE_STEPS}, N, {len(AGENT_BOX_FIELDS)}) "
+            f"with fields {AGENT_BOX_FIELDS}, got {tuple(agent_boxes_BTN5.shape)}"
+        )
+    if agent_valid_BTN.dtype != torch.bool or agent_valid_BTN.shape != agent_boxes_BTN5.shape[:3]:
+        raise ValueError(
+            f"agent_valid_BTN must be bool of shape {tuple(agent_boxes_BTN5.shape[:3])}, "
+            f"got {agent_valid_BTN.dtype} {tuple(agent_valid_BTN.shape)}"
+        )
+    valid_boxes = agent_boxes_BTN5[agent_valid_BTN]
+    if not torch.isfinite(valid_boxes).all():
+        raise ValueError("agent_boxes_BTN5 holds non-finite values in valid boxes")
+    if (valid_boxes[:, [_LENGTH, _WIDTH]] <= 0).any():
+        raise ValueError("agent_boxes_BTN5 holds a valid box with length or width <= 0")
+
+
+@dataclass(frozen=True)
+class CollisionResult:
+    """Collision rates in percent; None when no frame was scored. See the module docstring."""
+
+    rate_mean_of_steps_upto_horizon_pct: HorizonValues | None  # ST-P3 style
+    rate_at_horizon_pct: HorizonValues | None  # UniAD style
+    rate_any_upto_horizon_pct: HorizonValues | None  # BEV-Planner style
+    rate_per_waypoint_pct: tuple[float, ...] | None
+    num_frames: int
+    num_gt_colliding_steps: int  # steps excluded because the recorded trajectory collides there
+
+
+class CollisionMetric(SumAccumulator):
+    def __init__(self, config: CollisionConfig | None = None, process_group=None) -> None:
+        super().__init__(process_group)
+        self.config = config if config is not None else CollisionConfig()
+        self._add_state("collided_T", torch.zeros(FUTURE_STEPS, dtype=torch.int64))
+        # any_upto_T[t]: frames with a collision at some step <= t (index t = waypoint t + 1).
+        self._add_state("any_upto_T", torch.zeros(FUTURE_STEPS, dtype=torch.int64))
+        self._add_state("num_frames", torch.zeros((), dtype=torch.int64))
+        self._add_state("gt_colliding_steps", torch.zeros((), dtype=torch.int64))
+
+    def update(
+        self,
+        pred_BT2: torch.Tensor,
+        gt_BT2: torch.Tensor,
+        future_valid_BT: torch.Tensor,
+        agent_boxes_BTN5: torch.Tensor,
+        agent_valid_BTN: torch.Tensor,
+    ) -> None:
+        check_trajectories(pred_BT2, gt_BT2, future_valid_BT)
+        _check_agents(agent_boxes_BTN5, agent_valid_BTN, gt_BT2.shape[0])
+        self._follow(gt_BT2.device)
+        scored_B = full_future_frames(future_valid_BT)
+        boxes, valid = agent_boxes_BTN5[scored_B].double(), agent_valid_BTN[scored_B]
+        collided_BT = ego_collisions(pred_BT2[scored_B].double(), boxes, valid, self.config)
+        if self.config.exclude_steps_where_gt_collides:
+            gt_collided_BT = ego_collisions(gt_BT2[scored_B].double(), boxes, valid, self.config)
+            collided_BT = collided_BT & ~gt_collided_BT
+            self._states["gt_colliding_steps"] += gt_collided_BT.sum()
+        self._states["collided_T"] += collided_BT.sum(dim=0)
+        self._states["any_upto_T"] += torch.cummax(collided_BT.long(), dim=1).values.sum(dim=0)
+        self._states["num_frames"] += scored_B.sum()
+
+    def compute(self) -> CollisionResult:
+        s = self._reduced_states()
+        n = int(s["num_frames"])
+        gt_steps = int(s["gt_colliding_steps"])
+        if n == 0:
+            return CollisionResult(None, None, None, None, num_frames=0, num_gt_colliding_steps=gt_steps)
+        rate_T = s["collided_T"].double() / n * PERCENT
+        any_T = s["any_upto_T"].double() / n * PERCENT
+        return CollisionResult(
+            rate_mean_of_steps_upto_horizon_pct=HorizonValues.from_three(
+                tuple(float(rate_T[:k].mean()) for k in HORIZON_WAYPOINTS)
+            ),
+            rate_at_horizon_pct=HorizonValues.from_three(tuple(float(rate_T[k - 1]) for k in HORIZON_WAYPOINTS)),
+            rate_any_upto_horizon_pct=HorizonValues.from_three(tuple(float(any_T[k - 1]) for k in HORIZON_WAYPOINTS)),
+            rate_per_waypoint_pct=tuple(float(v) for v in rate_T),
+            num_frames=n,
+            num_gt_colliding_steps=gt_steps,
+        )
