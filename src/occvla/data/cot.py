@@ -1,0 +1,234 @@
+"""Chain-of-thought text: built from the annotations, parsed back exactly.
+
+Fixed structure, one part per line (the paper's order: scene description, history, reasoning, action):
+
+    Scene: car 12 m ahead (moving); pedestrian 8 m ahead right (standing).
+    History: maintain speed, go straight.
+    Reasoning: nearest object in the ego lane is car 12 m ahead (moving), so the ego vehicle will decelerate and go straight.
+    Meta action: decelerate, go straight.
+
+The scene lists the relevant objects (nuScenes detection classes within a radius of the ego, nearest
+first) with their distance in whole metres, their bearing sector in the ego frame and their state
+(from the annotation attributes). History is the past meta action, labelled from the ego history
+only, so nothing in the prompt or history leaks the future. The reasoning names the nearest object
+in the ego corridor (or says the lane is clear) and the action that follows. The last line is
+`MetaAction.to_text()`. `format_cot(parse_cot(text)) == text` for every text `format_cot` writes.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from occvla.data.errors import DataFormatError
+from occvla.data.meta_action import (
+    META_ACTION_PREFIX,
+    DirectionAction,
+    MetaAction,
+    VelocityAction,
+)
+from occvla.data.nuscenes_source import ObjectBox
+
+# nuScenes detection classes, written with spaces in text.
+OBJECT_CLASSES: tuple[str, ...] = (
+    "car", "truck", "bus", "trailer", "construction_vehicle", "pedestrian", "motorcycle",
+    "bicycle", "traffic_cone", "barrier",
+)
+# Eight 45-degree bearing sectors, counter-clockwise from straight ahead (ego x axis; y is left).
+REGIONS: tuple[str, ...] = (
+    "ahead", "ahead left", "left", "behind left", "behind", "behind right", "right", "ahead right",
+)
+SECTOR_RAD = 2 * math.pi / len(REGIONS)
+# nuScenes attribute -> the state word NuScenes-QA's answer vocabulary uses.
+ATTRIBUTE_STATES: dict[str, str] = {
+    "vehicle.moving": "moving",
+    "vehicle.parked": "parked",
+    "vehicle.stopped": "stopped",
+    "pedestrian.moving": "moving",
+    "pedestrian.standing": "standing",
+    "pedestrian.sitting_lying_down": "not standing",
+    "cycle.with_rider": "with rider",
+    "cycle.without_rider": "without rider",
+}
+STATES: tuple[str, ...] = tuple(sorted(set(ATTRIBUTE_STATES.values())))
+
+SCENE_PREFIX = "Scene:"
+HISTORY_PREFIX = "History:"
+REASONING_PREFIX = "Reasoning:"
+NO_OBJECTS_TEXT = "no relevant objects nearby"
+LEAD_TEXT = "nearest object in the ego lane is"
+CLEAR_TEXT = "the ego lane is clear"
+ACTION_LINK = "so the ego vehicle will"
+
+COT_PROMPT = "Past meta action: {past}. Describe the scene and predict the ego vehicle's meta action."
+DESCRIPTION_PROMPT = "Describe the objects around the ego vehicle."
+
+
+class CoTParseError(DataFormatError):
+    """The text does not have the CoT structure `format_cot` writes."""
+
+
+@dataclass(frozen=True)
+class CoTConfig:
+    scene_radius_m: float = 30.0  # objects farther than this are not described
+    max_objects: int = 6  # nearest first; bounds the target length
+    corridor_half_width_m: float = 2.0  # |y| of the ego lane corridor for the reasoning's lead object
+    lookahead_m: float = 40.0  # how far ahead the corridor reaches
+
+    def __post_init__(self):
+        for name in ("scene_radius_m", "corridor_half_width_m", "lookahead_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"CoTConfig.{name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.max_objects, int) and self.max_objects >= 1):
+            raise ValueError(f"CoTConfig.max_objects must be an int >= 1, got {self.max_objects!r}")
+
+
+@dataclass(frozen=True)
+class ObjectMention:
+    category: str  # one of OBJECT_CLASSES
+    distance_m: int
+    region: str  # one of REGIONS
+    state: str | None  # one of STATES or None
+
+    def to_text(self) -> str:
+        text = f"{self.category.replace('_', ' ')} {self.distance_m} m {self.region}"
+        return f"{text} ({self.state})" if self.state is not None else text
+
+
+@dataclass(frozen=True)
+class CoT:
+    scene: tuple[ObjectMention, ...]
+    history: MetaAction  # the past meta action
+    lead: ObjectMention | None  # nearest object in the ego corridor, None when the lane is clear
+    action: MetaAction
+
+
+def region_of(x: float, y: float) -> str:
+    sector = int(math.floor((math.atan2(y, x) + SECTOR_RAD / 2) / SECTOR_RAD)) % len(REGIONS)
+    return REGIONS[sector]
+
+
+def mention_of(box: ObjectBox) -> ObjectMention:
+    x, y = box.center_xyz[0], box.center_xyz[1]
+    state = next((ATTRIBUTE_STATES[a] for a in box.attributes if a in ATTRIBUTE_STATES), None)
+    return ObjectMention(box.detection_name, int(round(math.hypot(x, y))), region_of(x, y), state)
+
+
+def build_cot(boxes: list[ObjectBox], history: MetaAction, action: MetaAction, config: CoTConfig) -> CoT:
+    relevant = [
+        b for b in boxes
+        if b.detection_name in OBJECT_CLASSES and math.hypot(b.center_xyz[0], b.center_xyz[1]) <= config.scene_radius_m
+    ]
+    # Distance then class then position: a total order, so the text is deterministic.
+    relevant.sort(key=lambda b: (math.hypot(b.center_xyz[0], b.center_xyz[1]), b.detection_name, b.center_xyz))
+    in_corridor = [
+        b for b in boxes
+        if b.detection_name in OBJECT_CLASSES
+        and 0.0 < b.center_xyz[0] <= config.lookahead_m
+        and abs(b.center_xyz[1]) <= config.corridor_half_width_m
+    ]
+    lead = min(in_corridor, key=lambda b: (b.center_xyz[0], b.detection_name, b.center_xyz), default=None)
+    return CoT(
+        scene=tuple(mention_of(b) for b in relevant[: config.max_objects]),
+        history=history,
+        lead=mention_of(lead) if lead is not None else None,
+        action=action,
+    )
+
+
+def _action_words(action: MetaAction) -> str:
+    return f"{action.velocity.text}, {action.direction.text}"
+
+
+def format_scene(scene: tuple[ObjectMention, ...]) -> str:
+    body = "; ".join(m.to_text() for m in scene) if scene else NO_OBJECTS_TEXT
+    return f"{SCENE_PREFIX} {body}."
+
+
+def format_cot(cot: CoT) -> str:
+    if cot.lead is not None:
+        situation = f"{LEAD_TEXT} {cot.lead.to_text()}"
+    else:
+        situation = CLEAR_TEXT
+    reasoning = (
+        f"{REASONING_PREFIX} {situation}, {ACTION_LINK} {cot.action.velocity.text} and {cot.action.direction.text}."
+    )
+    return "\n".join(
+        [format_scene(cot.scene), f"{HISTORY_PREFIX} {_action_words(cot.history)}.", reasoning, cot.action.to_text()]
+    )
+
+
+def cot_prompt(past: MetaAction) -> str:
+    return COT_PROMPT.format(past=_action_words(past))
+
+
+# --- parsing ---------------------------------------------------------------------------------
+
+def _alt(words) -> str:
+    return "|".join(re.escape(w) for w in sorted(words, key=len, reverse=True))
+
+
+_CLASS_TEXT = {c.replace("_", " "): c for c in OBJECT_CLASSES}
+_MENTION = rf"({_alt(_CLASS_TEXT)}) (\d+) m ({_alt(REGIONS)})(?: \(({_alt(STATES)})\))?"
+_MENTION_RE = re.compile(_MENTION)
+_VEL = {v.text: v for v in VelocityAction}
+_DIR = {d.text: d for d in DirectionAction}
+_ACTION = rf"({_alt(_VEL)}), ({_alt(_DIR)})"
+_HISTORY_RE = re.compile(rf"{re.escape(HISTORY_PREFIX)} {_ACTION}\.")
+_REASONING_RE = re.compile(
+    rf"{re.escape(REASONING_PREFIX)} (?:{re.escape(LEAD_TEXT)} {_MENTION}|{re.escape(CLEAR_TEXT)}), "
+    rf"{re.escape(ACTION_LINK)} ({_alt(_VEL)}) and ({_alt(_DIR)})\."
+)
+_FINAL_RE = re.compile(rf"{re.escape(META_ACTION_PREFIX)} {_ACTION}\.")
+
+
+def _mention(groups) -> ObjectMention:
+    category, distance, region, state = groups
+    return ObjectMention(_CLASS_TEXT[category], int(distance), region, state)
+
+
+def parse_scene(line: str) -> tuple[ObjectMention, ...]:
+    prefix = f"{SCENE_PREFIX} "
+    if not line.startswith(prefix) or not line.endswith("."):
+        raise CoTParseError(f"scene line must read '{SCENE_PREFIX} ... .', got {line!r}")
+    body = line[len(prefix) : -1]
+    if body == NO_OBJECTS_TEXT:
+        return ()
+    mentions = []
+    for item in body.split("; "):
+        match = _MENTION_RE.fullmatch(item)
+        if match is None:
+            raise CoTParseError(f"scene item {item!r} is not '<class> <metres> m <region> [(<state>)]'")
+        mentions.append(_mention(match.groups()))
+    return tuple(mentions)
+
+
+def parse_cot(text: str) -> CoT:
+    """Read every part of a CoT text back; raises CoTParseError naming the part that is malformed.
+    For generated text whose only need is the action, use `meta_action.parse_meta_action`."""
+    lines = text.split("\n")
+    if len(lines) != 4:
+        raise CoTParseError(f"CoT must have 4 lines (scene, history, reasoning, meta action), got {len(lines)}")
+    scene = parse_scene(lines[0])
+    history = _HISTORY_RE.fullmatch(lines[1])
+    if history is None:
+        raise CoTParseError(f"history line must read '{HISTORY_PREFIX} <velocity>, <direction>.', got {lines[1]!r}")
+    reasoning = _REASONING_RE.fullmatch(lines[2])
+    if reasoning is None:
+        raise CoTParseError(f"reasoning line is malformed: {lines[2]!r}")
+    final = _FINAL_RE.fullmatch(lines[3])
+    if final is None:
+        raise CoTParseError(f"final line must read '{META_ACTION_PREFIX} <velocity>, <direction>.', got {lines[3]!r}")
+    action = MetaAction(_VEL[final.group(1)], _DIR[final.group(2)])
+    reasoned = MetaAction(_VEL[reasoning.group(5)], _DIR[reasoning.group(6)])
+    if reasoned != action:
+        raise CoTParseError(f"reasoning concludes {reasoned.to_text()!r} but the final line is {lines[3]!r}")
+    lead = _mention(reasoning.groups()[:4]) if reasoning.group(1) is not None else None
+    return CoT(
+        scene=scene,
+        history=MetaAction(_VEL[history.group(1)], _DIR[history.group(2)]),
+        lead=lead,
+        action=action,
+    )
