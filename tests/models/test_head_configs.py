@@ -68,7 +68,11 @@ def test_occ_loss_mask_parse():
 
 @pytest.mark.parametrize(
     ("kwargs", "field"),
-    [({"visual_dim": 0}, "visual_dim"), ({"use_ego_history": 1}, "use_ego_history"), ({"position_scale_m": 0.0}, "position_scale_m")],
+    [
+        ({"visual_dim": 0}, "visual_dim"),
+        ({"use_ego_history": 1}, "use_ego_history"),
+        ({"position_scale_m": 0.0}, "position_scale_m"),
+    ],
 )
 def test_planning_head_config_rejects_bad_fields_by_name(kwargs, field):
     with pytest.raises(ValueError, match=field):

@@ -86,9 +86,7 @@ class OccupancyHeadConfig:
         """The head that fills `vqvae`'s latent grid with p x p patches per query."""
         lx, ly = vqvae.latent_xy
         if lx % patch_size or ly % patch_size:
-            raise ValueError(
-                f"patch_size={patch_size} must divide the VQ-VAE latent grid {vqvae.latent_xy}"
-            )
+            raise ValueError(f"patch_size={patch_size} must divide the VQ-VAE latent grid {vqvae.latent_xy}")
         return cls(
             hidden_size=hidden_size,
             query_grid=(lx // patch_size, ly // patch_size),

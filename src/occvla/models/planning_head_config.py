@@ -37,7 +37,9 @@ class PlanningHeadConfig:
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"PlanningHeadConfig.{name} must be a positive int, got {value!r}")
         if not isinstance(self.use_ego_history, bool):
-            raise ValueError(f"PlanningHeadConfig.use_ego_history must be True or False, got {self.use_ego_history!r}")
+            raise ValueError(
+                f"PlanningHeadConfig.use_ego_history must be True or False, got {self.use_ego_history!r}"
+            )
         for name in ("position_scale_m", "velocity_scale_mps"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or value <= 0:

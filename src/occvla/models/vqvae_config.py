@@ -48,7 +48,9 @@ class VQVAEConfig:
         ):
             positive_int(name)
         if len(self.grid_xyz) != 3 or not all(isinstance(n, int) and n > 0 for n in self.grid_xyz):
-            raise ValueError(f"VQVAEConfig.grid_xyz must be three positive ints (X, Y, Z), got {self.grid_xyz!r}")
+            raise ValueError(
+                f"VQVAEConfig.grid_xyz must be three positive ints (X, Y, Z), got {self.grid_xyz!r}"
+            )
         if len(self.channel_mults) < 1 or not all(isinstance(m, int) and m > 0 for m in self.channel_mults):
             raise ValueError(
                 f"VQVAEConfig.channel_mults must be a non-empty tuple of positive ints, got {self.channel_mults!r}"
