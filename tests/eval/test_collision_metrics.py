@@ -59,14 +59,22 @@ def test_a_collision_at_1_5_s_counts_for_st_p3_but_not_for_uniad():
     gt = torch.stack([_straight(2.0, 3.5), _straight(2.0, 3.5)])
     metric = CollisionMetric()
     # Frame 0 collides at step 3; frame 1 never does. N_f = 2.
-    metric.update(pred, gt, torch.ones(2, 6, dtype=torch.bool), torch.cat([boxes_collide, boxes_clear]), valid.repeat(2, 1, 1))
+    metric.update(
+        pred,
+        gt,
+        torch.ones(2, 6, dtype=torch.bool),
+        torch.cat([boxes_collide, boxes_clear]),
+        valid.repeat(2, 1, 1),
+    )
     r = metric.compute()
     assert r.rate_per_waypoint_pct == pytest.approx((0.0, 0.0, 50.0, 0.0, 0.0, 0.0))
     # UniAD (rate at waypoints 2, 4, 6): no collision at any reported horizon.
     assert r.rate_at_horizon_pct.as_tuple() == pytest.approx((0.0, 0.0, 0.0, 0.0))
     # ST-P3 (mean of per-step rates): 1 s = mean(0, 0) = 0; 2 s = (0+0+50+0)/4 = 12.5;
     # 3 s = 50/6 = 8.333; avg = (0 + 12.5 + 8.333) / 3 = 6.944.
-    assert r.rate_mean_of_steps_upto_horizon_pct.as_tuple() == pytest.approx((0.0, 12.5, 50 / 6, (12.5 + 50 / 6) / 3))
+    assert r.rate_mean_of_steps_upto_horizon_pct.as_tuple() == pytest.approx(
+        (0.0, 12.5, 50 / 6, (12.5 + 50 / 6) / 3)
+    )
     # Any collision up to T: 1 s = 0; 2 s and 3 s: frame 0 of 2 = 50 %.
     assert r.rate_any_upto_horizon_pct.as_tuple() == pytest.approx((0.0, 50.0, 50.0, 100 / 3))
     assert r.num_frames == 2 and r.num_gt_colliding_steps == 0
@@ -96,14 +104,18 @@ def test_heading_matters_an_axis_aligned_ego_box_would_collide():
     assert not ego_collisions(traj, boxes, valid, CollisionConfig()).any()
     # The same cone one metre closer (x in [0.1, 1.1]) is hit by the rotated box.
     boxes_close, _ = _agents_at({1: (0.6, 4.0, 1.0, 1.0, 0.0)})
-    assert ego_collisions(traj, boxes_close, valid, CollisionConfig())[0].tolist() == [False, True] + [False] * 4
+    assert (
+        ego_collisions(traj, boxes_close, valid, CollisionConfig())[0].tolist() == [False, True] + [False] * 4
+    )
 
 
 def test_invalid_agents_and_incomplete_futures_are_ignored():
     boxes, valid = _agents_at({0: (2.0, 0.0, CAR_LENGTH, CAR_WIDTH, 0.0)})
     gt = _straight(2.0, 3.5)[None]
     metric = CollisionMetric()
-    metric.update(_straight(2.0)[None], gt, torch.ones(1, 6, dtype=torch.bool), boxes, torch.zeros_like(valid))
+    metric.update(
+        _straight(2.0)[None], gt, torch.ones(1, 6, dtype=torch.bool), boxes, torch.zeros_like(valid)
+    )
     partial = torch.ones(1, 6, dtype=torch.bool)
     partial[0, 5] = False
     metric.update(_straight(2.0)[None], gt, partial, boxes, valid)

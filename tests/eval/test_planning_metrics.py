@@ -39,7 +39,9 @@ def test_metric_reports_both_conventions_and_skips_incomplete_futures():
     assert r.num_frames == 1 and r.num_frames_skipped == 1
     assert r.l2_at_horizon_m.as_tuple() == pytest.approx((0.5, 1.0, 3.0, 4.5 / 3))  # avg = 1.5
     # avg = (0.3 + 0.45 + 0.866667) / 3 = 0.538889
-    assert r.l2_mean_upto_horizon_m.as_tuple() == pytest.approx((0.3, 0.45, 5.2 / 6, (0.3 + 0.45 + 5.2 / 6) / 3))
+    assert r.l2_mean_upto_horizon_m.as_tuple() == pytest.approx(
+        (0.3, 0.45, 5.2 / 6, (0.3 + 0.45 + 5.2 / 6) / 3)
+    )
     assert r.l2_per_waypoint_m == pytest.approx(ERRORS_T)
 
 

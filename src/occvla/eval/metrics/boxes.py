@@ -44,7 +44,9 @@ def boxes_overlap(corners_a_42: torch.Tensor, corners_b_42: torch.Tensor) -> tor
     return ~separated_K.any(dim=-1)
 
 
-def headings_from_trajectory(traj_BT2: torch.Tensor, min_motion_m: float, initial_yaw: float = 0.0) -> torch.Tensor:
+def headings_from_trajectory(
+    traj_BT2: torch.Tensor, min_motion_m: float, initial_yaw: float = 0.0
+) -> torch.Tensor:
     """Yaw (B, T) of the vehicle at each waypoint: the direction of the step that reached it.
 
     The step into waypoint t is p_t - p_{t-1}, with p_0 the ego origin (the current ego frame, yaw

@@ -69,7 +69,10 @@ class CollisionConfig:
 
 
 def ego_collisions(
-    traj_BT2: torch.Tensor, agent_boxes_BTN5: torch.Tensor, agent_valid_BTN: torch.Tensor, config: CollisionConfig
+    traj_BT2: torch.Tensor,
+    agent_boxes_BTN5: torch.Tensor,
+    agent_valid_BTN: torch.Tensor,
+    config: CollisionConfig,
 ) -> torch.Tensor:
     """(B, T) bool: the ego box driven along `traj_BT2` overlaps a valid agent box at step t."""
     yaw_BT = headings_from_trajectory(traj_BT2, config.min_motion_for_heading_m)
@@ -88,8 +91,10 @@ def ego_collisions(
 
 
 def _check_agents(agent_boxes_BTN5: torch.Tensor, agent_valid_BTN: torch.Tensor, batch: int) -> None:
-    if agent_boxes_BTN5.ndim != 4 or tuple(agent_boxes_BTN5.shape[:2]) != (batch, FUTURE_STEPS) or (
-        agent_boxes_BTN5.shape[-1] != len(AGENT_BOX_FIELDS)
+    if (
+        agent_boxes_BTN5.ndim != 4
+        or tuple(agent_boxes_BTN5.shape[:2]) != (batch, FUTURE_STEPS)
+        or (agent_boxes_BTN5.shape[-1] != len(AGENT_BOX_FIELDS))
     ):
         raise ValueError(
             f"agent_boxes_BTN5 must have shape ({batch}, {FUTURE_STEPS}, N, {len(AGENT_BOX_FIELDS)}) "
@@ -163,8 +168,12 @@ class CollisionMetric(SumAccumulator):
             rate_mean_of_steps_upto_horizon_pct=HorizonValues.from_three(
                 tuple(float(rate_T[:k].mean()) for k in HORIZON_WAYPOINTS)
             ),
-            rate_at_horizon_pct=HorizonValues.from_three(tuple(float(rate_T[k - 1]) for k in HORIZON_WAYPOINTS)),
-            rate_any_upto_horizon_pct=HorizonValues.from_three(tuple(float(any_T[k - 1]) for k in HORIZON_WAYPOINTS)),
+            rate_at_horizon_pct=HorizonValues.from_three(
+                tuple(float(rate_T[k - 1]) for k in HORIZON_WAYPOINTS)
+            ),
+            rate_any_upto_horizon_pct=HorizonValues.from_three(
+                tuple(float(any_T[k - 1]) for k in HORIZON_WAYPOINTS)
+            ),
             rate_per_waypoint_pct=tuple(float(v) for v in rate_T),
             num_frames=n,
             num_gt_colliding_steps=gt_steps,

@@ -65,7 +65,9 @@ def _recall(confusion: torch.Tensor, names: Sequence[str]) -> dict[str, float | 
 class MetaActionAccuracyMetric(SumAccumulator):
     def __init__(self, process_group=None) -> None:
         super().__init__(process_group)
-        self._add_state("joint_confusion", torch.zeros(NUM_JOINT_ACTIONS, NUM_JOINT_ACTIONS, dtype=torch.int64))
+        self._add_state(
+            "joint_confusion", torch.zeros(NUM_JOINT_ACTIONS, NUM_JOINT_ACTIONS, dtype=torch.int64)
+        )
         self._add_state("num_unparsed", torch.zeros((), dtype=torch.int64))
 
     def update(
@@ -82,7 +84,9 @@ class MetaActionAccuracyMetric(SumAccumulator):
         _check_ids("pred_direction_B", pred_direction_B, NUM_DIRECTION_ACTIONS, batch)
         _check_ids("gt_direction_B", gt_direction_B, NUM_DIRECTION_ACTIONS, batch)
         if parsed_B is not None and (parsed_B.dtype != torch.bool or parsed_B.shape != gt_velocity_B.shape):
-            raise ValueError(f"parsed_B must be bool of shape ({batch},), got {parsed_B.dtype} {tuple(parsed_B.shape)}")
+            raise ValueError(
+                f"parsed_B must be bool of shape ({batch},), got {parsed_B.dtype} {tuple(parsed_B.shape)}"
+            )
         self._follow(gt_velocity_B.device)
         pred_joint = pred_velocity_B.long() * NUM_DIRECTION_ACTIONS + pred_direction_B.long()
         gt_joint = gt_velocity_B.long() * NUM_DIRECTION_ACTIONS + gt_direction_B.long()
@@ -108,7 +112,9 @@ class MetaActionAccuracyMetric(SumAccumulator):
         s = self._reduced_states()
         joint = s["joint_confusion"]
         # joint[gv * D + gd, pv * D + pd] -> (gv, gd, pv, pd); marginals sum out the other factor.
-        joint_4d = joint.reshape(NUM_VELOCITY_ACTIONS, NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS, NUM_DIRECTION_ACTIONS)
+        joint_4d = joint.reshape(
+            NUM_VELOCITY_ACTIONS, NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS, NUM_DIRECTION_ACTIONS
+        )
         velocity_confusion = joint_4d.sum(dim=(1, 3))
         direction_confusion = joint_4d.sum(dim=(0, 2))
         n = int(joint.sum())

@@ -76,7 +76,9 @@ class OccupancyMetric(SumAccumulator):
         if not 0 <= free_class < num_classes:
             raise ValueError(f"free_class must be in [0, {num_classes}), got {free_class}")
         if not miou_classes or any(not 0 <= c < num_classes for c in miou_classes):
-            raise ValueError(f"miou_classes must be a non-empty subset of [0, {num_classes}), got {miou_classes}")
+            raise ValueError(
+                f"miou_classes must be a non-empty subset of [0, {num_classes}), got {miou_classes}"
+            )
         self.num_classes = num_classes
         self.free_class = free_class
         self.miou_classes = tuple(miou_classes)
@@ -104,7 +106,9 @@ class OccupancyMetric(SumAccumulator):
     def compute(self) -> OccupancyResult:
         confusion = self._reduced_states()["confusion_CC"]
         iou, union = iou_per_class(confusion)
-        iou_pct = tuple(float(iou[c]) * PERCENT if int(union[c]) > 0 else None for c in range(self.num_classes))
+        iou_pct = tuple(
+            float(iou[c]) * PERCENT if int(union[c]) > 0 else None for c in range(self.num_classes)
+        )
         scored = tuple(c for c in self.miou_classes if int(union[c]) > 0)
         miou = sum(iou_pct[c] for c in scored) / len(scored) if scored else None
         geo = geometric_iou(confusion, self.free_class)

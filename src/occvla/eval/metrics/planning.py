@@ -117,7 +117,9 @@ class PlanningL2Metric(SumAccumulator):
             l2_mean_upto_horizon_m=HorizonValues.from_three(
                 tuple(float(l2_mean_upto_horizon(l2_T, k)) for k in HORIZON_WAYPOINTS)
             ),
-            l2_at_horizon_m=HorizonValues.from_three(tuple(float(l2_at_horizon(l2_T, k)) for k in HORIZON_WAYPOINTS)),
+            l2_at_horizon_m=HorizonValues.from_three(
+                tuple(float(l2_at_horizon(l2_T, k)) for k in HORIZON_WAYPOINTS)
+            ),
             l2_per_waypoint_m=tuple(float(v) for v in l2_T),
             num_frames=n,
             num_frames_skipped=skipped,

@@ -75,18 +75,26 @@ class QAAccuracyMetric(SumAccumulator):
         num_hops: Sequence[int],
     ) -> None:
         n = len(references)
-        for name, seq in (("predicted", predicted), ("template_types", template_types), ("num_hops", num_hops)):
+        for name, seq in (
+            ("predicted", predicted),
+            ("template_types", template_types),
+            ("num_hops", num_hops),
+        ):
             if len(seq) != n:
                 raise ValueError(f"{name} has {len(seq)} entries, references has {n}")
         correct = torch.zeros_like(self._state("correct_TH"), device="cpu")
         total = torch.zeros_like(correct)
-        for i, (pred, ref, ttype, hop) in enumerate(zip(predicted, references, template_types, num_hops, strict=True)):
+        for i, (pred, ref, ttype, hop) in enumerate(
+            zip(predicted, references, template_types, num_hops, strict=True)
+        ):
             if ttype not in QA_TEMPLATE_TYPES:
                 raise ValueError(f"question {i}: template_type {ttype!r} is not one of {QA_TEMPLATE_TYPES}")
             if isinstance(hop, bool) or hop not in QA_HOPS:
                 raise ValueError(f"question {i}: num_hop {hop!r} is not one of {QA_HOPS}")
             if not isinstance(pred, str) or not isinstance(ref, str):
-                raise ValueError(f"question {i}: answers must be strings, got {type(pred).__name__}, {type(ref).__name__}")
+                raise ValueError(
+                    f"question {i}: answers must be strings, got {type(pred).__name__}, {type(ref).__name__}"
+                )
             t, h = QA_TEMPLATE_TYPES.index(ttype), QA_HOPS.index(hop)
             total[t, h] += 1
             correct[t, h] += int(answers_match(pred, ref))
