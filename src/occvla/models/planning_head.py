@@ -1,5 +1,102 @@
-"""Planning head. The module lands next; the config is importable from here."""
+"""Planning head (paper §3.4): MLP over the meta action, current velocity, pooled visual tokens and
+(switchable, paper Table 5) ego history -> future waypoints.
 
+Shape legend: B batch; D pooled visual feature width; H history steps (4); T future waypoints (6);
+2 = (x forward, y left) in the current ego frame, metres (velocity: m/s).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from occvla.data.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.models.planning_head_config import PlanningHeadConfig
 
-__all__ = ["PlanningHeadConfig"]
+__all__ = ["PlanningHead", "PlanningHeadConfig", "waypoint_mse"]
+
+XY = 2  # planar coordinates per waypoint / velocity
+
+
+class PlanningHead(nn.Module):
+    def __init__(self, config: PlanningHeadConfig):
+        super().__init__()
+        self.config = config
+        self.velocity_embed = nn.Embedding(NUM_VELOCITY_ACTIONS, config.velocity_embed_dim)
+        self.direction_embed = nn.Embedding(NUM_DIRECTION_ACTIONS, config.direction_embed_dim)
+        # VLM hidden states have arbitrary scale per channel; normalise before mixing with metres.
+        self.visual_norm = nn.LayerNorm(config.visual_dim)
+        in_dim = config.velocity_embed_dim + config.direction_embed_dim + XY + config.visual_dim
+        if config.use_ego_history:
+            in_dim += config.history_steps * XY
+        layers: list[nn.Module] = []
+        for _ in range(config.num_layers - 1):
+            layers += [nn.Linear(in_dim, config.hidden_dim), nn.GELU()]
+            in_dim = config.hidden_dim
+        layers.append(nn.Linear(in_dim, config.num_waypoints * XY))
+        self.mlp = nn.Sequential(*layers)
+
+    def forward(
+        self,
+        meta_velocity_B: torch.Tensor,
+        meta_direction_B: torch.Tensor,
+        velocity_B2: torch.Tensor,
+        visual_BD: torch.Tensor,
+        ego_history_BH2: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """-> waypoints (B, T, 2), metres, current ego frame.
+
+        With `use_ego_history` off the history is not read at all (it may be None), so the output
+        cannot depend on it; with it on, it is required.
+        """
+        cfg = self.config
+        b = visual_BD.shape[0]
+        if visual_BD.shape != (b, cfg.visual_dim):
+            raise ValueError(
+                f"PlanningHead: visual_BD must be (B, {cfg.visual_dim}), got {tuple(visual_BD.shape)}"
+            )
+        for name, t, shape in (
+            ("meta_velocity_B", meta_velocity_B, (b,)),
+            ("meta_direction_B", meta_direction_B, (b,)),
+            ("velocity_B2", velocity_B2, (b, XY)),
+        ):
+            if t.shape != shape:
+                raise ValueError(f"PlanningHead: {name} must have shape {shape}, got {tuple(t.shape)}")
+        dtype = visual_BD.dtype
+        parts = [
+            self.velocity_embed(meta_velocity_B.long()).to(dtype),
+            self.direction_embed(meta_direction_B.long()).to(dtype),
+            (velocity_B2 / cfg.velocity_scale_mps).to(dtype),
+            self.visual_norm(visual_BD),
+        ]
+        if cfg.use_ego_history:
+            if ego_history_BH2 is None or ego_history_BH2.shape != (b, cfg.history_steps, XY):
+                got = None if ego_history_BH2 is None else tuple(ego_history_BH2.shape)
+                raise ValueError(
+                    f"PlanningHead: use_ego_history=True needs ego_history_BH2 of shape "
+                    f"({b}, {cfg.history_steps}, {XY}), got {got}"
+                )
+            parts.append((ego_history_BH2 / cfg.position_scale_m).reshape(b, -1).to(dtype))
+        out_BK = self.mlp(torch.cat(parts, dim=-1))
+        return out_BK.reshape(b, cfg.num_waypoints, XY) * cfg.position_scale_m
+
+    def loss(self, pred_BT2: torch.Tensor, target_BT2: torch.Tensor, valid_BT: torch.Tensor) -> torch.Tensor:
+        return waypoint_mse(pred_BT2, target_BT2, valid_BT)
+
+
+def waypoint_mse(pred_BT2: torch.Tensor, target_BT2: torch.Tensor, valid_BT: torch.Tensor) -> torch.Tensor:
+    """Mean squared error in m^2 over the coordinates of valid waypoints (x and y each count once).
+
+    Invalid waypoints (scene ended) contribute nothing; no valid waypoint gives 0, no host sync.
+    """
+    if pred_BT2.shape != target_BT2.shape or valid_BT.shape != pred_BT2.shape[:-1]:
+        raise ValueError(
+            f"waypoint_mse: pred {tuple(pred_BT2.shape)}, target {tuple(target_BT2.shape)} and valid "
+            f"{tuple(valid_BT.shape)} must be (B, T, 2), (B, T, 2), (B, T)"
+        )
+    valid_BT1 = valid_BT.unsqueeze(-1).bool()
+    # Mask the difference with where() before squaring: a NaN target at an invalid waypoint then
+    # reaches neither the sum nor (through the square's backward) the gradient.
+    diff_BT2 = torch.where(valid_BT1, pred_BT2.float() - target_BT2.float(), 0.0)
+    denom = valid_BT1.sum().to(torch.float32) * pred_BT2.shape[-1]
+    return diff_BT2.pow(2).sum() / torch.where(denom > 0, denom, torch.ones_like(denom))

@@ -1,0 +1,87 @@
+"""Planning head: shapes, the ego-history switch, the masked waypoint MSE, and that it can learn."""
+
+import math
+
+import pytest
+import torch
+
+from occvla.constants import FUTURE_STEPS, HISTORY_STEPS, KEYFRAME_DT_S
+from occvla.data.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
+from occvla.models.planning_head import PlanningHead, PlanningHeadConfig, waypoint_mse
+
+PALIGEMMA2_3B_HIDDEN = 2304
+
+
+def _inputs(b: int, visual_dim: int, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    return dict(
+        meta_velocity_B=torch.randint(0, NUM_VELOCITY_ACTIONS, (b,), generator=gen),
+        meta_direction_B=torch.randint(0, NUM_DIRECTION_ACTIONS, (b,), generator=gen),
+        velocity_B2=10 * torch.rand(b, 2, generator=gen),
+        visual_BD=torch.randn(b, visual_dim, generator=gen),
+    )
+
+
+def test_shapes_and_full_size_parameter_count():
+    head = PlanningHead(PlanningHeadConfig(visual_dim=PALIGEMMA2_3B_HIDDEN))
+    print(
+        f"\nfull planning head (D={PALIGEMMA2_3B_HIDDEN}): {sum(p.numel() for p in head.parameters()):,} parameters"
+    )
+    history = torch.randn(3, HISTORY_STEPS, 2)
+    out = head(**_inputs(3, PALIGEMMA2_3B_HIDDEN), ego_history_BH2=history)
+    assert out.shape == (3, FUTURE_STEPS, 2) and out.dtype == torch.float32
+
+
+def test_output_ignores_ego_history_when_switched_off():
+    torch.manual_seed(0)
+    off = PlanningHead(PlanningHeadConfig(visual_dim=16, use_ego_history=False))
+    inputs = _inputs(4, 16)
+    base = off(**inputs)
+    assert torch.equal(off(**inputs, ego_history_BH2=torch.randn(4, HISTORY_STEPS, 2)), base)
+    assert torch.equal(off(**inputs, ego_history_BH2=1e3 * torch.randn(4, HISTORY_STEPS, 2)), base)
+    torch.manual_seed(0)
+    on = PlanningHead(PlanningHeadConfig(visual_dim=16, use_ego_history=True))
+    h1, h2 = torch.randn(4, HISTORY_STEPS, 2), torch.randn(4, HISTORY_STEPS, 2)
+    assert not torch.allclose(on(**inputs, ego_history_BH2=h1), on(**inputs, ego_history_BH2=h2))
+    with pytest.raises(ValueError, match="use_ego_history=True needs ego_history"):
+        on(**inputs)
+
+
+def test_meta_action_changes_the_plan():
+    torch.manual_seed(0)
+    head = PlanningHead(PlanningHeadConfig(visual_dim=16, use_ego_history=False))
+    inputs = _inputs(2, 16)
+    other = dict(inputs, meta_direction_B=(inputs["meta_direction_B"] + 1) % NUM_DIRECTION_ACTIONS)
+    assert not torch.allclose(head(**inputs), head(**other))
+
+
+def test_waypoint_mse_hand_case_skips_invalid_waypoints():
+    pred = torch.zeros(1, 3, 2, requires_grad=True)
+    target = torch.tensor([[[1.0, 2.0], [3.0, 0.0], [float("nan"), float("nan")]]])
+    valid = torch.tensor([[True, True, False]])
+    loss = waypoint_mse(pred, target, valid)
+    assert loss.item() == pytest.approx((1 + 4 + 9 + 0) / 4)
+    loss.backward()
+    assert torch.isfinite(pred.grad).all() and torch.equal(pred.grad[0, 2], torch.zeros(2))
+    none_valid = waypoint_mse(pred, target, torch.zeros_like(valid))
+    assert none_valid.item() == 0.0
+
+
+def test_head_learns_constant_velocity_rollout():
+    # Target: keep the current velocity for 6 steps of 0.5 s; the head must learn it from velocity_B2.
+    torch.manual_seed(0)
+    head = PlanningHead(PlanningHeadConfig(visual_dim=8, hidden_dim=64, use_ego_history=False))
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    times = KEYFRAME_DT_S * torch.arange(1, FUTURE_STEPS + 1).view(1, -1, 1)
+    valid = torch.ones(64, FUTURE_STEPS, dtype=torch.bool)
+    losses = []
+    for step in range(200):
+        inputs = _inputs(64, 8, seed=step)
+        target = inputs["velocity_B2"].unsqueeze(1) * times
+        loss = head.loss(head(**inputs), target, valid)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert math.isfinite(losses[-1])
+    assert sum(losses[-10:]) / 10 < 0.05 * sum(losses[:10]) / 10
