@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from occvla.eval.metrics import CollisionConfig, CollisionMetric
+from occvla.eval.metrics import CollisionConfig, CollisionMetric, collate_future_agents
 from occvla.eval.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
 from occvla.eval.metrics.collision import ego_collisions
 
@@ -132,3 +132,81 @@ def test_bad_config_and_bad_boxes_are_clear_errors():
         CollisionMetric().update(traj, traj, full, boxes, valid)
     with pytest.raises(ValueError, match="agent_boxes_BTN5 must have shape"):
         CollisionMetric().update(traj, traj, full, boxes[..., :4], valid)
+
+
+def test_collate_future_agents_from_the_prepared_records():
+    records = pytest.importorskip("occvla.data.records", reason="the data layer's prepared-record module")
+    car = records.AgentBox("inst-car", "car", (6.0, 0.0), 0.0, (CAR_LENGTH, CAR_WIDTH))
+    walker = records.AgentBox("inst-ped", "pedestrian", (4.0, 0.0), 0.0, (0.7, 0.7))
+    # Frame 0: the pedestrian at step 2, the car at step 3; frame 1: nothing (scene ended).
+    frames = [((), (walker,), (car, walker), (), (), ()), ((),) * 6]
+    boxes, valid = collate_future_agents(frames)
+    assert boxes.shape == (2, 6, 2, 5) and valid.sum() == 3
+    assert boxes[0, 2, 0].tolist() == [6.0, 0.0, CAR_LENGTH, CAR_WIDTH, 0.0]
+    pred = torch.stack([_straight(2.0), _straight(2.0)])
+    gt = pred + torch.tensor([0.0, 10.0])
+    metric = CollisionMetric()
+    metric.update(pred, gt, torch.ones(2, 6, dtype=torch.bool), boxes, valid)
+    assert metric.compute().rate_per_waypoint_pct[:3] == pytest.approx((0.0, 50.0, 50.0))
+    # UniAD's protocol drops pedestrians: only the car at step 3 remains.
+    boxes, valid = collate_future_agents(frames, exclude_detection_names=("pedestrian",))
+    metric = CollisionMetric()
+    metric.update(pred, gt, torch.ones(2, 6, dtype=torch.bool), boxes, valid)
+    assert metric.compute().rate_per_waypoint_pct[:3] == pytest.approx((0.0, 0.0, 50.0))
+    with pytest.raises(ValueError, match="frame 0: future_agents has 5 steps"):
+        collate_future_agents([((),) * 5])
+
+
+def test_frames_without_any_agent_never_collide():
+    boxes, valid = collate_future_agents([((),) * 6])
+    assert boxes.shape == (1, 6, 0, 5)
+    metric = CollisionMetric()
+    metric.update(
+        _straight(2.0)[None], _straight(2.0)[None], torch.ones(1, 6, dtype=torch.bool), boxes, valid
+    )
+    assert metric.compute().rate_any_upto_horizon_pct.at_3s == 0.0
+
+
+def _clipped_area(subject, clip):
+    """Area of convex polygon `subject` clipped by convex CCW polygon `clip` (Sutherland-Hodgman):
+    an overlap test independent of separating axes."""
+    out = [tuple(p) for p in subject]
+    for i in range(len(clip)):
+        (ax, ay), (bx, by) = clip[i], clip[(i + 1) % len(clip)]
+
+        def inside(p, ax=ax, ay=ay, bx=bx, by=by):
+            return (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax) >= 0
+
+        def cross_point(p, q, ax=ax, ay=ay, bx=bx, by=by):
+            d1 = (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax)
+            d2 = (bx - ax) * (q[1] - ay) - (by - ay) * (q[0] - ax)
+            s = d1 / (d1 - d2)
+            return (p[0] + s * (q[0] - p[0]), p[1] + s * (q[1] - p[1]))
+
+        polygon, out = out, []
+        for j in range(len(polygon)):
+            p, q = polygon[j], polygon[(j + 1) % len(polygon)]
+            if inside(q):
+                if not inside(p):
+                    out.append(cross_point(p, q))
+                out.append(q)
+            elif inside(p):
+                out.append(cross_point(p, q))
+        if not out:
+            return 0.0
+    return 0.5 * abs(sum(out[k][0] * out[k - 1][1] - out[k - 1][0] * out[k][1] for k in range(len(out))))
+
+
+def test_separating_axes_agree_with_polygon_clipping_on_random_boxes():
+    g = torch.Generator().manual_seed(0)
+    n = 400
+    centers = torch.rand(n, 2, 2, generator=g, dtype=torch.float64) * 8.0
+    sizes = torch.rand(n, 2, 2, generator=g, dtype=torch.float64) * 4.0 + 0.3
+    yaws = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 * math.pi
+    corners = box_corners(centers, sizes[..., 0], sizes[..., 1], yaws)  # (n, 2, 4, 2), CCW
+    sat = boxes_overlap(corners[:, 0], corners[:, 1])
+    areas = [_clipped_area(corners[i, 0].tolist(), corners[i, 1].tolist()) for i in range(n)]
+    clear_cut = [i for i in range(n) if areas[i] == 0.0 or areas[i] > 1e-9]  # drop grazing contacts
+    assert len(clear_cut) > 0.95 * n
+    assert 0.2 * n < int(sat.sum()) < 0.8 * n  # both outcomes are well represented
+    assert [bool(sat[i]) for i in clear_cut] == [areas[i] > 0.0 for i in clear_cut]

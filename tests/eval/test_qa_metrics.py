@@ -55,3 +55,16 @@ def test_bad_questions_are_named():
     with pytest.raises(ValueError, match="predicted has 1 entries"):
         metric.update(["yes"], ["yes", "no"], ["exist", "exist"], [0, 0])
     assert metric.compute().accuracy_pct is None  # nothing half-counted from the failed updates
+
+
+def test_update_from_the_data_layers_qa_pairs():
+    from occvla.data.nuscenes_qa import QAPair
+
+    pairs = [
+        QAPair("tok-a", "Are there any cars?", "yes", 0, "exist"),
+        QAPair("tok-a", "How many buses are there?", "0", 1, "count"),
+    ]
+    metric = QAAccuracyMetric()
+    metric.update_from_pairs(["Yes", "1"], pairs)
+    r = metric.compute()
+    assert r.by_type["exist"].h0_pct == 100.0 and r.by_type["count"].h1_pct == 0.0 and r.accuracy_pct == 50.0

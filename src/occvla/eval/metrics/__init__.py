@@ -5,6 +5,7 @@ Each accumulator sums per-frame quantities and all-reduces the sums in `compute(
 of processes. Results are frozen dataclasses (percent for rates/accuracies/IoUs, metres for L2).
 """
 
+from occvla.eval.metrics.agent_boxes import collate_future_agents
 from occvla.eval.metrics.collision import AGENT_BOX_FIELDS, CollisionConfig, CollisionMetric, CollisionResult
 from occvla.eval.metrics.horizons import HORIZON_NAMES, HORIZON_WAYPOINTS, HorizonValues
 from occvla.eval.metrics.meta_action import MetaActionAccuracyMetric, MetaActionResult
@@ -39,5 +40,6 @@ __all__ = [
     "l2_at_horizon",
     "l2_mean_upto_horizon",
     "l2_per_waypoint",
+    "collate_future_agents",
     "normalize_answer",
 ]

@@ -17,9 +17,10 @@ from dataclasses import dataclass
 
 import torch
 
+from occvla.data.nuscenes_qa import TEMPLATE_TYPES, QAPair
 from occvla.eval.metrics.accumulator import SumAccumulator
 
-QA_TEMPLATE_TYPES: tuple[str, ...] = ("exist", "count", "object", "status", "comparison")
+QA_TEMPLATE_TYPES: tuple[str, ...] = TEMPLATE_TYPES  # the data layer's list, in the paper's order
 QA_HOPS: tuple[int, ...] = (0, 1)
 PERCENT = 100.0
 _FINAL_PERIOD = "."
@@ -101,6 +102,15 @@ class QAAccuracyMetric(SumAccumulator):
         device = self._state("total_TH").device
         self._states["correct_TH"] += correct.to(device)
         self._states["total_TH"] += total.to(device)
+
+    def update_from_pairs(self, predicted: Sequence[str], pairs: Sequence[QAPair]) -> None:
+        """Same as `update`, with the references, types and hops read from the data layer's QA pairs."""
+        self.update(
+            predicted,
+            [p.answer for p in pairs],
+            [p.template_type for p in pairs],
+            [p.num_hop for p in pairs],
+        )
 
     def compute(self) -> QAResult:
         s = self._reduced_states()
