@@ -98,7 +98,7 @@ SAMPLE_PRESENT = (0, 1, 3, 4, 6, 11, 13, 14, 15, 16)
 def test_real_label_against_itself_scores_100_over_present_classes_only():
     semantics, mask = _load_sample()
     assert np.bincount(semantics[mask], minlength=18).tolist() == SAMPLE_MASKED_COUNTS
-    sem = torch.from_numpy(semantics.astype(np.int64))[None]
+    sem = torch.from_numpy(semantics)[None]  # uint8, as stored in labels.npz
     metric = OccupancyMetric()
     metric.update(sem, sem, torch.from_numpy(mask)[None])
     r = metric.compute()

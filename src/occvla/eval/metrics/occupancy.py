@@ -25,10 +25,21 @@ from occvla.eval.metrics.accumulator import SumAccumulator
 PERCENT = 100.0
 
 
-def confusion_matrix(pred: torch.Tensor, gt: torch.Tensor, num_classes: int) -> torch.Tensor:
-    """(num_classes, num_classes) int64 counts, rows = gt class, columns = predicted class."""
-    flat = gt.reshape(-1).long() * num_classes + pred.reshape(-1).long()
-    return torch.bincount(flat, minlength=num_classes * num_classes).reshape(num_classes, num_classes)
+def confusion_matrix(
+    pred: torch.Tensor, gt: torch.Tensor, num_classes: int, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """(num_classes, num_classes) int64 counts, rows = gt class, columns = predicted class.
+
+    With `mask`, only voxels where it is True count. Masked-out voxels go to one extra overflow bin
+    instead of being gathered with boolean indexing, which is ~5x slower on full Occ3D grids; int32
+    pair ids are exact for any class count below 46341 and halve the memory traffic of int64.
+    """
+    pair_ids = gt.to(torch.int32) * num_classes + pred.to(torch.int32)
+    overflow = num_classes * num_classes
+    if mask is not None:
+        pair_ids = torch.where(mask, pair_ids, overflow)
+    counts = torch.bincount(pair_ids.reshape(-1), minlength=overflow + 1)
+    return counts[:overflow].reshape(num_classes, num_classes)
 
 
 def iou_per_class(confusion_CC: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -94,14 +105,23 @@ class OccupancyMetric(SumAccumulator):
         for name, t in (("pred", pred), ("gt", gt)):
             if t.is_floating_point() or t.is_complex() or t.dtype == torch.bool:
                 raise ValueError(f"{name} must hold integer class ids, got {t.dtype}")
-            inside = t[mask]
-            if inside.numel() and (int(inside.min()) < 0 or int(inside.max()) >= self.num_classes):
-                raise ValueError(
-                    f"{name} holds class ids outside [0, {self.num_classes}) inside the mask "
-                    f"(min {int(inside.min())}, max {int(inside.max())})"
-                )
         self._follow(gt.device)
-        self._states["confusion_CC"] += confusion_matrix(pred[mask], gt[mask], self.num_classes)
+        for name, t in (("pred", pred), ("gt", gt)):
+            self._check_ids_inside_mask(name, t, mask)
+        self._states["confusion_CC"] += confusion_matrix(pred, gt, self.num_classes, mask)
+
+    def _check_ids_inside_mask(self, name: str, ids: torch.Tensor, mask: torch.Tensor) -> None:
+        if not ids.numel():
+            return
+        low, high = torch.aminmax(ids)
+        if int(low) >= 0 and int(high) < self.num_classes:
+            return  # the common case, without gathering the masked voxels
+        inside = ids[mask]  # out-of-range ids (e.g. an ignore value) are allowed outside the mask
+        if inside.numel() and (int(inside.min()) < 0 or int(inside.max()) >= self.num_classes):
+            raise ValueError(
+                f"{name} holds class ids outside [0, {self.num_classes}) inside the mask "
+                f"(min {int(inside.min())}, max {int(inside.max())})"
+            )
 
     def compute(self) -> OccupancyResult:
         confusion = self._reduced_states()["confusion_CC"]
