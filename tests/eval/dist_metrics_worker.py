@@ -77,8 +77,14 @@ def make_data(seed: int = 0) -> dict[str, torch.Tensor | list]:
     )
 
 
-def compute_results(rank: int, world: int) -> dict:
-    d = make_data()
+def to_device(data: dict, device: str) -> dict:
+    moved = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in data.items()}
+    moved["meta"] = [m.to(device) for m in data["meta"]]
+    return moved
+
+
+def compute_results(rank: int, world: int, data: dict | None = None) -> dict:
+    d = make_data() if data is None else data
     frames = list(range(rank, NUM_FRAMES, world))
     idx = torch.tensor(frames)
     planning, collision, occupancy = PlanningL2Metric(), CollisionMetric(), OccupancyMetric()

@@ -139,3 +139,15 @@ def test_real_label_against_a_perturbed_copy_gives_the_hand_computed_miou():
     # Geometric: occupied GT = 43355 - 20491 = 22864; car->truck stays occupied; 50 free voxels
     # become occupied (FP) -> 22864 / 22914 = 99.782 %.
     assert r.geometric_iou_pct == pytest.approx(22864 / 22914 * 100)
+
+
+def test_upsampling_a_coarse_prediction_to_the_label_grid():
+    from occvla.eval.metrics.occupancy import upsample_to_grid
+
+    coarse = torch.tensor([[[[1, 2]], [[3, 4]]]])  # (1, 2, 1, 2)
+    fine = upsample_to_grid(coarse, (4, 2, 4))
+    assert fine.shape == (1, 4, 2, 4)
+    assert fine[0, :, 0, :].tolist() == [[1, 1, 2, 2], [1, 1, 2, 2], [3, 3, 4, 4], [3, 3, 4, 4]]
+    assert torch.equal(fine[0, :, 0], fine[0, :, 1])
+    with pytest.raises(ValueError, match="not a multiple"):
+        upsample_to_grid(coarse, (3, 2, 4))

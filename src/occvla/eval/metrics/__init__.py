@@ -9,7 +9,7 @@ from occvla.eval.metrics.agent_boxes import collate_future_agents
 from occvla.eval.metrics.collision import AGENT_BOX_FIELDS, CollisionConfig, CollisionMetric, CollisionResult
 from occvla.eval.metrics.horizons import HORIZON_NAMES, HORIZON_WAYPOINTS, HorizonValues
 from occvla.eval.metrics.meta_action import MetaActionAccuracyMetric, MetaActionResult
-from occvla.eval.metrics.occupancy import OccupancyMetric, OccupancyResult
+from occvla.eval.metrics.occupancy import OccupancyMetric, OccupancyResult, upsample_to_grid
 from occvla.eval.metrics.planning import (
     PlanningL2Metric,
     PlanningL2Result,
@@ -42,4 +42,5 @@ __all__ = [
     "l2_per_waypoint",
     "collate_future_agents",
     "normalize_answer",
+    "upsample_to_grid",
 ]

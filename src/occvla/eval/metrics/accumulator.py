@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 import torch.distributed as dist
 
+PERCENT = 100.0  # results give rates, accuracies and IoUs in percent, as the paper's tables do
+
 
 def _is_distributed() -> bool:
     return dist.is_available() and dist.is_initialized()
@@ -44,7 +46,9 @@ class SumAccumulator:
     """Holds sum-states created by `_add_state`; `update` lives in the subclass.
 
     States follow the device of the tensors given to `update` (`_follow`), so one accumulator works
-    on CPU or GPU without being told. `compute()` in subclasses reads `self._reduced_states()`.
+    on CPU or GPU without being told. `compute()` in subclasses reads `self._reduced_states()`:
+    under torch.distributed that is a collective, so every process must call `compute()` (the
+    same number of times, in the same order of metrics) — also a process that saw no data.
     """
 
     def __init__(self, process_group=None) -> None:

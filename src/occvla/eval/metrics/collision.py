@@ -36,14 +36,13 @@ from dataclasses import dataclass
 import torch
 
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M, FUTURE_STEPS
-from occvla.eval.metrics.accumulator import SumAccumulator
+from occvla.eval.metrics.accumulator import PERCENT, SumAccumulator
 from occvla.eval.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
 from occvla.eval.metrics.horizons import HORIZON_WAYPOINTS, HorizonValues
 from occvla.eval.metrics.planning import check_trajectories, full_future_frames
 
 AGENT_BOX_FIELDS: tuple[str, ...] = ("x", "y", "length", "width", "yaw")
 _X, _Y, _LENGTH, _WIDTH, _YAW = range(len(AGENT_BOX_FIELDS))
-PERCENT = 100.0
 
 
 @dataclass(frozen=True)

@@ -21,11 +21,10 @@ from occvla.data.meta_action import (
     MetaAction,
     VelocityAction,
 )
-from occvla.eval.metrics.accumulator import SumAccumulator
+from occvla.eval.metrics.accumulator import PERCENT, SumAccumulator
 from occvla.eval.metrics.occupancy import confusion_matrix
 
 NUM_JOINT_ACTIONS = NUM_VELOCITY_ACTIONS * NUM_DIRECTION_ACTIONS
-PERCENT = 100.0
 
 
 @dataclass(frozen=True)

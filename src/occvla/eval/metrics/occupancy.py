@@ -20,9 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from occvla.constants import NUM_OCC_CLASSES, OCC_FREE_CLASS, OCC_MIOU_CLASSES
-from occvla.eval.metrics.accumulator import SumAccumulator
-
-PERCENT = 100.0
+from occvla.eval.metrics.accumulator import PERCENT, SumAccumulator
 
 
 def confusion_matrix(
@@ -140,3 +138,20 @@ class OccupancyMetric(SumAccumulator):
             confusion=tuple(tuple(int(v) for v in row) for row in confusion),
             num_voxels=int(confusion.sum()),
         )
+
+
+def upsample_to_grid(labels_BXYZ: torch.Tensor, grid_xyz: tuple[int, int, int]) -> torch.Tensor:
+    """Nearest-neighbour upsampling of class ids from a coarser model grid to `grid_xyz`.
+
+    The official metric is defined at the label resolution (200 x 200 x 16 for Occ3D): a model that
+    predicts a coarser grid is scored by repeating each of its voxels over the label voxels it
+    covers. Each axis must divide exactly.
+    """
+    if labels_BXYZ.ndim != 4:
+        raise ValueError(f"labels_BXYZ must have shape (B, X, Y, Z), got {tuple(labels_BXYZ.shape)}")
+    out = labels_BXYZ
+    for axis, (have, want) in enumerate(zip(labels_BXYZ.shape[1:], grid_xyz, strict=True), start=1):
+        if want % have:
+            raise ValueError(f"grid axis {axis - 1}: {want} voxels is not a multiple of the model's {have}")
+        out = out.repeat_interleave(want // have, dim=axis)
+    return out
