@@ -97,14 +97,19 @@ def compute_results(rank: int, world: int, data: dict | None = None) -> dict:
     q = [i for f in frames for i in range(f * d["qa_per_frame"], (f + 1) * d["qa_per_frame"])]
     qa.update(*([d["qa"][k][i] for i in q] for k in ("pred", "ref", "type", "hop")))
     meta.update(*(m[idx] for m in d["meta"]))
+    local = OccupancyMetric(sync=False)  # a rank-local view: must not reduce, must not block
+    for f in frames:
+        local.update(d["occ_pred"][f : f + 1], d["occ_gt"][f : f + 1], d["occ_mask"][f : f + 1])
     results = {
+        "occupancy_local": local.compute(),
         "planning": planning.compute(),
         "collision": collision.compute(),
         "occupancy": occupancy.compute(),
         "qa": qa.compute(),
         "meta_action": meta.compute(),
     }
-    return json.loads(json.dumps({k: dataclasses.asdict(v) for k, v in results.items()}))
+    # allow_nan=False: results use None, never NaN, so they are strict JSON.
+    return json.loads(json.dumps({k: dataclasses.asdict(v) for k, v in results.items()}, allow_nan=False))
 
 
 def main(argv: list[str]) -> int:

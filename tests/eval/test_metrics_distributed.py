@@ -49,8 +49,11 @@ def test_two_process_reduction_equals_single_process(tmp_path):
     assert reference["planning"]["num_frames"] == 6 and reference["planning"]["num_frames_skipped"] == 1
     assert 0 < reference["collision"]["rate_any_upto_horizon_pct"]["at_3s"] < 100
     assert reference["qa"]["num_questions"] == 21
-    for out in outs:  # every rank sees the reduced, dataset-level result
-        _assert_same(json.loads(out.read_text()), reference)
-    # A shard alone is different: the reduction is doing the work.
-    shard = _load_worker().compute_results(rank=1, world=WORLD)
-    assert shard["occupancy"]["num_voxels"] < reference["occupancy"]["num_voxels"]
+    for rank, out in enumerate(outs):
+        result = json.loads(out.read_text())
+        # sync=False: this rank's shard only, as computed without any process group.
+        shard = _load_worker().compute_results(rank=rank, world=WORLD)
+        _assert_same(result.pop("occupancy_local"), shard["occupancy"])
+        assert shard["occupancy"]["num_voxels"] < reference["occupancy"]["num_voxels"]
+        reference_synced = {k: v for k, v in reference.items() if k != "occupancy_local"}
+        _assert_same(result, reference_synced)  # every rank sees the reduced, dataset-level result

@@ -49,12 +49,17 @@ class SumAccumulator:
     on CPU or GPU without being told. `compute()` in subclasses reads `self._reduced_states()`:
     under torch.distributed that is a collective, so every process must call `compute()` (the
     same number of times, in the same order of metrics) — also a process that saw no data.
+    `sync=False` makes `compute()` local (this process's data only, no collective), e.g. for a
+    validation pass that runs on rank 0 alone.
     """
 
-    def __init__(self, process_group=None) -> None:
+    def __init__(self, process_group=None, sync: bool = True) -> None:
+        if not isinstance(sync, bool):
+            raise ValueError(f"sync must be True or False, got {sync!r}")
         self._states: dict[str, torch.Tensor] = {}
         self._defaults: dict[str, torch.Tensor] = {}
         self._process_group = process_group
+        self._sync = sync
 
     def _add_state(self, name: str, default: torch.Tensor) -> None:
         self._defaults[name] = default.clone()
@@ -73,5 +78,7 @@ class SumAccumulator:
         self._states = {name: t.clone().to(device) for name, t in self._defaults.items()}
 
     def _reduced_states(self) -> dict[str, torch.Tensor]:
-        """States summed over all processes, on the CPU (compute() is host-side bookkeeping)."""
+        """States summed over all processes (this one's alone when sync=False), on the CPU."""
+        if not self._sync:
+            return {name: t.detach().cpu().clone() for name, t in self._states.items()}
         return {name: t.cpu() for name, t in all_reduce_sum(self._states, self._process_group).items()}

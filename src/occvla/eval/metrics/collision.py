@@ -124,8 +124,8 @@ class CollisionResult:
 
 
 class CollisionMetric(SumAccumulator):
-    def __init__(self, config: CollisionConfig | None = None, process_group=None) -> None:
-        super().__init__(process_group)
+    def __init__(self, config: CollisionConfig | None = None, process_group=None, sync: bool = True) -> None:
+        super().__init__(process_group, sync)
         self.config = config if config is not None else CollisionConfig()
         self._add_state("collided_T", torch.zeros(FUTURE_STEPS, dtype=torch.int64))
         # any_upto_T[t]: frames with a collision at some step <= t (index t = waypoint t + 1).

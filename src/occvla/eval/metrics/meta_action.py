@@ -62,8 +62,8 @@ def _recall(confusion: torch.Tensor, names: Sequence[str]) -> dict[str, float | 
 
 
 class MetaActionAccuracyMetric(SumAccumulator):
-    def __init__(self, process_group=None) -> None:
-        super().__init__(process_group)
+    def __init__(self, process_group=None, sync: bool = True) -> None:
+        super().__init__(process_group, sync)
         self._add_state(
             "joint_confusion", torch.zeros(NUM_JOINT_ACTIONS, NUM_JOINT_ACTIONS, dtype=torch.int64)
         )

@@ -80,8 +80,9 @@ class OccupancyMetric(SumAccumulator):
         free_class: int = OCC_FREE_CLASS,
         miou_classes: tuple[int, ...] = OCC_MIOU_CLASSES,
         process_group=None,
+        sync: bool = True,
     ) -> None:
-        super().__init__(process_group)
+        super().__init__(process_group, sync)
         if not 0 <= free_class < num_classes:
             raise ValueError(f"free_class must be in [0, {num_classes}), got {free_class}")
         if not miou_classes or any(not 0 <= c < num_classes for c in miou_classes):

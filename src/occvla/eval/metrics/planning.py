@@ -90,8 +90,8 @@ class PlanningL2Result:
 class PlanningL2Metric(SumAccumulator):
     """Accumulates per-waypoint L2 sums over frames with a full valid future."""
 
-    def __init__(self, process_group=None) -> None:
-        super().__init__(process_group)
+    def __init__(self, process_group=None, sync: bool = True) -> None:
+        super().__init__(process_group, sync)
         # float64 sums: exact enough that sharding across processes changes nothing visible.
         self._add_state("l2_sum_T", torch.zeros(FUTURE_STEPS, dtype=torch.float64))
         self._add_state("num_frames", torch.zeros((), dtype=torch.int64))

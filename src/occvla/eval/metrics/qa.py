@@ -61,8 +61,8 @@ def _pct(correct: int, total: int) -> float | None:
 class QAAccuracyMetric(SumAccumulator):
     """update(predicted answers, reference answers, template types, hop counts), one entry per question."""
 
-    def __init__(self, process_group=None) -> None:
-        super().__init__(process_group)
+    def __init__(self, process_group=None, sync: bool = True) -> None:
+        super().__init__(process_group, sync)
         shape = (len(QA_TEMPLATE_TYPES), len(QA_HOPS))
         self._add_state("correct_TH", torch.zeros(shape, dtype=torch.int64))
         self._add_state("total_TH", torch.zeros(shape, dtype=torch.int64))
