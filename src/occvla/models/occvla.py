@@ -1,0 +1,308 @@
+"""OccVLA: PaliGemma2 + the implicit occupancy stream + occupancy and planning heads.
+
+Shape legend: B batch, V camera views, L training text length, P prompt length, N image tokens
+(V x tokens per view), Q occupancy queries, D text hidden size, Vo vocabulary, T future waypoints,
+C occupancy classes, X/Y/Z the model's occupancy grid.
+
+The text path is the stock Hugging Face forward (`PaliGemmaForConditionalGeneration`), untouched: the
+occupancy stream reads the image K/V from that forward's cache afterwards, so text logits are bit
+for bit those of stock PaliGemma with the same weights, whether the stream runs or not, and skipping
+it at inference costs nothing. The only verbs are `compute_loss` and `predict`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+from transformers import PaliGemmaForConditionalGeneration
+from transformers.cache_utils import Cache
+
+from occvla.data.batch import DrivingBatch
+from occvla.data.meta_action import parse_meta_action
+from occvla.models.adapters import ResidualAdapters, inject_lora
+from occvla.models.backbone import build_backbone, load_backbone
+from occvla.models.config import AdapterKind, OccVLAConfig, PlanningMetaSource
+from occvla.models.occupancy_head import OccupancyHead
+from occvla.models.occupancy_stream import OccupancyStream, first_image_index, image_kv_from_cache
+from occvla.models.outputs import LossOutput, Prediction
+from occvla.models.planning_head import PlanningHead
+from occvla.models.stage import Stage
+from occvla.models.vqvae import SceneDecoder
+
+IGNORE_INDEX = -100  # Hugging Face's "no loss here" label
+PALIGEMMA_POSITION_OFFSET = 1  # PaliGemma's position ids are 1-based
+
+
+def position_ids_from_mask(attention_mask_BL: torch.Tensor) -> torch.Tensor:
+    """The position ids `generate` gives PaliGemma (cumulative over real tokens, 1-based, pads at 1), so
+    a forward of a left-padded prompt is the same computation as generate's prefill."""
+    positions = (attention_mask_BL.long().cumsum(-1) - 1).masked_fill(attention_mask_BL == 0, 0)
+    return positions + PALIGEMMA_POSITION_OFFSET
+
+
+class _FirstOutput:
+    """Forward hook keeping a module's first output: generate's prefill is the final norm's first call."""
+
+    def __init__(self) -> None:
+        self.value: torch.Tensor | None = None
+
+    def __call__(self, module: nn.Module, inputs: tuple, output: torch.Tensor) -> None:
+        if self.value is None:
+            self.value = output
+
+
+@dataclass
+class JointOutput:
+    """One text forward (training or prompt layout) and, when asked, the occupancy stream on its cache."""
+
+    text_logits_BKV: torch.Tensor  # logits at positions [N, L): every position that can carry text loss
+    text_loss: torch.Tensor | None  # mean next-token CE over labelled tokens (None without labels)
+    final_hidden_BLD: torch.Tensor  # final-normed hidden states of every position
+    cache: Cache
+    query_hidden_BQD: torch.Tensor | None = None
+    occ_logits_BCXYZ: torch.Tensor | None = None
+
+
+class OccVLA(nn.Module):
+    def __init__(
+        self, config: OccVLAConfig, backbone: PaliGemmaForConditionalGeneration | None = None
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = backbone if backbone is not None else build_backbone(config.backbone)
+        lm = self.language_model
+        hidden = config.backbone.text_hidden_size
+        if config.adapters.kind is AdapterKind.BOTTLENECK:
+            self.adapters = ResidualAdapters(len(lm.layers), hidden, config.adapters.bottleneck_dim)
+            self.adapters.attach(lm.layers)
+        elif config.adapters.kind is AdapterKind.LORA:
+            inject_lora(lm, config.adapters)
+        self.stream = OccupancyStream(config.stream, config.occ_head.query_grid, hidden)
+        self.occ_head = OccupancyHead(config.occ_head, SceneDecoder(config.vqvae))
+        self.planning_head = PlanningHead(config.planning)
+        self.tokenizer = None  # set with `attach_tokenizer`; predict() decodes with it
+
+    @classmethod
+    def from_backbone_dir(
+        cls, config: OccVLAConfig, directory: str | Path, dtype: torch.dtype = torch.float32
+    ) -> OccVLA:
+        """OccVLA around PaliGemma2 weights from a local HF directory (stock or `save_pretrained`); every
+        backbone key must match, the new modules (adapters, queries, heads) start fresh."""
+        return cls(config, backbone=load_backbone(config.backbone, directory, dtype=dtype)).to(dtype)
+
+    def attach_tokenizer(self, tokenizer) -> OccVLA:
+        """Anything with `decode(ids, skip_special_tokens=True)` (the HF tokenizer of occvla.data.tokenizer)."""
+        self.tokenizer = tokenizer
+        return self
+
+    @property
+    def language_model(self) -> nn.Module:
+        return self.backbone.model.language_model
+
+    # ---- the text forward and the stream on its cache -------------------------------------------
+
+    def _pixel_values(self, batch: DrivingBatch) -> torch.Tensor:
+        dtype = self.backbone.model.vision_tower.dtype
+        return batch.images_BVCHW.flatten(0, 1).to(dtype)  # (B*V, 3, H, W): V images per sample
+
+    def text_forward(
+        self,
+        input_ids_BL: torch.Tensor,
+        attention_mask_BL: torch.Tensor,
+        token_type_ids_BL: torch.Tensor,
+        pixel_values: torch.Tensor,
+        labels_BL: torch.Tensor | None = None,
+        with_occupancy: bool = False,
+    ) -> JointOutput:
+        n_img = self.config.backbone.num_image_tokens
+        length = input_ids_BL.shape[1]
+        capture = _FirstOutput()
+        handle = self.language_model.norm.register_forward_hook(capture)
+        try:
+            out = self.backbone(
+                input_ids=input_ids_BL,
+                pixel_values=pixel_values,
+                attention_mask=attention_mask_BL,
+                token_type_ids=token_type_ids_BL,
+                position_ids=position_ids_from_mask(attention_mask_BL),
+                use_cache=True,
+                # Image tokens never carry text loss; at the 3B scale their logits would be ~85 % of a
+                # (B, L, 257k) tensor. Every position after the image block is kept.
+                logits_to_keep=length - n_img,
+            )
+        finally:
+            handle.remove()
+        text_loss = None
+        if labels_BL is not None:
+            targets = labels_BL[:, n_img + 1 :]  # the logit at position t predicts token t + 1
+            text_loss = F.cross_entropy(
+                out.logits[:, :-1].float().flatten(0, 1), targets.flatten(), ignore_index=IGNORE_INDEX
+            )
+        result = JointOutput(out.logits, text_loss, capture.value, out.cache)
+        if with_occupancy:
+            result.query_hidden_BQD = self.occupancy_from_cache(out.cache, input_ids_BL, attention_mask_BL)
+            result.occ_logits_BCXYZ = self.occ_head(result.query_hidden_BQD)
+        return result
+
+    def joint_forward(self, batch: DrivingBatch, with_occupancy: bool) -> JointOutput:
+        """The training layout (right-padded prompt + target)."""
+        return self.text_forward(
+            batch.input_ids_BL,
+            batch.attention_mask_BL,
+            batch.token_type_ids_BL,
+            self._pixel_values(batch),
+            labels_BL=batch.labels_BL,
+            with_occupancy=with_occupancy,
+        )
+
+    def prefill(self, batch: DrivingBatch, with_occupancy: bool = False) -> JointOutput:
+        """The generation layout (left-padded prompt), computed as generate's prefill computes it."""
+        return self.text_forward(
+            batch.prompt_ids_BP,
+            batch.prompt_mask_BP,
+            torch.zeros_like(batch.prompt_ids_BP),  # the whole prompt is the bidirectional prefix
+            self._pixel_values(batch),
+            with_occupancy=with_occupancy,
+        )
+
+    def occupancy_from_cache(
+        self, cache: Cache, input_ids_BL: torch.Tensor, attention_mask_BL: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, Q, D) occupancy-query states from a text forward's cache; images are not re-encoded."""
+        start_B = first_image_index(input_ids_BL, self.config.backbone.image_token_id)
+        image_kv = image_kv_from_cache(cache, start_B, self.config.backbone.num_image_tokens)
+        rope_position_B = position_ids_from_mask(attention_mask_BL).gather(1, start_B[:, None])[:, 0]
+        return self.stream(self.language_model, image_kv, rope_position_B)
+
+    def pooled_visual(self, final_hidden_BLD: torch.Tensor, input_ids_BL: torch.Tensor) -> torch.Tensor:
+        """(B, D) mean of the final hidden states at the image token positions (planning-head input)."""
+        is_image_BL1 = (input_ids_BL == self.config.backbone.image_token_id).unsqueeze(-1)
+        summed_BD = (final_hidden_BLD * is_image_BL1).sum(dim=1)
+        return summed_BD / self.config.backbone.num_image_tokens
+
+    # ---- the two verbs --------------------------------------------------------------------------
+
+    def compute_loss(self, batch: DrivingBatch, stage: Stage) -> LossOutput:
+        if stage is Stage.DRIVING_FINETUNE:
+            text_loss = self.joint_forward(batch, with_occupancy=False).text_loss
+            return LossOutput(total=text_loss, terms={"text": text_loss.detach()})
+        if stage is Stage.JOINT_OCC_LANGUAGE:
+            out = self.joint_forward(batch, with_occupancy=True)
+            occ_loss = self.occ_head.loss(out.occ_logits_BCXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
+            total = out.text_loss + self.config.occ_loss_weight * occ_loss
+            return LossOutput(total=total, terms={"text": out.text_loss.detach(), "occ": occ_loss.detach()})
+        if stage is Stage.PLANNING_HEAD:
+            return self._planning_loss(batch)
+        raise ValueError(f"OccVLA.compute_loss does not train {stage!r} (the VQ-VAE trains standalone)")
+
+    def _planning_loss(self, batch: DrivingBatch) -> LossOutput:
+        # Stage 3 trains the planning head only: the VLM side runs without a graph.
+        with torch.no_grad():
+            if self.config.planning_meta_source is PlanningMetaSource.PREDICTED:
+                generated = self._generate(batch, self.config.max_new_tokens)
+                velocity_B, direction_B, _, _ = self._parse(generated.texts)
+                velocity_B, direction_B = (
+                    velocity_B.to(batch.velocity_B2.device),
+                    direction_B.to(batch.velocity_B2.device),
+                )
+                pooled_BD = generated.pooled_BD
+            else:
+                out = self.prefill(batch)
+                pooled_BD = self.pooled_visual(out.final_hidden_BLD, batch.prompt_ids_BP)
+                velocity_B, direction_B = batch.meta_velocity_B, batch.meta_direction_B
+        waypoints_BT2 = self._plan(batch, velocity_B, direction_B, pooled_BD)
+        loss = self.planning_head.loss(waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT)
+        return LossOutput(total=loss, terms={"plan": loss.detach()})
+
+    def _plan(self, batch, velocity_B, direction_B, pooled_BD) -> torch.Tensor:
+        dtype = next(self.planning_head.parameters()).dtype
+        return self.planning_head(
+            velocity_B,
+            direction_B,
+            batch.velocity_B2.to(dtype),
+            pooled_BD.to(dtype),
+            batch.ego_history_BT2.to(dtype),
+        )
+
+    @torch.no_grad()
+    def predict(
+        self,
+        batch: DrivingBatch,
+        with_occupancy: bool = False,
+        max_new_tokens: int | None = None,
+    ) -> Prediction:
+        """Greedy CoT -> parsed meta action -> waypoints; occupancy (class ids) only when asked, from the
+        prefill's cached image K/V. Text and waypoints do not depend on `with_occupancy`."""
+        generated = self._generate(batch, max_new_tokens or self.config.max_new_tokens)
+        velocity_B, direction_B, actions, parsed = self._parse(generated.texts)
+        device = batch.velocity_B2.device
+        waypoints_BT2 = self._plan(batch, velocity_B.to(device), direction_B.to(device), generated.pooled_BD)
+        occupancy_BXYZ = None
+        if with_occupancy:
+            hidden_BQD = self.occupancy_from_cache(generated.cache, batch.prompt_ids_BP, batch.prompt_mask_BP)
+            occupancy_BXYZ = self.occ_head(hidden_BQD).argmax(dim=1)
+        return Prediction(
+            texts=generated.texts,
+            meta_actions=actions,
+            meta_action_parsed=parsed,
+            waypoints_BT2=waypoints_BT2.float(),
+            occupancy_BXYZ=occupancy_BXYZ,
+        )
+
+    # ---- generation helpers ---------------------------------------------------------------------
+
+    def _generate(self, batch: DrivingBatch, max_new_tokens: int) -> _Generated:
+        if self.tokenizer is None:
+            raise ValueError(
+                "OccVLA has no tokenizer to decode generated text: call attach_tokenizer(tok) first"
+            )
+        bb = self.config.backbone
+        capture = _FirstOutput()
+        handle = self.language_model.norm.register_forward_hook(capture)
+        try:
+            out = self.backbone.generate(
+                **self.generate_inputs(batch, max_new_tokens), return_dict_in_generate=True
+            )
+        finally:
+            handle.remove()
+        new_ids_BT = out.sequences[:, batch.prompt_ids_BP.shape[1] :].tolist()
+        texts = []
+        for row in new_ids_BT:
+            if bb.eos_token_id in row:
+                row = row[: row.index(bb.eos_token_id)]
+            texts.append(self.tokenizer.decode(row, skip_special_tokens=True))
+        pooled_BD = self.pooled_visual(capture.value, batch.prompt_ids_BP)
+        return _Generated(texts=texts, pooled_BD=pooled_BD, cache=out.cache)
+
+    def generate_inputs(self, batch: DrivingBatch, max_new_tokens: int) -> dict:
+        """The exact `generate` arguments predict() uses (the benchmark's stock baseline uses them too)."""
+        bb = self.config.backbone
+        return dict(
+            input_ids=batch.prompt_ids_BP,
+            attention_mask=batch.prompt_mask_BP,
+            pixel_values=self._pixel_values(batch),
+            token_type_ids=torch.zeros_like(batch.prompt_ids_BP),
+            max_new_tokens=max_new_tokens,
+            do_sample=False,
+            pad_token_id=bb.pad_token_id,
+            eos_token_id=bb.eos_token_id,
+        )
+
+    @staticmethod
+    def _parse(texts: list[str]):
+        results = [parse_meta_action(t) for t in texts]
+        actions = [r.action for r in results]
+        velocity_B = torch.tensor([int(a.velocity) for a in actions], dtype=torch.long)
+        direction_B = torch.tensor([int(a.direction) for a in actions], dtype=torch.long)
+        return velocity_B, direction_B, actions, [r.parsed for r in results]
+
+
+@dataclass
+class _Generated:
+    texts: list[str]
+    pooled_BD: torch.Tensor
+    cache: Cache

@@ -1,0 +1,109 @@
+"""The three model sizes: `tiny` (CPU tests, demo), `small` (CPU benchmark), `paligemma2-3b-224` (paper).
+
+Plain functions; `PRESETS` maps the CLI's names to them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from occvla.models.config import BackboneConfig, OccVLAConfig
+from occvla.models.occupancy_head_config import OccupancyHeadConfig
+from occvla.models.planning_head_config import PlanningHeadConfig
+from occvla.models.vqvae_config import VQVAEConfig
+
+# Tiny vocabularies (occvla.data.tokenizer) put <pad> <eos> <bos> <unk> <image> first; a tokenizer overrides
+# these with `OccVLAConfig.with_tokenizer`.
+TINY_VOCAB_SIZE = 2048
+TINY_SPECIAL_IDS = {"pad_token_id": 0, "eos_token_id": 1, "bos_token_id": 2, "image_token_id": 4}
+
+
+def tiny() -> OccVLAConfig:
+    """Text 256 x 4 layers, SigLIP 128 x 2 layers, patch 16, 112-px views (294 image tokens);
+    occupancy 100 x 100 x 8 at 0.8 m -> 25 x 25 latent filled by 5 x 5 queries of 5 x 5 cells."""
+    backbone = BackboneConfig(
+        vocab_size=TINY_VOCAB_SIZE,
+        **TINY_SPECIAL_IDS,
+        text_hidden_size=256,
+        text_intermediate_size=1024,
+        text_num_layers=4,
+        text_num_heads=4,
+        text_num_kv_heads=2,
+        text_head_dim=64,
+        query_pre_attn_scalar=64,
+        sliding_window=512,
+        max_position_embeddings=1024,
+        vision_hidden_size=128,
+        vision_intermediate_size=512,
+        vision_num_layers=2,
+        vision_num_heads=2,
+        patch_size=16,
+        image_size=112,
+    )
+    vqvae = VQVAEConfig.tiny()
+    return OccVLAConfig(
+        backbone=backbone,
+        vqvae=vqvae,
+        occ_head=OccupancyHeadConfig.for_vqvae(vqvae, hidden_size=backbone.text_hidden_size, patch_size=5),
+        planning=PlanningHeadConfig(visual_dim=backbone.text_hidden_size, hidden_dim=128),
+        max_new_tokens=48,
+    )
+
+
+def small() -> OccVLAConfig:
+    """A few times `tiny`: text 512 x 6 layers, SigLIP 256 x 4 layers, 160-px views (600 image tokens),
+    625 occupancy queries over the 25 x 25 latent of the 0.8 m grid."""
+    backbone = BackboneConfig(
+        vocab_size=TINY_VOCAB_SIZE,
+        **TINY_SPECIAL_IDS,
+        text_hidden_size=512,
+        text_intermediate_size=2048,
+        text_num_layers=6,
+        text_num_heads=8,
+        text_num_kv_heads=4,
+        text_head_dim=64,
+        query_pre_attn_scalar=64,
+        sliding_window=1024,
+        max_position_embeddings=2048,
+        vision_hidden_size=256,
+        vision_intermediate_size=1024,
+        vision_num_layers=4,
+        vision_num_heads=4,
+        patch_size=16,
+        image_size=160,
+    )
+    vqvae = VQVAEConfig.tiny()
+    return OccVLAConfig(
+        backbone=backbone,
+        vqvae=vqvae,
+        occ_head=OccupancyHeadConfig.for_vqvae(vqvae, hidden_size=backbone.text_hidden_size, patch_size=1),
+        planning=PlanningHeadConfig(visual_dim=backbone.text_hidden_size),
+        max_new_tokens=64,
+    )
+
+
+def paligemma2_3b_224() -> OccVLAConfig:
+    """The paper's backbone (BackboneConfig defaults = PaliGemma2-3B-224: 3,032,242,416 parameters);
+    Occ3D grid 200 x 200 x 16 -> 50 x 50 x 128 latent, 25 x 25 = 625 queries of 2 x 2 cells."""
+    backbone = BackboneConfig()
+    vqvae = VQVAEConfig.full()
+    return OccVLAConfig(
+        backbone=backbone,
+        vqvae=vqvae,
+        occ_head=OccupancyHeadConfig.for_vqvae(vqvae, hidden_size=backbone.text_hidden_size, patch_size=2),
+        planning=PlanningHeadConfig(visual_dim=backbone.text_hidden_size),
+        max_new_tokens=256,
+    )
+
+
+PRESETS: dict[str, Callable[[], OccVLAConfig]] = {
+    "tiny": tiny,
+    "small": small,
+    "paligemma2-3b-224": paligemma2_3b_224,
+}
+
+
+def preset(name: str) -> OccVLAConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; allowed: {', '.join(PRESETS)}")
+    return PRESETS[name]()

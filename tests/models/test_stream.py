@@ -1,0 +1,118 @@
+"""The occupancy stream's cross-attention over cached image K/V equals the dense single-sequence joint
+model (paper fig. 2 taken literally), for both settings of query self-attention; padding side and
+rotary offsets do not change it; the joint attention mask matches a hand-written case."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from occvla.models.attention_mask import joint_attention_mask
+from occvla.models.joint_reference import dense_joint_forward
+from occvla.models.occupancy_stream import bev_positional_encoding, image_kv_from_cache
+from occvla.models.occvla import OccVLA, position_ids_from_mask
+from occvla.models.presets import tiny
+from occvla.models.random_batch import random_driving_batch
+
+
+def test_joint_attention_mask_matches_the_hand_written_case():
+    # One row [img, img, prompt, target, pad], types [0, 0, 0, 1, 1], 2 queries.
+    attention = torch.tensor([[1, 1, 1, 1, 0]])
+    types = torch.tensor([[0, 0, 0, 1, 1]])
+    is_image = torch.tensor([[True, True, False, False, False]])
+    expected = torch.tensor(
+        [
+            # img img prm tgt pad q0 q1
+            [1, 1, 1, 0, 0, 0, 0],
+            [1, 1, 1, 0, 0, 0, 0],
+            [1, 1, 1, 0, 0, 0, 0],
+            [1, 1, 1, 1, 0, 0, 0],
+            [1, 1, 1, 1, 0, 0, 0],
+            [1, 1, 0, 0, 0, 0, 0],
+            [1, 1, 0, 0, 0, 0, 0],
+        ],
+        dtype=torch.bool,
+    )
+    assert torch.equal(
+        joint_attention_mask(attention, types, is_image, 2, queries_self_attend=False)[0], expected
+    )
+    with_self = expected.clone()
+    with_self[5:, 5:] = True
+    assert torch.equal(
+        joint_attention_mask(attention, types, is_image, 2, queries_self_attend=True)[0], with_self
+    )
+
+
+@pytest.mark.parametrize("self_attention", [False, True])
+def test_stream_from_cache_equals_the_dense_joint_sequence(self_attention):
+    config = tiny()
+    config = dataclasses.replace(
+        config, stream=dataclasses.replace(config.stream, self_attention=self_attention)
+    )
+    torch.manual_seed(1)
+    model = OccVLA(config).eval()
+    with torch.no_grad():  # live adapters and queries, so nothing passes by being zero
+        for p in model.adapters.parameters():
+            p.normal_(std=0.05)
+    batch = random_driving_batch(config, batch_size=2, seed=1)
+    with torch.no_grad():
+        ours = model.joint_forward(batch, with_occupancy=True)
+        dense = dense_joint_forward(
+            model.backbone,
+            model.stream,
+            batch.input_ids_BL,
+            model._pixel_values(batch),
+            batch.attention_mask_BL,
+            batch.token_type_ids_BL,
+            position_ids_from_mask(batch.attention_mask_BL),
+        )
+    torch.testing.assert_close(ours.query_hidden_BQD, dense.query_hidden_BQD, rtol=1e-5, atol=1e-5)
+    n_img = config.backbone.num_image_tokens
+    real = batch.attention_mask_BL[:, n_img:].bool()
+    torch.testing.assert_close(
+        ours.text_logits_BKV[real], dense.text_logits_BLV[:, n_img:][real], rtol=1e-5, atol=1e-5
+    )
+    # The queries read the images: different pictures, different query states.
+    other = dataclasses.replace(batch, images_BVCHW=batch.images_BVCHW.flip(0))
+    with torch.no_grad():
+        moved = model.joint_forward(other, with_occupancy=True).query_hidden_BQD
+    assert not torch.allclose(moved, ours.query_hidden_BQD, atol=1e-3)
+
+
+def test_left_and_right_padding_and_a_shifted_prompt_give_identical_occupancy():
+    config = tiny()
+    torch.manual_seed(2)
+    model = OccVLA(config).eval()
+    batch = random_driving_batch(config, batch_size=2, seed=2)
+    with torch.no_grad():
+        train_layout = model.joint_forward(batch, with_occupancy=True)
+        prompt_layout = model.prefill(batch, with_occupancy=True)
+    # Row 0 is left-padded in the prompt layout: its image block starts later, with the same positions.
+    assert batch.prompt_mask_BP[0, 0] == 0
+    torch.testing.assert_close(
+        prompt_layout.query_hidden_BQD, train_layout.query_hidden_BQD, rtol=1e-5, atol=1e-5
+    )
+    torch.testing.assert_close(
+        prompt_layout.occ_logits_BCXYZ, train_layout.occ_logits_BCXYZ, rtol=1e-4, atol=1e-4
+    )
+
+
+def test_cache_that_lost_image_tokens_to_the_sliding_window_is_refused():
+    config = tiny()
+    model = OccVLA(config).eval()
+    batch = random_driving_batch(config, batch_size=1)
+    with torch.no_grad():
+        cache = model.prefill(batch).cache
+    sliding = cache.layers[0]
+    sliding.keys = sliding.keys[:, :, 1:]  # what a window shorter than the sequence leaves behind
+    with pytest.raises(ValueError, match="sliding window"):
+        image_kv_from_cache(cache, torch.zeros(1, dtype=torch.long), config.backbone.num_image_tokens)
+
+
+def test_bev_encoding_is_distinct_per_query_cell_and_row_major():
+    pe = bev_positional_encoding((5, 4), 64, 10000.0)
+    assert pe.shape == (20, 64)
+    assert torch.cdist(pe, pe).add(torch.eye(20) * 1e3).min() > 1e-3
+    # q = ix * qy + iy: the y half (second 32 channels) repeats every qy queries along x.
+    torch.testing.assert_close(pe[0, 32:], pe[4, 32:])
+    torch.testing.assert_close(pe[0, :32], pe[1, :32])
