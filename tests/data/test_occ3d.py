@@ -33,6 +33,8 @@ def test_real_sample_label_has_the_published_shapes_classes_and_masks(sample_lab
     assert int(label.mask_lidar_XYZ.sum()) == 56_601
     assert int(label.mask_camera_XYZ.sum()) == 43_355
     assert not np.any(label.mask_camera_XYZ & ~label.mask_lidar_XYZ)  # camera mask lies inside lidar mask
+    camera_only = load_occ3d_label(sample_label_path, keys=("semantics", "mask_camera"))
+    assert camera_only.mask_lidar_XYZ is None and int(camera_only.mask_camera_XYZ.sum()) == 43_355
 
 
 def _write_npz(path, **arrays):

@@ -19,6 +19,7 @@ import numpy as np
 from occvla.constants import NUM_OCC_CLASSES, OCC_GRID_SHAPE
 from occvla.data.errors import DataFormatError
 
+GTS_DIRNAME = "gts"
 LABEL_FILENAME = "labels.npz"
 LABEL_KEYS: tuple[str, ...] = ("semantics", "mask_lidar", "mask_camera")
 ANNOTATIONS_FILENAME = "annotations.json"
@@ -29,23 +30,29 @@ SPLIT_KEYS = {"train": "train_split", "val": "val_split"}
 @dataclass(frozen=True)
 class Occ3DLabel:
     semantics_XYZ: np.ndarray  # uint8 class ids in [0, 18)
-    mask_lidar_XYZ: np.ndarray  # bool
-    mask_camera_XYZ: np.ndarray  # bool
+    mask_lidar_XYZ: np.ndarray | None  # bool; None when not loaded
+    mask_camera_XYZ: np.ndarray | None  # bool; None when not loaded
 
 
-def label_path(gts_root: Path, scene_name: str, sample_token: str) -> Path:
-    return Path(gts_root) / scene_name / sample_token / LABEL_FILENAME
+def label_path(occ3d_root: Path, scene_name: str, sample_token: str) -> Path:
+    return Path(occ3d_root) / GTS_DIRNAME / scene_name / sample_token / LABEL_FILENAME
 
 
-def load_occ3d_label(path: Path) -> Occ3DLabel:
-    """Read and validate one labels.npz; raises DataFormatError naming the file and the key."""
+def load_occ3d_label(path: Path, keys: tuple[str, ...] = LABEL_KEYS) -> Occ3DLabel:
+    """Read and validate one labels.npz; raises DataFormatError naming the file and the key.
+
+    Only `keys` are decompressed (a loader that needs one mask skips the other); fields not read
+    are None.
+    """
     path = Path(path)
+    if "semantics" not in keys or not set(keys) <= set(LABEL_KEYS):
+        raise ValueError(f"keys must include 'semantics' and be drawn from {LABEL_KEYS}, got {keys}")
     if not path.is_file():
         raise DataFormatError(f"{path}: Occ3D label file is missing")
     arrays: dict[str, np.ndarray] = {}
     try:
         with np.load(path, allow_pickle=False) as npz:
-            for key in LABEL_KEYS:
+            for key in keys:
                 if key not in npz.files:
                     raise DataFormatError(f"{path}: Occ3D label has no key {key!r} (has {sorted(npz.files)})")
                 arrays[key] = npz[key]
@@ -64,13 +71,16 @@ def load_occ3d_label(path: Path) -> Occ3DLabel:
         raise DataFormatError(
             f"{path}: 'semantics' holds class id {int(semantics.max())}, expected ids in [0, {NUM_OCC_CLASSES})"
         )
+    masks = {}
     for key in ("mask_lidar", "mask_camera"):
-        if int(arrays[key].max()) > 1:
-            raise DataFormatError(f"{path}: {key!r} holds value {int(arrays[key].max())}, expected 0/1")
+        if key in arrays:
+            if int(arrays[key].max()) > 1:
+                raise DataFormatError(f"{path}: {key!r} holds value {int(arrays[key].max())}, expected 0/1")
+            masks[key] = arrays[key].view(bool)  # 0/1 uint8 checked above: a free reinterpretation
     return Occ3DLabel(
         semantics_XYZ=semantics,
-        mask_lidar_XYZ=arrays["mask_lidar"].astype(bool),
-        mask_camera_XYZ=arrays["mask_camera"].astype(bool),
+        mask_lidar_XYZ=masks.get("mask_lidar"),
+        mask_camera_XYZ=masks.get("mask_camera"),
     )
 
 

@@ -45,34 +45,53 @@ def _reduce_blocks(array_XYZ: np.ndarray, grid_xyz: tuple[int, int, int], ufunc:
     return out
 
 
+# Bytes-per-word views used to test a run of z-neighbours for "all free" in one comparison.
+_WORD_DTYPES = {2: np.uint16, 4: np.uint32, 8: np.uint64}
+# Added to every present object class's count so any object outranks any stuff class in one argmax.
+_OBJECT_BONUS = 1 << 20
+
+
+def _free_blocks(semantics_XYZ: np.ndarray, grid_xyz: tuple[int, int, int]) -> np.ndarray:
+    """bool (x, y, z): True where every voxel of the block is free."""
+    fx, fy, fz = block_factors(semantics_XYZ.shape, grid_xyz)
+    if fz in _WORD_DTYPES and semantics_XYZ.flags.c_contiguous:
+        # fz consecutive uint8 along z are one machine word: all free <=> the word is 0x1111...
+        word = _WORD_DTYPES[fz]
+        free = semantics_XYZ.view(word) == word(int.from_bytes(bytes([OCC_FREE_CLASS]) * fz, "little"))
+    else:
+        free = _reduce_blocks(semantics_XYZ, (semantics_XYZ.shape[0], semantics_XYZ.shape[1], grid_xyz[2]),
+                              np.minimum) == OCC_FREE_CLASS
+    return _reduce_blocks(free, (grid_xyz[0], grid_xyz[1], grid_xyz[2]), np.logical_and) if (fx, fy) != (1, 1) else free
+
+
 def pool_semantics(semantics_XYZ: np.ndarray, grid_xyz: tuple[int, int, int]) -> np.ndarray:
     """Pool class ids to `grid_xyz` by the rule in the module docstring; returns uint8 (x, y, z)."""
-    if tuple(semantics_XYZ.shape) == tuple(grid_xyz):
+    grid_xyz = tuple(grid_xyz)
+    if tuple(semantics_XYZ.shape) == grid_xyz:
         return semantics_XYZ.astype(np.uint8, copy=False)
     fx, fy, fz = block_factors(semantics_XYZ.shape, grid_xyz)
+    semantics_XYZ = np.ascontiguousarray(semantics_XYZ, dtype=np.uint8)
     pooled = np.full(grid_xyz, OCC_FREE_CLASS, dtype=np.uint8)
-    # Free is the largest id, so a block holds something exactly when its minimum is below free;
-    # only those (a few percent of blocks) need class counts.
-    bx, by, bz = np.nonzero(_reduce_blocks(semantics_XYZ, grid_xyz, np.minimum) < OCC_FREE_CLASS)
-    if bx.size == 0:
+    # Most blocks are all free; only the others (a few percent) need class counts.
+    blocks_K = np.flatnonzero(~_free_blocks(semantics_XYZ, grid_xyz))
+    if blocks_K.size == 0:
         return pooled
-    ox, oy, oz = (a.ravel() for a in np.meshgrid(np.arange(fx), np.arange(fy), np.arange(fz), indexing="ij"))
-    voxels_KF = semantics_XYZ[
-        (bx * fx)[:, None] + ox[None], (by * fy)[:, None] + oy[None], (bz * fz)[:, None] + oz[None]
-    ]
-    n_blocks = bx.size
+    _, full_y, full_z = semantics_XYZ.shape
+    bx, by, bz = np.unravel_index(blocks_K, grid_xyz)
+    first_K = (bx * fx) * (full_y * full_z) + (by * fy) * full_z + bz * fz
+    ox, oy, oz = np.meshgrid(np.arange(fx), np.arange(fy), np.arange(fz), indexing="ij")
+    offsets_F = (ox * (full_y * full_z) + oy * full_z + oz).ravel()
+    voxels_KF = semantics_XYZ.ravel()[first_K[:, None] + offsets_F[None]]
+    n_blocks = blocks_K.size
     # One bincount over (block * classes + class) counts every class in every occupied block.
-    flat = (np.arange(n_blocks)[:, None] * NUM_OCC_CLASSES + voxels_KF).ravel()
-    counts = np.bincount(flat, minlength=n_blocks * NUM_OCC_CLASSES).reshape(n_blocks, NUM_OCC_CLASSES)
-    objects = counts[:, :FIRST_STUFF_CLASS]
-    stuff = counts[:, FIRST_STUFF_CLASS:OCC_FREE_CLASS]
-    # argmax ties go to the lowest id; blocks with neither stay free.
-    chosen = np.where(
-        objects.max(axis=1) > 0,
-        objects.argmax(axis=1),
-        np.where(stuff.max(axis=1) > 0, FIRST_STUFF_CLASS + stuff.argmax(axis=1), OCC_FREE_CLASS),
-    )
-    pooled[bx, by, bz] = chosen
+    flat = (np.arange(n_blocks, dtype=np.int64)[:, None] * NUM_OCC_CLASSES + voxels_KF).ravel()
+    counts_KC = np.bincount(flat, minlength=n_blocks * NUM_OCC_CLASSES).reshape(n_blocks, NUM_OCC_CLASSES)
+    score_KC = counts_KC[:, :OCC_FREE_CLASS].astype(np.int32)
+    objects = score_KC[:, :FIRST_STUFF_CLASS]
+    objects[objects > 0] += _OBJECT_BONUS
+    # argmax: any object beats any stuff, more voxels win, ties go to the lowest id. Every block here
+    # holds a non-free voxel, so the winner is never a class with zero count.
+    pooled.ravel()[blocks_K] = score_KC.argmax(axis=1)
     return pooled
 
 

@@ -1,0 +1,76 @@
+"""Loader throughput from a prepared split: samples/s through a DataLoader with 2 workers at the
+tiny config (112 px, (100, 100, 8) occupancy grid, CoT text), and bytes per frame on disk.
+
+    python benchmarks/bench_loader.py --split PREP [--workers 2] [--batch-size 8] [--batches 60]
+
+Target (issue 2): >= 300 samples/s with 2 workers at 112 px on the project's 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from occvla.data.dataset import DatasetConfig, DrivingDataset, TextTask
+from occvla.data.records import read_index, read_record
+from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
+
+WARMUP_BATCHES = 5
+
+
+def _dir_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def bytes_per_frame(split_dir: Path) -> dict[str, float]:
+    index = read_index(split_dir)
+    n = len(index.entries)
+    source = 0
+    for entry in index.entries:
+        record = read_record(split_dir, entry.sample_token)
+        source += sum((Path(index.nuscenes_dataroot) / c.path).stat().st_size for c in record.cameras)
+        source += (Path(index.occ3d_root) / record.occ_path).stat().st_size
+    return {"split_records": _dir_bytes(split_dir / "frames") / n, "images_and_occupancy": source / n}
+
+
+def throughput(dataset: DrivingDataset, workers: int, batch_size: int, batches: int) -> float:
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=workers,
+                        collate_fn=dataset.collate_fn, persistent_workers=workers > 0,
+                        generator=torch.Generator().manual_seed(0))
+    seen, start, done = 0, None, 0
+    while done < batches + WARMUP_BATCHES:
+        for batch in loader:
+            done += 1
+            if done == WARMUP_BATCHES:
+                start = time.perf_counter()
+            elif done > WARMUP_BATCHES:
+                seen += batch.batch_size
+            if done >= batches + WARMUP_BATCHES:
+                break
+    return seen / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--split", type=Path, required=True)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--batches", type=int, default=60)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    tokenizer = load_tokenizer(args.split / TOKENIZER_DIRNAME)
+    dataset = DrivingDataset(args.split, DatasetConfig.tiny(tasks=(TextTask.COT,)), tokenizer)
+    print(f"split {args.split}: {len(dataset)} items")
+    for workers in sorted({0, args.workers}):
+        rate = throughput(dataset, workers, args.batch_size, args.batches)
+        print(f"loader: {rate:.0f} samples/s with {workers} workers (batch {args.batch_size}, 112 px, grid 100x100x8)")
+    for name, value in bytes_per_frame(args.split).items():
+        print(f"bytes per frame, {name}: {value / 1024:.1f} KiB")
+
+
+if __name__ == "__main__":
+    main()

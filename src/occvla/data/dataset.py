@@ -1,0 +1,269 @@
+"""A prepared split as a torch Dataset of typed samples, and the collate that makes a DrivingBatch.
+
+Shape legend: V camera views (6, order constants.CAMERA_NAMES), C=3, H=W=image_size, X/Y/Z the
+model's occupancy grid, T horizon, L text length.
+
+Items: one per frame for each of the "cot" and "description" tasks, one per (frame, question) for
+"qa", in index order (frame-major, then the configured task order). Nothing in `__getitem__` is
+random (no augmentation), so an item is a pure function of (split, config, index); `seed` and
+`set_epoch` exist so that a future augmentation must draw from them, never from global RNG state.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+
+from occvla.constants import NUM_VIEWS, OCC_GRID_SHAPE
+from occvla.data.batch import DrivingBatch
+from occvla.data.errors import DataFormatError
+from occvla.data.occ3d import load_occ3d_label
+from occvla.data.occ_pool import block_factors, pool_mask, pool_semantics
+from occvla.data.records import FrameRecord, SplitIndex, read_index, read_record
+from occvla.data.tokenizer import IGNORE_INDEX, TextLayout
+
+# SigLIP's preprocessing: (x / 255 - 0.5) / 0.5 -> [-1, 1].
+IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
+RECORD_CACHE_SIZE = 256  # frames kept parsed per worker (QA items revisit their frame)
+
+
+class OccMaskMode(enum.Enum):
+    CAMERA = "camera"  # the Occ3D camera-visibility mask (default: unobserved != free)
+    LIDAR = "lidar"
+    NONE = "none"  # every voxel counts: teaches "unobserved = free"
+
+
+class TextTask(enum.Enum):
+    COT = "cot"
+    QA = "qa"
+    DESCRIPTION = "description"
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    image_size: int = 224
+    image_tokens_per_view: int = 256  # PaliGemma2-224: (224 / 14)^2
+    occ_grid_xyz: tuple[int, int, int] = OCC_GRID_SHAPE
+    occ_mask: OccMaskMode = OccMaskMode.CAMERA
+    tasks: tuple[TextTask, ...] = (TextTask.COT,)
+    max_text_length: int = 2048
+    seed: int = 0
+
+    def __post_init__(self):
+        if not (isinstance(self.image_size, int) and self.image_size > 0):
+            raise ValueError(f"DatasetConfig.image_size must be a positive int, got {self.image_size!r}")
+        if not (isinstance(self.image_tokens_per_view, int) and self.image_tokens_per_view >= 0):
+            raise ValueError(f"DatasetConfig.image_tokens_per_view must be an int >= 0, got {self.image_tokens_per_view!r}")
+        if not (isinstance(self.occ_grid_xyz, tuple) and len(self.occ_grid_xyz) == 3):
+            raise ValueError(f"DatasetConfig.occ_grid_xyz must be a tuple (x, y, z), got {self.occ_grid_xyz!r}")
+        block_factors(OCC_GRID_SHAPE, self.occ_grid_xyz)  # ValueError naming the axis that does not divide
+        if not isinstance(self.occ_mask, OccMaskMode):
+            raise ValueError(f"DatasetConfig.occ_mask must be one of {[m.value for m in OccMaskMode]}, got {self.occ_mask!r}")
+        if (not isinstance(self.tasks, tuple) or not self.tasks or len(set(self.tasks)) != len(self.tasks)
+                or not all(isinstance(t, TextTask) for t in self.tasks)):
+            raise ValueError(f"DatasetConfig.tasks must be a non-empty tuple of distinct "
+                             f"{[t.value for t in TextTask]}, got {self.tasks!r}")
+        if not (isinstance(self.max_text_length, int) and self.max_text_length > 0):
+            raise ValueError(f"DatasetConfig.max_text_length must be a positive int, got {self.max_text_length!r}")
+
+    @classmethod
+    def tiny(cls, **overrides) -> DatasetConfig:
+        """What the tiny test/demo models use: 112 px, 16-px patches -> 49 tokens per view, (100, 100, 8)."""
+        values = dict(image_size=112, image_tokens_per_view=49, occ_grid_xyz=(100, 100, 8), max_text_length=512)
+        return cls(**{**values, **overrides})
+
+
+@dataclass
+class DrivingSample:
+    """One item; `collate_driving` stacks and pads these into a DrivingBatch."""
+
+    images_VCHW: torch.Tensor  # float32
+    occ_labels_XYZ: torch.Tensor  # int64
+    occ_mask_XYZ: torch.Tensor  # bool
+    ego_history_T2: torch.Tensor
+    ego_future_T2: torch.Tensor
+    future_valid_T: torch.Tensor
+    velocity_2: torch.Tensor
+    acceleration_2: torch.Tensor
+    meta_velocity: int
+    meta_direction: int
+    input_ids: list[int]
+    token_type_ids: list[int]
+    labels: list[int]
+    prompt_ids: list[int]
+    sample_token: str
+    prompt_text: str
+    target_text: str
+    task: str
+
+
+@dataclass(frozen=True)
+class _Item:
+    frame: int  # index entry
+    task: TextTask
+    qa: int  # question index within the frame (QA items only)
+
+
+def load_image(path: Path, size: int, where: str) -> np.ndarray:
+    """RGB uint8 (size, size, 3); the image is squashed to a square as PaliGemma's processor does."""
+    try:
+        with Image.open(path) as image:
+            image.draft("RGB", (size, size))  # JPEG: decode at a reduced scale when much larger
+            if image.mode != "RGB":
+                image = image.convert("RGB")
+            if image.size != (size, size):
+                image = image.resize((size, size), Image.BILINEAR)
+            return np.asarray(image)
+    except FileNotFoundError as exc:
+        raise DataFormatError(f"{where}: camera image {path} is missing") from exc
+    except OSError as exc:
+        raise DataFormatError(f"{where}: camera image {path} is unreadable ({exc})") from exc
+
+
+class DrivingDataset(Dataset):
+    def __init__(self, split_dir: Path, config: DatasetConfig, tokenizer,
+                 nuscenes_dataroot: Path | None = None, occ3d_root: Path | None = None):
+        """`nuscenes_dataroot` / `occ3d_root` override the source roots recorded in the index
+        (for a split whose source data moved)."""
+        self.split_dir = Path(split_dir)
+        self.config = config
+        self.index: SplitIndex = read_index(self.split_dir)
+        self.nuscenes_dataroot = Path(nuscenes_dataroot or self.index.nuscenes_dataroot)
+        self.occ3d_root = Path(occ3d_root or self.index.occ3d_root)
+        self.layout = TextLayout(tokenizer, config.image_tokens_per_view * NUM_VIEWS, config.max_text_length)
+        self.pad_token_id = tokenizer.pad_token_id
+        self.items: list[_Item] = []
+        for frame, entry in enumerate(self.index.entries):
+            for task in config.tasks:
+                if task is TextTask.QA:
+                    self.items += [_Item(frame, task, q) for q in range(entry.num_qa)]
+                else:
+                    self.items.append(_Item(frame, task, 0))
+        self.epoch = 0
+        self._records: OrderedDict[int, FrameRecord] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    @property
+    def collate_fn(self):
+        return functools.partial(collate_driving, pad_token_id=self.pad_token_id)
+
+    def record(self, frame: int) -> FrameRecord:
+        if frame not in self._records:
+            self._records[frame] = read_record(self.split_dir, self.index.entries[frame].sample_token)
+            if len(self._records) > RECORD_CACHE_SIZE:
+                self._records.popitem(last=False)
+        return self._records[frame]
+
+    def _occupancy(self, record: FrameRecord) -> tuple[np.ndarray, np.ndarray]:
+        mode = self.config.occ_mask
+        keys = {OccMaskMode.CAMERA: ("semantics", "mask_camera"), OccMaskMode.LIDAR: ("semantics", "mask_lidar"),
+                OccMaskMode.NONE: ("semantics",)}[mode]
+        label = load_occ3d_label(self.occ3d_root / record.occ_path, keys)
+        grid = self.config.occ_grid_xyz
+        semantics = pool_semantics(label.semantics_XYZ, grid)
+        if mode is OccMaskMode.CAMERA:
+            mask = pool_mask(label.mask_camera_XYZ, grid)
+        elif mode is OccMaskMode.LIDAR:
+            mask = pool_mask(label.mask_lidar_XYZ, grid)
+        else:
+            mask = np.ones(grid, dtype=bool)
+        return semantics, mask
+
+    def _text(self, record: FrameRecord, item: _Item) -> tuple[str, str]:
+        if item.task is TextTask.COT:
+            return record.cot.prompt, record.cot.target
+        if item.task is TextTask.DESCRIPTION:
+            return record.description.prompt, record.description.target
+        pair = record.qa[item.qa]
+        return pair.question, pair.answer
+
+    def __getitem__(self, i: int) -> DrivingSample:
+        item = self.items[i]
+        record = self.record(item.frame)
+        where = f"{self.split_dir} frame {record.sample_token}"
+        size = self.config.image_size
+        images = np.stack([load_image(self.nuscenes_dataroot / c.path, size, where) for c in record.cameras])
+        images_VCHW = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
+        try:
+            semantics, mask = self._occupancy(record)
+        except DataFormatError as exc:
+            raise DataFormatError(f"{where}: {exc}") from exc
+        prompt, target = self._text(record, item)
+        text = self.layout.encode(prompt, target, where=f"{where} task {item.task.value}")
+        return DrivingSample(
+            images_VCHW=images_VCHW,
+            occ_labels_XYZ=torch.from_numpy(semantics.astype(np.int64)),
+            occ_mask_XYZ=torch.from_numpy(mask),
+            ego_history_T2=torch.tensor(record.ego_history, dtype=torch.float32),
+            ego_future_T2=torch.tensor(record.ego_future, dtype=torch.float32),
+            future_valid_T=torch.tensor(record.future_valid, dtype=torch.bool),
+            velocity_2=torch.tensor(record.velocity, dtype=torch.float32),
+            acceleration_2=torch.tensor(record.acceleration, dtype=torch.float32),
+            meta_velocity=int(record.meta_action.velocity),
+            meta_direction=int(record.meta_action.direction),
+            input_ids=text.input_ids,
+            token_type_ids=text.token_type_ids,
+            labels=text.labels,
+            prompt_ids=text.prompt_ids,
+            sample_token=record.sample_token,
+            prompt_text=prompt,
+            target_text=target,
+            task=item.task.value,
+        )
+
+
+def collate_driving(samples: list[DrivingSample], pad_token_id: int) -> DrivingBatch:
+    """Stack samples; text right-padded for training, prompts left-padded for generation."""
+    b = len(samples)
+    length = max(len(s.input_ids) for s in samples)
+    input_ids = torch.full((b, length), pad_token_id, dtype=torch.long)
+    attention = torch.zeros(b, length, dtype=torch.long)
+    token_types = torch.zeros(b, length, dtype=torch.long)  # pads are masked out by attention anyway
+    labels = torch.full((b, length), IGNORE_INDEX, dtype=torch.long)
+    p_len = max(len(s.prompt_ids) for s in samples)
+    prompt_ids = torch.full((b, p_len), pad_token_id, dtype=torch.long)
+    prompt_mask = torch.zeros(b, p_len, dtype=torch.long)
+    for row, s in enumerate(samples):
+        n = len(s.input_ids)
+        input_ids[row, :n] = torch.tensor(s.input_ids)
+        attention[row, :n] = 1
+        token_types[row, :n] = torch.tensor(s.token_type_ids)
+        labels[row, :n] = torch.tensor(s.labels)
+        p = len(s.prompt_ids)
+        prompt_ids[row, p_len - p :] = torch.tensor(s.prompt_ids)
+        prompt_mask[row, p_len - p :] = 1
+    return DrivingBatch(
+        images_BVCHW=torch.stack([s.images_VCHW for s in samples]),
+        occ_labels_BXYZ=torch.stack([s.occ_labels_XYZ for s in samples]),
+        occ_mask_BXYZ=torch.stack([s.occ_mask_XYZ for s in samples]),
+        ego_history_BT2=torch.stack([s.ego_history_T2 for s in samples]),
+        ego_future_BT2=torch.stack([s.ego_future_T2 for s in samples]),
+        future_valid_BT=torch.stack([s.future_valid_T for s in samples]),
+        velocity_B2=torch.stack([s.velocity_2 for s in samples]),
+        acceleration_B2=torch.stack([s.acceleration_2 for s in samples]),
+        meta_velocity_B=torch.tensor([s.meta_velocity for s in samples], dtype=torch.long),
+        meta_direction_B=torch.tensor([s.meta_direction for s in samples], dtype=torch.long),
+        input_ids_BL=input_ids,
+        attention_mask_BL=attention,
+        token_type_ids_BL=token_types,
+        labels_BL=labels,
+        prompt_ids_BP=prompt_ids,
+        prompt_mask_BP=prompt_mask,
+        sample_tokens=[s.sample_token for s in samples],
+        prompt_texts=[s.prompt_text for s in samples],
+        target_texts=[s.target_text for s in samples],
+        tasks=[s.task for s in samples],
+    )

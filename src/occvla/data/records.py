@@ -1,0 +1,235 @@
+"""The prepared split on disk: typed per-frame records, the index and their JSON I/O.
+
+Layout of a split directory (written by `prepare`, read by `DrivingDataset`; no devkit needed):
+    index.json              SplitIndex: format version, split, source roots, one entry per frame
+    frames/<token>.json     FrameRecord of one key frame
+    summary.json            counts, label distributions, skipped frames with reasons (written last)
+    tokenizer/              the tiny tokenizer (transformers format)
+Camera paths are relative to the nuScenes dataroot and occupancy paths to the Occ3D root, both
+recorded (absolute) in the index so the split can point at data that stays where it is.
+Floats are written with Python's shortest repr, so every number reads back bit-identical.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from occvla.constants import CAMERA_NAMES, FUTURE_STEPS, HISTORY_STEPS
+from occvla.data.errors import DataFormatError
+from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.data.nuscenes_qa import QAPair
+from occvla.data.nuscenes_source import CameraInfo, ObjectBox
+
+SPLIT_FORMAT_VERSION = 1
+INDEX_FILENAME = "index.json"
+SUMMARY_FILENAME = "summary.json"
+FRAMES_DIRNAME = "frames"
+
+
+@dataclass(frozen=True)
+class AgentBox:
+    """Another agent's box at a future key frame, in the *current* ego frame (for collision checks)."""
+
+    instance_token: str
+    detection_name: str
+    center_xy: tuple[float, float]
+    yaw: float
+    length_width: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class TextPair:
+    prompt: str
+    target: str
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    sample_token: str
+    scene_name: str
+    frame_index: int  # position of the key frame in its scene
+    timestamp_us: int
+    cameras: tuple[CameraInfo, ...]  # order constants.CAMERA_NAMES
+    occ_path: str  # relative to the Occ3D root
+    ego_history: tuple[tuple[float, float], ...]  # (HISTORY_STEPS, 2), oldest first
+    ego_future: tuple[tuple[float, float], ...]  # (FUTURE_STEPS, 2); (0, 0) where invalid
+    future_valid: tuple[bool, ...]
+    velocity: tuple[float, float]
+    acceleration: tuple[float, float]
+    meta_action: MetaAction  # labelled from the future
+    past_meta_action: MetaAction  # labelled from the history only
+    cot: TextPair
+    description: TextPair
+    qa: tuple[QAPair, ...]
+    objects: tuple[ObjectBox, ...]  # annotated agents now, ego frame
+    future_agents: tuple[tuple[AgentBox, ...], ...]  # per future step; empty where invalid
+
+
+@dataclass(frozen=True)
+class IndexEntry:
+    sample_token: str
+    scene_name: str
+    num_qa: int
+
+
+@dataclass(frozen=True)
+class SplitIndex:
+    format_version: int
+    split: str
+    nuscenes_version: str
+    nuscenes_dataroot: str
+    occ3d_root: str
+    entries: tuple[IndexEntry, ...]
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+def _action_json(action: MetaAction) -> dict:
+    return {"velocity": action.velocity.name, "direction": action.direction.name}
+
+
+def record_to_json(record: FrameRecord) -> dict:
+    content = asdict(record)
+    content["meta_action"] = _action_json(record.meta_action)
+    content["past_meta_action"] = _action_json(record.past_meta_action)
+    return content
+
+
+def write_json(path: Path, content) -> None:
+    # allow_nan=False: a NaN must never reach disk silently; box velocities that the devkit cannot
+    # estimate are written as null instead (see _finite_or_none).
+    path.write_text(json.dumps(content, allow_nan=False, indent=None, separators=(",", ":")))
+
+
+def frame_path(split_dir: Path, sample_token: str) -> Path:
+    return Path(split_dir) / FRAMES_DIRNAME / f"{sample_token}.json"
+
+
+def _finite_or_none(values):
+    return [v if math.isfinite(v) else None for v in values]
+
+
+def write_record(split_dir: Path, record: FrameRecord) -> None:
+    content = record_to_json(record)
+    for obj in content["objects"]:
+        obj["velocity_xy"] = _finite_or_none(obj["velocity_xy"])
+    write_json(frame_path(split_dir, record.sample_token), content)
+
+
+def write_index(split_dir: Path, index: SplitIndex) -> None:
+    write_json(Path(split_dir) / INDEX_FILENAME, asdict(index))
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+def _pairs(values, n: int, where: str) -> tuple[tuple[float, float], ...]:
+    if not isinstance(values, list) or len(values) != n or any(len(v) != 2 for v in values):
+        raise DataFormatError(f"{where}: expected a list of {n} [x, y] pairs")
+    return tuple((float(x), float(y)) for x, y in values)
+
+
+def _action(content: dict, where: str) -> MetaAction:
+    try:
+        return MetaAction(VelocityAction[content["velocity"]], DirectionAction[content["direction"]])
+    except (KeyError, TypeError) as exc:
+        raise DataFormatError(f"{where}: not a meta action ({content!r})") from exc
+
+
+def record_from_json(content: dict, where: str) -> FrameRecord:
+    try:
+        cameras = tuple(
+            CameraInfo(
+                c["name"], c["path"], int(c["width"]), int(c["height"]),
+                tuple(tuple(r) for r in c["intrinsic_33"]), tuple(tuple(r) for r in c["sensor_to_ego_44"]),
+            )
+            for c in content["cameras"]
+        )
+        if tuple(c.name for c in cameras) != CAMERA_NAMES:
+            raise DataFormatError(f"{where}: cameras must be {CAMERA_NAMES} in order")
+        objects = tuple(
+            ObjectBox(
+                o["instance_token"], o["category"], o["detection_name"], tuple(o["attributes"]),
+                tuple(o["center_xyz"]), tuple(o["size_lwh"]), o["yaw"],
+                tuple(float("nan") if v is None else v for v in o["velocity_xy"]), o["num_lidar_pts"],
+            )
+            for o in content["objects"]
+        )
+        future_agents = tuple(
+            tuple(
+                AgentBox(a["instance_token"], a["detection_name"], tuple(a["center_xy"]), a["yaw"],
+                         tuple(a["length_width"]))
+                for a in step
+            )
+            for step in content["future_agents"]
+        )
+        record = FrameRecord(
+            sample_token=content["sample_token"],
+            scene_name=content["scene_name"],
+            frame_index=int(content["frame_index"]),
+            timestamp_us=int(content["timestamp_us"]),
+            cameras=cameras,
+            occ_path=content["occ_path"],
+            ego_history=_pairs(content["ego_history"], HISTORY_STEPS, f"{where} field 'ego_history'"),
+            ego_future=_pairs(content["ego_future"], FUTURE_STEPS, f"{where} field 'ego_future'"),
+            future_valid=tuple(bool(v) for v in content["future_valid"]),
+            velocity=tuple(content["velocity"]),
+            acceleration=tuple(content["acceleration"]),
+            meta_action=_action(content["meta_action"], f"{where} field 'meta_action'"),
+            past_meta_action=_action(content["past_meta_action"], f"{where} field 'past_meta_action'"),
+            cot=TextPair(**content["cot"]),
+            description=TextPair(**content["description"]),
+            qa=tuple(QAPair(**q) for q in content["qa"]),
+            objects=objects,
+            future_agents=future_agents,
+        )
+    except KeyError as exc:
+        raise DataFormatError(f"{where}: frame record lacks field {exc}") from exc
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, DataFormatError):
+            raise
+        raise DataFormatError(f"{where}: malformed frame record ({exc})") from exc
+    if len(record.future_valid) != FUTURE_STEPS or len(record.future_agents) != FUTURE_STEPS:
+        raise DataFormatError(f"{where}: future_valid and future_agents need {FUTURE_STEPS} steps")
+    return record
+
+
+def _read_json(path: Path):
+    if not path.is_file():
+        raise DataFormatError(f"{path}: file is missing")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"{path}: not valid JSON ({exc})") from exc
+
+
+def read_record(split_dir: Path, sample_token: str) -> FrameRecord:
+    path = frame_path(split_dir, sample_token)
+    return record_from_json(_read_json(path), str(path))
+
+
+def read_index(split_dir: Path) -> SplitIndex:
+    split_dir = Path(split_dir)
+    path = split_dir / INDEX_FILENAME
+    if not (split_dir / SUMMARY_FILENAME).is_file():
+        # summary.json is written last: without it the split is incomplete (or not a split).
+        raise DataFormatError(f"{split_dir}: not a complete prepared split (no {SUMMARY_FILENAME})")
+    content = _read_json(path)
+    try:
+        index = SplitIndex(
+            format_version=content["format_version"],
+            split=content["split"],
+            nuscenes_version=content["nuscenes_version"],
+            nuscenes_dataroot=content["nuscenes_dataroot"],
+            occ3d_root=content["occ3d_root"],
+            entries=tuple(IndexEntry(**e) for e in content["entries"]),
+        )
+    except (KeyError, TypeError) as exc:
+        raise DataFormatError(f"{path}: malformed split index ({exc})") from exc
+    if index.format_version != SPLIT_FORMAT_VERSION:
+        raise DataFormatError(
+            f"{path}: split format version {index.format_version}, this code reads {SPLIT_FORMAT_VERSION}"
+        )
+    return index

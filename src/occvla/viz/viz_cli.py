@@ -1,0 +1,89 @@
+"""`occvla viz --split PREP --frame <sample_token|index> --out DIR`: a prepared frame's 6 views
+tiled (`<token>_views.png`) and a BEV of its occupancy with the ego history, future and meta
+action (`<token>_bev.png`)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, never a display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from occvla.constants import OCC_FREE_CLASS  # noqa: E402
+from occvla.data.errors import DataFormatError  # noqa: E402
+from occvla.data.occ3d import load_occ3d_label  # noqa: E402
+from occvla.data.records import FrameRecord, SplitIndex, read_index, read_record  # noqa: E402
+from occvla.viz.bev import class_legend_handles, draw_bev  # noqa: E402
+from occvla.viz.views import tile_views  # noqa: E402
+
+BEV_FIGSIZE_IN = (7.0, 7.0)
+DPI = 120
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--split", required=True, type=Path, help="a prepared split directory")
+    parser.add_argument("--frame", required=True, help="sample token, or an index into the split")
+    parser.add_argument("--out", required=True, type=Path, help="folder for the PNGs")
+
+
+def resolve_frame(index: SplitIndex, frame: str) -> str:
+    tokens = [e.sample_token for e in index.entries]
+    if frame in tokens:
+        return frame
+    if frame.lstrip("-").isdigit() and -len(tokens) <= int(frame) < len(tokens):
+        return tokens[int(frame)]
+    raise ValueError(f"--frame {frame!r} is neither a sample token of the split nor an index in [0, {len(tokens)})")
+
+
+def _save_atomic(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.partial")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def render_frame(split_dir: Path, record: FrameRecord, index: SplitIndex, out_dir: Path) -> tuple[Path, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    root = Path(index.nuscenes_dataroot)
+    images = []
+    for camera in record.cameras:
+        with Image.open(root / camera.path) as image:
+            images.append(np.asarray(image.convert("RGB")))
+    views_path = out_dir / f"{record.sample_token}_views.png"
+    tiled = tile_views(images, tuple(c.name for c in record.cameras))
+    _save_atomic(views_path, lambda p: Image.fromarray(tiled).save(p, format="PNG"))
+
+    label = load_occ3d_label(Path(index.occ3d_root) / record.occ_path)
+    fig, ax = plt.subplots(figsize=BEV_FIGSIZE_IN, dpi=DPI)
+    draw_bev(
+        ax, label.semantics_XYZ, label.mask_camera_XYZ,
+        history_T2=np.asarray(record.ego_history), future_T2=np.asarray(record.ego_future),
+        future_valid_T=np.asarray(record.future_valid), meta_action=record.meta_action,
+        title=f"{record.scene_name} frame {record.frame_index} ({record.sample_token[:8]})",
+    )
+    present = [c for c in np.unique(label.semantics_XYZ) if c != OCC_FREE_CLASS]
+    fig.legend(handles=class_legend_handles(present), loc="center right", fontsize=7)
+    fig.subplots_adjust(right=0.78)
+    bev_path = out_dir / f"{record.sample_token}_bev.png"
+    _save_atomic(bev_path, lambda p: fig.savefig(p, format="png"))
+    plt.close(fig)
+    return views_path, bev_path
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        index = read_index(args.split)
+        token = resolve_frame(index, args.frame)
+        paths = render_frame(args.split, read_record(args.split, token), index, args.out)
+    except (DataFormatError, ValueError, OSError) as exc:
+        print(f"occvla viz: error: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
