@@ -18,6 +18,7 @@ from occvla.eval.metrics.planning import (
     l2_per_waypoint,
 )
 from occvla.eval.metrics.qa import QA_HOPS, QA_TEMPLATE_TYPES, QAAccuracyMetric, QAResult, normalize_answer
+from occvla.eval.metrics.scalars import to_scalars
 
 __all__ = [
     "AGENT_BOX_FIELDS",
@@ -42,5 +43,6 @@ __all__ = [
     "l2_per_waypoint",
     "collate_future_agents",
     "normalize_answer",
+    "to_scalars",
     "upsample_to_grid",
 ]
