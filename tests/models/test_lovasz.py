@@ -85,3 +85,33 @@ def test_descending_the_loss_reaches_the_labels():
 def test_shape_mismatch_is_a_clear_error():
     with pytest.raises(ValueError, match="class axis"):
         lovasz_softmax(torch.rand(1, 3, 4), torch.zeros(1, 5, dtype=torch.long))
+
+
+def _reference_lovasz(probs_CN: torch.Tensor, labels_N: torch.Tensor) -> torch.Tensor:
+    """Berman et al.'s algorithm 1 written plainly: one class at a time, autograd through the sort."""
+    losses = []
+    for c in range(probs_CN.shape[0]):
+        fg = (labels_N == c).float()
+        if fg.sum() == 0:
+            continue
+        errors, perm = (fg - probs_CN[c]).abs().sort(descending=True)
+        fg_sorted = fg[perm]
+        gts = fg_sorted.sum()
+        jaccard = 1.0 - (gts - fg_sorted.cumsum(0)) / (gts + (1.0 - fg_sorted).cumsum(0))
+        steps = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+        losses.append((errors * steps).sum())
+    return torch.stack(losses).mean()
+
+
+def test_matches_a_plain_per_class_reference_in_value_and_gradient():
+    gen = torch.Generator().manual_seed(3)
+    logits = torch.randn(1, 6, 200, generator=gen, dtype=torch.float64)
+    labels = torch.randint(0, 5, (1, 200), generator=gen)  # class 5 absent
+    ours_in = logits.clone().requires_grad_(True)
+    ref_in = logits.clone().requires_grad_(True)
+    ours = lovasz_softmax(ours_in.softmax(1), labels)
+    ref = _reference_lovasz(ref_in.softmax(1)[0], labels[0])
+    ours.backward()
+    ref.backward()
+    torch.testing.assert_close(ours.double(), ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ours_in.grad, ref_in.grad, rtol=1e-4, atol=1e-6)
