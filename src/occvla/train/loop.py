@@ -1,0 +1,347 @@
+"""The training loop shared by every stage: one process or torchrun, DDP or FSDP2, exact resume.
+
+Per optimizer step: set the scheduled learning rates, run `A` micro-batches (gradients
+synchronised only on the last, under DDP / FSDP2), average the loss terms over micro-batches and
+processes (one host sync), stop on a non-finite loss before the update, clip, step. Checkpoints hold
+everything a bit-exact continuation needs: weights, optimizer, schedule, every rank's RNG and the
+data position (= the step, see `sampler.py`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributed.fsdp import FSDPModule
+from torch.distributed.tensor import DTensor
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from occvla.train import checkpoint as ckpt
+from occvla.train.config import ParallelStrategy, TrainConfig, config_to_dict
+from occvla.train.distributed import (
+    DistInfo,
+    all_reduce_mean,
+    apply_activation_checkpoint,
+    init_distributed,
+    teardown_distributed,
+    wrap_for_training,
+)
+from occvla.train.metrics_log import MetricsLogger
+from occvla.train.sampler import GlobalBatchSampler
+from occvla.train.schedule import PEAK_LR_KEY, WarmupCosineSchedule
+from occvla.train.task import LossModule, StageTask
+from occvla.train.validation import run_validation
+
+RESOLVED_CONFIG_FILE = "config.json"
+# Config fields a resumed run must share with the checkpoint, or its numbers mean nothing.
+_RESUME_MUST_MATCH = ("stage", "model_preset", "global_batch_size", "seed")
+# Per-rank RNG streams are offset so that processes draw different random numbers.
+_RANK_SEED_STRIDE = 7919
+
+
+class NonFiniteLossError(RuntimeError):
+    pass
+
+
+class DataError(RuntimeError):
+    """A training sample could not be loaded; the message names the frame."""
+
+
+@dataclass
+class StepTimes:
+    """Seconds spent per phase, summed over the run (the benchmark reads these)."""
+
+    data_wait: float = 0.0
+    forward: float = 0.0
+    backward: float = 0.0
+    optimizer: float = 0.0
+    steps: int = 0
+    samples: int = 0
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    final_step: int
+    last_checkpoint: Path | None
+    train_losses: dict[int, float] = field(default_factory=dict)
+    validation: dict[str, float] = field(default_factory=dict)
+    times: StepTimes = field(default_factory=StepTimes)
+
+
+class _FrameNamingDataset(Dataset):
+    """Re-raises a sample's load error as a DataError naming the frame."""
+
+    def __init__(self, inner: Dataset, describe: Callable[[int], str]):
+        self.inner = inner
+        self.describe = describe
+
+    def __len__(self) -> int:
+        return len(self.inner)  # type: ignore[arg-type]
+
+    def __getitem__(self, index: int):
+        try:
+            return self.inner[index]
+        except Exception as exc:
+            raise DataError(f"cannot load training frame {self.describe(index)}: {exc}") from exc
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _autocast(config: TrainConfig, device: torch.device) -> torch.autocast | None:
+    if device.type == "cuda" and config.parallel.bf16_autocast:
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return None  # CPU: fp32, so the exactness tests compare like with like
+
+
+def _build_optimizer(task: StageTask, config: TrainConfig) -> tuple[torch.optim.Optimizer, list[nn.Parameter]]:
+    groups, clipped = [], []
+    for group in task.param_groups(task.model):
+        params = [p for p in group.params if p.requires_grad]
+        if not params:
+            continue
+        scale = config.optim.lr_scale_for(group.name, group.lr_scale)
+        peak = config.optim.lr * scale
+        groups.append({
+            "params": params,
+            "name": group.name,
+            PEAK_LR_KEY: peak,
+            "lr": peak,
+            "weight_decay": config.optim.weight_decay if group.weight_decay else 0.0,
+        })
+        if scale > 0:  # an lr-0 group (VQ-VAE decoder in stage 2) must not shrink others' steps
+            clipped.extend(params)
+    if not groups:
+        raise ValueError(f"stage {task.name}: no trainable parameters")
+    optimizer = torch.optim.AdamW(groups, lr=config.optim.lr, betas=config.optim.betas, eps=config.optim.eps)
+    return optimizer, clipped
+
+
+def _grad_norm(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
+    with_grad = [p for p in params if p.grad is not None]
+    if not with_grad:
+        return torch.zeros(())
+    norm = torch.nn.utils.clip_grad_norm_(with_grad, max_norm if max_norm > 0 else math.inf)
+    return norm.full_tensor() if isinstance(norm, DTensor) else norm
+
+
+@contextlib.contextmanager
+def _grad_sync(module: nn.Module, enabled: bool):
+    """Skip the gradient all-reduce / reduce-scatter on all but the last micro-batch."""
+    if isinstance(module, DistributedDataParallel) and not enabled:
+        with module.no_sync():
+            yield
+    elif isinstance(module, FSDPModule):
+        module.set_requires_gradient_sync(enabled)
+        yield
+    else:
+        yield
+
+
+def _check_resume_compatible(saved: dict, config: TrainConfig, where: Path) -> None:
+    current = config_to_dict(config)
+    for key in _RESUME_MUST_MATCH:
+        if saved.get(key) != current[key]:
+            raise ckpt.CheckpointError(
+                f"checkpoint {where} was written with {key}={saved.get(key)!r}, this run has {current[key]!r}"
+            )
+
+
+def _find_resume_point(run_dir: Path, resume: str | None) -> Path | None:
+    root = run_dir / ckpt.CHECKPOINTS_DIR
+    if resume is None:
+        if ckpt.list_checkpoints(root):
+            raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints; pass --resume to continue it")
+        return None
+    if resume == "latest":
+        return ckpt.resolve_checkpoint(root) if ckpt.list_checkpoints(root) else None
+    return ckpt.resolve_checkpoint(Path(resume))
+
+
+def train(
+    config: TrainConfig,
+    build_task: Callable[[TrainConfig, DistInfo], StageTask],
+    run_dir: Path,
+    resume: str | None = None,
+    on_step_end: Callable[[int, dict[str, float]], None] | None = None,
+    progress: bool = True,
+    time_phases: bool = False,
+) -> TrainResult:
+    """Train `config.stage` to `config.max_steps`. `resume`: None, "latest" or a checkpoint path."""
+    info = init_distributed()
+    failed = True
+    try:
+        result = _train(config, build_task, Path(run_dir), resume, info, on_step_end, progress, time_phases)
+        failed = False
+        return result
+    finally:
+        if failed:
+            # Another rank may be blocked in a collective; torchrun tears the group down.
+            if torch.distributed.is_initialized():
+                torch.distributed.destroy_process_group()
+        else:
+            teardown_distributed()
+
+
+def _train(config, build_task, run_dir, resume, info, on_step_end, progress, time_phases) -> TrainResult:
+    resume_from = _find_resume_point(run_dir, resume)
+    _seed_everything(config.seed)  # identical initial weights on every rank
+    task = build_task(config, info)
+    model = task.model.to(info.device)
+    on_cuda = info.device.type == "cuda"
+    if on_cuda and config.parallel.activation_checkpointing:
+        apply_activation_checkpoint(model, task.shard_unit_types)
+    units = [m for m in model.modules() if task.shard_unit_types and isinstance(m, task.shard_unit_types)]
+    loss_module = LossModule(model, task.loss_fn)
+    train_module = wrap_for_training(
+        loss_module,
+        config.parallel.strategy,
+        info,
+        units if config.parallel.strategy is ParallelStrategy.FSDP2 else [],
+        bf16_params=on_cuda and config.parallel.bf16_autocast,
+        find_unused_parameters=config.parallel.find_unused_parameters,
+    )
+    optimizer, clipped = _build_optimizer(task, config)
+    schedule = WarmupCosineSchedule(config.optim.warmup_steps, config.max_steps, config.optim.min_lr_ratio)
+    accum = config.accumulation_steps(info.world_size)
+    start_step = 0
+    if resume_from is not None:
+        state = ckpt.load_training_state(resume_from, model, optimizer)
+        _check_resume_compatible(state.config, config, resume_from)
+        start_step = state.step
+        if state.world_size != info.world_size:
+            _seed_everything(config.seed + _RANK_SEED_STRIDE * (info.rank + 1) + start_step)
+    else:
+        _seed_everything(config.seed + _RANK_SEED_STRIDE * info.rank)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if info.is_main:
+        tmp = run_dir / (RESOLVED_CONFIG_FILE + ".tmp")
+        tmp.write_text(json.dumps(config_to_dict(config), indent=1))
+        os.replace(tmp, run_dir / RESOLVED_CONFIG_FILE)
+    if task.prepare is not None:
+        task.prepare(model, info.device)
+
+    sampler = GlobalBatchSampler(
+        len(task.train_dataset), config.global_batch_size, config.micro_batch_size,
+        info.rank, info.world_size, config.seed, start_step, config.max_steps,
+    )
+    loader = DataLoader(
+        _FrameNamingDataset(task.train_dataset, task.describe_item),
+        batch_sampler=sampler,
+        collate_fn=task.collate,
+        num_workers=config.num_workers,
+        pin_memory=on_cuda,
+        persistent_workers=False,
+        # Its own generator: worker seeds then never consume the global RNG that resume restores.
+        generator=torch.Generator().manual_seed(config.seed + start_step),
+    )
+    autocast = _autocast(config, info.device)
+    logger = MetricsLogger(run_dir, enabled=info.is_main, start_step=start_step)
+    bar = tqdm(total=config.max_steps, initial=start_step, disable=not (progress and info.is_main),
+               desc=f"stage {task.name}", dynamic_ncols=True)
+    result = TrainResult(run_dir=run_dir, final_step=start_step, last_checkpoint=resume_from)
+    times = result.times
+    sync = torch.cuda.synchronize if (on_cuda and time_phases) else (lambda: None)
+    batches = iter(loader)
+    train_module.train()
+    try:
+        for step in range(start_step, config.max_steps):
+            t_step = time.perf_counter()
+            lr_factor = schedule.apply(optimizer, step)
+            sums: torch.Tensor | None = None
+            names: list[str] = []
+            step_samples = 0
+            for micro in range(accum):
+                t0 = time.perf_counter()
+                batch = next(batches).to(info.device, non_blocking=True)
+                if task.transform_batch is not None:
+                    batch = task.transform_batch(batch)
+                step_samples += task.samples_in(batch)
+                sync()
+                t1 = time.perf_counter()
+                with _grad_sync(train_module, micro == accum - 1):
+                    with autocast if autocast is not None else contextlib.nullcontext():
+                        out = train_module(batch)
+                    sync()
+                    t2 = time.perf_counter()
+                    (out.total / accum).backward()
+                    sync()
+                t3 = time.perf_counter()
+                times.data_wait += t1 - t0
+                times.forward += t2 - t1
+                times.backward += t3 - t2
+                names = ["loss", *sorted(out.terms)]
+                values = torch.stack([out.total.detach().float()] + [out.terms[k].detach().float() for k in names[1:]])
+                sums = values if sums is None else sums + values
+            t4 = time.perf_counter()
+            assert sums is not None
+            means = all_reduce_mean(sums / accum).cpu().tolist()  # the step's one host sync
+            scalars = dict(zip(names, means, strict=True))
+            if not all(math.isfinite(v) for v in means):
+                terms = ", ".join(f"{k}={v}" for k, v in scalars.items())
+                kept = result.last_checkpoint or "none (no checkpoint was written yet)"
+                raise NonFiniteLossError(
+                    f"stage {task.name}: non-finite loss at step {step + 1} ({terms}); the update was not applied; "
+                    f"last good checkpoint: {kept}"
+                )
+            grad_norm = float(_grad_norm(clipped, config.optim.grad_clip_norm))
+            if not math.isfinite(grad_norm):
+                raise NonFiniteLossError(
+                    f"stage {task.name}: non-finite gradient norm at step {step + 1} (losses finite: {scalars}); "
+                    f"the update was not applied; last good checkpoint: {result.last_checkpoint}"
+                )
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            sync()
+            t5 = time.perf_counter()
+            times.optimizer += t5 - t4
+            times.steps += 1
+            global_samples = step_samples * info.world_size
+            times.samples += global_samples
+            done = step + 1
+            result.final_step = done
+            result.train_losses[done] = scalars["loss"]
+            scalars.update(grad_norm=grad_norm, lr=config.optim.lr * lr_factor,
+                           samples_per_s=global_samples / max(t5 - t_step, 1e-9))
+            if done % config.log_every == 0 or done == config.max_steps:
+                logger.log("train", done, scalars)
+            bar.update(1)
+            bar.set_postfix(loss=f"{scalars['loss']:.4f}", samples_s=f"{scalars['samples_per_s']:.1f}")
+            if (config.val_every and done % config.val_every == 0) or done == config.max_steps:
+                val = run_validation(task, train_module, info, config.micro_batch_size, config.val_batches, autocast)
+                if val:
+                    logger.log("val", done, val)
+                    result.validation = val
+            if done % config.checkpoint_every == 0 or done == config.max_steps:
+                state = ckpt.TrainerState(
+                    step=done,
+                    samples_seen=done * config.global_batch_size,
+                    world_size=info.world_size,
+                    schedule=schedule.state_dict(done),
+                    config=config_to_dict(config),
+                )
+                result.last_checkpoint = ckpt.save_checkpoint(
+                    run_dir / ckpt.CHECKPOINTS_DIR, model, optimizer, state, config.keep_last
+                )
+            if on_step_end is not None:
+                on_step_end(done, scalars)
+    finally:
+        bar.close()
+        logger.close()
+    return result

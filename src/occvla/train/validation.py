@@ -1,0 +1,79 @@
+"""The periodic validation pass: mean loss terms plus the task's metrics on a few batches.
+
+Each process takes its own `val_batches` micro-batches (rank-strided, the same every pass), loss
+terms are averaged over processes and the metric accumulators all-reduce their own sums.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.distributed.fsdp import FSDPModule
+from torch.utils.data import DataLoader
+
+from occvla.train.distributed import DistInfo, all_reduce_mean
+from occvla.train.task import StageTask
+
+
+def _val_indices(num_samples: int, micro_batch: int, batches: int, info: DistInfo) -> list[list[int]]:
+    """Every rank gets exactly `batches` micro-batches (wrapping round a small split), so the
+    collective reductions below always line up."""
+    out = []
+    for b in range(batches):
+        start = (b * info.world_size + info.rank) * micro_batch
+        out.append([(start + i) % num_samples for i in range(micro_batch)])
+    return out
+
+
+@torch.no_grad()
+def run_validation(
+    task: StageTask,
+    train_module: nn.Module,
+    info: DistInfo,
+    micro_batch: int,
+    batches: int,
+    autocast: torch.autocast | None,
+) -> dict[str, float]:
+    if task.val_dataset is None or len(task.val_dataset) == 0:
+        return {}
+    loader = DataLoader(
+        task.val_dataset,
+        batch_sampler=_val_indices(len(task.val_dataset), micro_batch, batches, info),
+        collate_fn=task.collate,
+        num_workers=0,
+    )
+    metrics = task.make_val_metrics()
+    was_training = train_module.training
+    train_module.eval()
+    # The metrics call the bare model (predict, reconstruct); under FSDP2 its root-level
+    # parameters must be gathered first (decoder layers gather themselves in their forward).
+    fsdp_root = train_module if isinstance(train_module, FSDPModule) else None
+    if fsdp_root is not None:
+        fsdp_root.unshard()
+    sums: torch.Tensor | None = None
+    names: list[str] = []
+    count = 0
+    try:
+        for batch in loader:
+            batch = batch.to(info.device)
+            if task.transform_batch is not None:
+                batch = task.transform_batch(batch)
+            with autocast if autocast is not None else torch.autocast("cpu", enabled=False):
+                out = train_module(batch)
+                for metric in metrics:
+                    metric.update(batch, task.model)
+            names = ["loss", *sorted(out.terms)]
+            values = torch.stack([out.total.detach().float()] + [out.terms[k].detach().float() for k in names[1:]])
+            sums = values if sums is None else sums + values
+            count += 1
+    finally:
+        if fsdp_root is not None:
+            fsdp_root.reshard()
+        train_module.train(was_training)
+    result: dict[str, float] = {}
+    if sums is not None:
+        means = all_reduce_mean(sums.cpu() / count).tolist()
+        result.update(dict(zip(names, means, strict=True)))
+    for metric in metrics:
+        result.update(metric.compute())
+    return result

@@ -1,0 +1,70 @@
+"""Stage "vqvae": the scene VQ-VAE learns to reconstruct Occ3D occupancy (OccWorld's recipe).
+
+Loss: CE x 10 + Lovasz x 1 + VQ x 1 (`SceneVQVAE.compute_loss`), masked per `TrainConfig.occ_mask`.
+Validation adds the reconstruction's Occ3D mIoU and geometric IoU on a few batches.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from torch import nn
+
+from occvla.data.occ3d import load_scene_split
+from occvla.eval.metrics.occupancy import OccupancyMetric
+from occvla.models.outputs import LossOutput
+from occvla.models.presets import preset
+from occvla.models.vqvae import SceneVQVAE
+from occvla.models.vqvae_blocks import Level
+from occvla.train.config import TrainConfig
+from occvla.train.distributed import DistInfo
+from occvla.train.occ_dataset import OccupancyBatch, OccupancyDataset, collate_occupancy, frames_in_occ3d
+from occvla.train.task import ParamGroup, StageTask
+
+
+def _vqvae_loss(model: nn.Module, batch: OccupancyBatch) -> LossOutput:
+    return model.compute_loss(batch.labels_BXYZ, batch.mask_BXYZ)
+
+
+class ReconstructionMetric:
+    """Occ3D mIoU / geometric IoU of the VQ-VAE's reconstruction inside the batch mask."""
+
+    def __init__(self) -> None:
+        self.metric = OccupancyMetric()
+
+    def update(self, batch: OccupancyBatch, model: nn.Module) -> None:
+        self.metric.update(model.reconstruct(batch.labels_BXYZ), batch.labels_BXYZ, batch.mask_BXYZ)
+
+    def compute(self) -> dict[str, float]:
+        result = self.metric.compute()
+        out = {}
+        if result.miou_pct is not None:
+            out["occ_miou_pct"] = result.miou_pct
+        if result.geometric_iou_pct is not None:
+            out["occ_geo_iou_pct"] = result.geometric_iou_pct
+        return out
+
+
+def _all_parameters(model: nn.Module) -> list[ParamGroup]:
+    return [ParamGroup(name="vqvae", params=list(model.parameters()))]
+
+
+def build_vqvae_task(config: TrainConfig, info: DistInfo, occ3d_root: Path) -> StageTask:
+    vq_config = preset(config.model_preset).vqvae
+    train_frames = frames_in_occ3d(occ3d_root, "train")
+    # An Occ3D root may list no validation scenes; validation then reports nothing.
+    val_frames = frames_in_occ3d(occ3d_root, "val") if load_scene_split(occ3d_root, "val") else []
+    train_set = OccupancyDataset(train_frames, vq_config.grid_xyz, config.occ_mask)
+    val_set = OccupancyDataset(val_frames, vq_config.grid_xyz, config.occ_mask) if val_frames else None
+    return StageTask(
+        name="vqvae",
+        model=SceneVQVAE(vq_config),
+        loss_fn=_vqvae_loss,
+        train_dataset=train_set,
+        val_dataset=val_set,
+        collate=collate_occupancy,
+        param_groups=_all_parameters,
+        shard_unit_types=(Level,),
+        make_val_metrics=lambda: [ReconstructionMetric()],
+        describe_item=train_set.describe,
+    )

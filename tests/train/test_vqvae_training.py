@@ -1,0 +1,149 @@
+"""The training loop on the VQ-VAE stage: one process vs DDP vs FSDP2, SIGKILL + resume, failures.
+
+Data: a small Occ3D root built from the real Occ3D-nuScenes sample label (see conftest.py for the
+source and licence). Every compared run uses one CPU thread per process (see runs.py).
+"""
+
+import functools
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from occvla.models.stage import Stage
+from occvla.train.checkpoint import CHECKPOINTS_DIR, list_checkpoints
+from occvla.train.loop import DataError, NonFiniteLossError, train
+from occvla.train.stages import build_task, resolve_config
+from occvla.train.vqvae_task import build_vqvae_task
+
+from .conftest import write_occ3d_root
+from .runs import (
+    VQVAE_QUICK,
+    cli_args,
+    final_weights,
+    max_abs_diff,
+    one_thread,
+    read_json,
+    run_cli,
+    subprocess_env,
+    train_losses,
+)
+
+STEPS = 4
+COMMON = [*VQVAE_QUICK, f"max_steps={STEPS}"]
+
+
+@pytest.fixture(scope="module")
+def reference_run(occ3d_root, tmp_path_factory):
+    """One process, 2 micro-batches accumulated per step, checkpoints at steps 2 and 4."""
+    out = tmp_path_factory.mktemp("reference")
+    config = resolve_config("tiny", Stage.VQVAE, [*COMMON, "checkpoint_every=2"])
+    with one_thread():
+        result = train(config, functools.partial(build_task, data=occ3d_root), out, progress=False)
+    return out, result
+
+
+def test_the_vqvae_loss_falls_and_the_run_is_observable(reference_run):
+    out, result = reference_run
+    losses = train_losses(out)
+    assert sorted(losses) == list(range(1, STEPS + 1))
+    assert losses[STEPS] < 0.9 * losses[1], losses
+    assert {"loss", "ce", "lovasz", "vq", "occ_miou_pct", "occ_geo_iou_pct"} <= set(result.validation)
+    assert read_json(out / "config.json")["stage"] == "vqvae"
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    assert [s for s, _ in list_checkpoints(out / CHECKPOINTS_DIR)] == [2, 4]
+
+
+def test_two_process_ddp_gives_the_single_process_losses_and_weights(reference_run, occ3d_root, tmp_path):
+    ref_out, _ = reference_run
+    run_cli(cli_args("tiny", "vqvae", occ3d_root, tmp_path, [*COMMON, f"checkpoint_every={STEPS}"]), nproc=2)
+    ref, ddp = train_losses(ref_out), train_losses(tmp_path)
+    assert ref.keys() == ddp.keys()
+    assert max(abs(ref[s] - ddp[s]) for s in ref) <= 1e-6
+    assert max_abs_diff(final_weights(ref_out), final_weights(tmp_path)) <= 1e-6
+
+
+def test_fsdp2_two_processes_match_one_process_and_ddp(reference_run, occ3d_root, tmp_path):
+    ref_out, _ = reference_run
+    overrides = [*COMMON, f"checkpoint_every={STEPS}", "parallel.strategy=fsdp2"]
+    run_cli(cli_args("tiny", "vqvae", occ3d_root, tmp_path, overrides), nproc=2)
+    ref, fsdp = train_losses(ref_out), train_losses(tmp_path)
+    assert max(abs(ref[s] - fsdp[s]) for s in ref) <= 1e-5
+    assert max_abs_diff(final_weights(ref_out), final_weights(tmp_path)) <= 1e-5
+
+
+_KILL_WHILE_SAVING_STEP_4 = textwrap.dedent("""
+    import functools, os, signal, sys
+    from pathlib import Path
+    import occvla.train.checkpoint as ckpt
+    from occvla.models.stage import Stage
+    from occvla.train.loop import train
+    from occvla.train.stages import build_task, resolve_config
+
+    real_write = ckpt._fsync_write_text
+    def write_then_die_on_the_step_4_manifest(path, text):
+        if path.name == ckpt.MANIFEST_FILE and '"step": 4' in text:
+            os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no flush: as if the node died
+        real_write(path, text)
+    ckpt._fsync_write_text = write_then_die_on_the_step_4_manifest
+    data, out, overrides = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
+    config = resolve_config("tiny", Stage.VQVAE, overrides)
+    train(config, functools.partial(build_task, data=data), out, progress=False)
+""")
+
+
+def test_sigkill_mid_run_then_resume_reproduces_the_uninterrupted_run_exactly(reference_run, occ3d_root, tmp_path):
+    ref_out, _ = reference_run
+    overrides = [*COMMON, "checkpoint_every=2"]
+    killed = subprocess.run(
+        [sys.executable, "-c", _KILL_WHILE_SAVING_STEP_4, str(occ3d_root), str(tmp_path), *overrides],
+        env=subprocess_env(), capture_output=True, text=True, timeout=240,
+    )
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    ckpts = tmp_path / CHECKPOINTS_DIR
+    # Step 4 was trained and logged, its checkpoint half-written; only step 2 is complete.
+    assert [s for s, _ in list_checkpoints(ckpts)] == [2]
+    assert (ckpts / ".tmp-step_00000004" / "model.safetensors").is_file()
+    assert sorted(train_losses(tmp_path)) == [1, 2, 3, 4]
+    run_cli([*cli_args("tiny", "vqvae", occ3d_root, tmp_path, overrides), "--resume"])
+    ref, resumed = train_losses(ref_out), train_losses(tmp_path)
+    assert resumed == ref  # exactly, step by step (steps 3-4 recomputed after the resume)
+    assert max_abs_diff(final_weights(ref_out), final_weights(tmp_path)) == 0.0
+
+
+def test_a_non_finite_loss_stops_the_run_naming_step_and_terms_and_keeps_the_last_checkpoint(occ3d_root, tmp_path):
+    def builder(config, info):
+        task = build_vqvae_task(config, info, occ3d_root)
+        real_loss, calls = task.loss_fn, []
+
+        def loss_that_blows_up_at_step_3(model, batch):
+            out = real_loss(model, batch)
+            calls.append(1)
+            if len(calls) == 3:  # one micro-batch per step here
+                out.terms["ce"] = out.terms["ce"] * float("inf")
+                out.total = out.total * float("nan")
+            return out
+
+        task.loss_fn = loss_that_blows_up_at_step_3
+        return task
+
+    config = resolve_config("tiny", Stage.VQVAE, ["global_batch_size=1", "micro_batch_size=1", "max_steps=5",
+                                                  "checkpoint_every=2", "val_batches=1"])
+    with one_thread(), pytest.raises(
+        NonFiniteLossError, match=r"non-finite loss at step 3 \(loss=nan, ce=inf, lovasz=.*step_00000002"
+    ):
+        train(config, builder, tmp_path, progress=False)
+    assert [s for s, _ in list_checkpoints(tmp_path / CHECKPOINTS_DIR)] == [2]
+
+
+def test_a_frame_that_cannot_be_loaded_is_named(tmp_path):
+    root = write_occ3d_root(tmp_path / "occ3d", train_frames=2, val_frames=0)
+    bad = root / "gts" / "scene-0000" / "token0001" / "labels.npz"
+    bad.write_bytes(bad.read_bytes()[:1000])  # truncated
+    config = resolve_config("tiny", Stage.VQVAE, ["global_batch_size=2", "micro_batch_size=2", "max_steps=1"])
+    with pytest.raises(DataError, match=r"scene-0000/token0001 .*labels.npz.*not a readable npz"):
+        train(config, functools.partial(build_task, data=root), tmp_path / "run", progress=False)
+    np.testing.assert_equal(list_checkpoints(tmp_path / "run" / CHECKPOINTS_DIR), [])
