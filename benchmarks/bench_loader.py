@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, RandomSampler
 
 from occvla.data.dataset import DatasetConfig, DrivingDataset, TextTask
 from occvla.data.records import read_index, read_record
@@ -38,19 +38,18 @@ def bytes_per_frame(split_dir: Path) -> dict[str, float]:
 
 
 def throughput(dataset: DrivingDataset, workers: int, batch_size: int, batches: int) -> float:
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=workers,
-                        collate_fn=dataset.collate_fn, persistent_workers=workers > 0,
-                        generator=torch.Generator().manual_seed(0))
-    seen, start, done = 0, None, 0
-    while done < batches + WARMUP_BATCHES:
-        for batch in loader:
-            done += 1
-            if done == WARMUP_BATCHES:
-                start = time.perf_counter()
-            elif done > WARMUP_BATCHES:
-                seen += batch.batch_size
-            if done >= batches + WARMUP_BATCHES:
-                break
+    # One long epoch drawn with replacement: a micro split has few items, and restarting an epoch
+    # every few batches would time the DataLoader's ramp-up instead of the loading.
+    sampler = RandomSampler(dataset, replacement=True, num_samples=(batches + WARMUP_BATCHES) * batch_size,
+                            generator=torch.Generator().manual_seed(0))
+    loader = DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
+                        collate_fn=dataset.collate_fn)
+    seen, start = 0, None
+    for done, batch in enumerate(loader, start=1):
+        if done == WARMUP_BATCHES:
+            start = time.perf_counter()
+        elif done > WARMUP_BATCHES:
+            seen += batch.batch_size
     return seen / (time.perf_counter() - start)
 
 

@@ -41,9 +41,9 @@ def test_every_cot_round_trips_exactly_through_its_text(cot):
     assert parse_meta_action(text).action == cot.action
 
 
-def _box(detection_name, x, y, attributes=()):
+def _box(detection_name, x, y, attributes=(), visibility=4):
     return ObjectBox("inst", "vehicle.car", detection_name, tuple(attributes), (x, y, 0.8), (4.0, 1.8, 1.5),
-                     0.0, (0.0, 0.0), 10)
+                     0.0, (0.0, 0.0), 10, visibility)
 
 
 def test_build_cot_describes_nearest_relevant_objects_and_the_lead_in_the_ego_lane():
@@ -52,7 +52,8 @@ def test_build_cot_describes_nearest_relevant_objects_and_the_lead_in_the_ego_la
         _box("car", 12.2, 0.5, ["vehicle.moving"]),  # in the corridor
         _box("truck", -20.0, 0.0),  # behind, no attribute
         _box(None, 1.0, 1.0),  # not a detection class: never mentioned
-        _box("bus", 50.0, 0.0),  # beyond the scene radius (30 m) but not the lookahead (40 m)
+        _box("bus", 50.0, 0.0),  # beyond the scene radius (30 m) and the lookahead (40 m)
+        _box("car", 8.0, 0.0, visibility=1),  # hidden in the images: neither described nor the lead
     ]
     past = MetaAction(VelocityAction.MAINTAIN_SPEED, DirectionAction.GO_STRAIGHT)
     action = MetaAction(VelocityAction.DECELERATE, DirectionAction.GO_STRAIGHT)

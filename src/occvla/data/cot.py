@@ -75,12 +75,18 @@ class CoTConfig:
     max_objects: int = 6  # nearest first; bounds the target length
     corridor_half_width_m: float = 2.0  # |y| of the ego lane corridor for the reasoning's lead object
     lookahead_m: float = 40.0  # how far ahead the corridor reaches
+    # nuScenes visibility level (1: 0-40 %, 2: 40-60 %, ...) an object needs to be described: the
+    # model sees only the images, so describing a hidden object would teach it to hallucinate.
+    # Objects of unknown visibility (0) are described.
+    min_visibility: int = 2
 
     def __post_init__(self):
         for name in ("scene_radius_m", "corridor_half_width_m", "lookahead_m"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"CoTConfig.{name} must be a positive finite number, got {value!r}")
+        if self.min_visibility not in (1, 2, 3, 4):
+            raise ValueError(f"CoTConfig.min_visibility must be one of 1, 2, 3, 4, got {self.min_visibility!r}")
         if not (isinstance(self.max_objects, int) and self.max_objects >= 1):
             raise ValueError(f"CoTConfig.max_objects must be an int >= 1, got {self.max_objects!r}")
 
@@ -117,6 +123,7 @@ def mention_of(box: ObjectBox) -> ObjectMention:
 
 
 def build_cot(boxes: list[ObjectBox], history: MetaAction, action: MetaAction, config: CoTConfig) -> CoT:
+    boxes = [b for b in boxes if b.visibility == 0 or b.visibility >= config.min_visibility]
     relevant = [
         b for b in boxes
         if b.detection_name in OBJECT_CLASSES and math.hypot(b.center_xyz[0], b.center_xyz[1]) <= config.scene_radius_m

@@ -52,6 +52,7 @@ class ObjectBox:
     yaw: float  # radians, ego frame
     velocity_xy: tuple[float, float]  # m/s, ego frame; NaN where the devkit cannot estimate it
     num_lidar_pts: int
+    visibility: int  # nuScenes visibility token: 1 (0-40 % visible in the images) .. 4 (80-100 %); 0 unknown
 
 
 def check_tables(dataroot: Path, version: str) -> Path:
@@ -170,6 +171,7 @@ def sample_boxes(nusc: NuScenes, sample: dict, ego: EgoPose) -> list[ObjectBox]:
                 yaw=float(yaw),
                 velocity_xy=tuple(float(v) for v in velocity_ego),
                 num_lidar_pts=int(ann.get("num_lidar_pts", 0)),
+                visibility=int(ann["visibility_token"]) if str(ann.get("visibility_token", "")).isdigit() else 0,
             )
         )
     return boxes
@@ -177,3 +179,32 @@ def sample_boxes(nusc: NuScenes, sample: dict, ego: EgoPose) -> list[ObjectBox]:
 
 def box_is_finite(box: ObjectBox) -> bool:
     return all(math.isfinite(v) for v in (*box.center_xyz, *box.size_lwh, box.yaw))
+
+
+@dataclass(frozen=True)
+class GlobalAgent:
+    """An annotated agent of the detection classes, in the global frame (no velocity: cheap)."""
+
+    instance_token: str
+    detection_name: str
+    translation: tuple[float, float, float]
+    yaw: float
+    length_width: tuple[float, float]
+
+
+def sample_agents_global(nusc: NuScenes, sample: dict) -> list[GlobalAgent]:
+    agents = []
+    for token in sample["anns"]:
+        ann = nusc.get("sample_annotation", token)
+        category = nusc.get("category", nusc.get("instance", ann["instance_token"])["category_token"])["name"]
+        name = category_to_detection_name(category)
+        if name is None:
+            continue
+        width, length, _ = (float(v) for v in ann["size"])
+        agents.append(
+            GlobalAgent(
+                ann["instance_token"], name, tuple(float(v) for v in ann["translation"]),
+                yaw_of_matrix(quaternion_to_matrix(ann["rotation"])), (length, width),
+            )
+        )
+    return agents

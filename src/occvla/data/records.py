@@ -154,6 +154,7 @@ def record_from_json(content: dict, where: str) -> FrameRecord:
                 o["instance_token"], o["category"], o["detection_name"], tuple(o["attributes"]),
                 tuple(o["center_xyz"]), tuple(o["size_lwh"]), o["yaw"],
                 tuple(float("nan") if v is None else v for v in o["velocity_xy"]), o["num_lidar_pts"],
+                o["visibility"],
             )
             for o in content["objects"]
         )
