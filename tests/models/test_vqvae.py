@@ -14,7 +14,14 @@ import torch
 import torch.nn.functional as F
 
 from occvla.constants import NUM_OCC_CLASSES, OCC_FREE_CLASS
-from occvla.models.vqvae import SceneDecoder, SceneVQVAE, VQVAEConfig, fold_height, unfold_height
+from occvla.models.vqvae import (
+    SceneDecoder,
+    SceneVQVAE,
+    VQVAEConfig,
+    codebook_perplexity,
+    fold_height,
+    unfold_height,
+)
 
 OCC3D_SAMPLE = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "occ3d-sample" / "labels.npz"
 
@@ -145,3 +152,22 @@ def test_wrong_label_shape_is_a_clear_error():
     model = SceneVQVAE(VQVAEConfig.tiny())
     with pytest.raises(ValueError, match="labels of shape"):
         model.encode(torch.zeros(1, 200, 200, 16, dtype=torch.long))
+
+
+def test_quantize_distances_stay_fp32_under_bf16_autocast():
+    # z.e0 = 10000 and z.e1 = 10000.2 round to the same bf16 value; only fp32 picks e1.
+    cfg = VQVAEConfig(grid_xyz=(8, 8, 2), base_channels=8, norm_groups=4, latent_dim=2, codebook_size=2)
+    model = SceneVQVAE(cfg)
+    with torch.no_grad():
+        model.quantizer.codebook.weight.copy_(torch.tensor([[100.0, 0.0], [100.0, 0.5]]))
+    z = torch.tensor([100.0, 0.4]).view(1, 2, 1, 1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        _, _, idx = model.quantize(z)
+    assert idx.item() == 1
+
+
+def test_codebook_perplexity_counts_codes_in_use():
+    one_code = torch.zeros(2, 3, 3, dtype=torch.long)
+    four_codes = torch.arange(4).view(1, 2, 2)
+    assert codebook_perplexity(one_code, 8).item() == pytest.approx(1.0)
+    assert codebook_perplexity(four_codes, 8).item() == pytest.approx(4.0)

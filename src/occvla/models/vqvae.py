@@ -25,7 +25,15 @@ from occvla.models.outputs import LossOutput
 from occvla.models.vqvae_blocks import Downsample, Level, MidBlock, Upsample, group_norm
 from occvla.models.vqvae_config import TINY_GRID_XYZ, VQVAEConfig
 
-__all__ = ["TINY_GRID_XYZ", "SceneDecoder", "SceneEncoder", "SceneVQVAE", "VQVAEConfig", "VectorQuantizer"]
+__all__ = [
+    "TINY_GRID_XYZ",
+    "SceneDecoder",
+    "SceneEncoder",
+    "SceneVQVAE",
+    "VQVAEConfig",
+    "VectorQuantizer",
+    "codebook_perplexity",
+]
 
 
 def fold_height(emb_BXYZE: torch.Tensor) -> torch.Tensor:
@@ -126,20 +134,30 @@ class VectorQuantizer(nn.Module):
 
     def forward(self, z_BFxy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         b, f, x, y = z_BFxy.shape
-        # Distances in fp32: under bf16 autocast near-ties would pick codes at random.
-        z_NF = z_BFxy.permute(0, 2, 3, 1).reshape(-1, f).float()
-        codes_KF = self.codebook.weight.float()
-        dist_NK = z_NF.pow(2).sum(1, keepdim=True) - 2.0 * z_NF @ codes_KF.T + codes_KF.pow(2).sum(1)
-        idx_N = dist_NK.argmin(dim=1)
-        zq_NF = codes_KF[idx_N]
-        vq_loss = F.mse_loss(zq_NF, z_NF.detach()) + self.beta * F.mse_loss(z_NF, zq_NF.detach())
-        zq_NF = z_NF + (zq_NF - z_NF).detach()  # straight-through: decoder grads go to the encoder
+        # fp32 with autocast off: autocast would run the distance matmul in bf16, whose 8-bit
+        # mantissa cannot separate nearby codes (|z|^2 - 2 z.e + |e|^2 cancels catastrophically).
+        with torch.autocast(device_type=z_BFxy.device.type, enabled=False):
+            z_NF = z_BFxy.permute(0, 2, 3, 1).reshape(-1, f).float()
+            codes_KF = self.codebook.weight.float()
+            dist_NK = z_NF.pow(2).sum(1, keepdim=True) - 2.0 * z_NF @ codes_KF.T + codes_KF.pow(2).sum(1)
+            idx_N = dist_NK.argmin(dim=1)
+            zq_NF = codes_KF[idx_N]
+            vq_loss = F.mse_loss(zq_NF, z_NF.detach()) + self.beta * F.mse_loss(z_NF, zq_NF.detach())
+            zq_NF = z_NF + (zq_NF - z_NF).detach()  # straight-through: decoder grads reach the encoder
         zq_BFxy = zq_NF.reshape(b, x, y, f).permute(0, 3, 1, 2).to(z_BFxy.dtype)
         return zq_BFxy, vq_loss, idx_N.reshape(b, x, y)
 
     def lookup(self, idx_Bxy: torch.Tensor) -> torch.Tensor:
         """Codebook indices (B, x, y) -> quantised latent (B, F, x, y)."""
         return self.codebook(idx_Bxy).permute(0, 3, 1, 2)
+
+
+def codebook_perplexity(idx_Bxy: torch.Tensor, codebook_size: int) -> torch.Tensor:
+    """exp(entropy) of the code histogram: the effective number of codes in use (1 = collapsed,
+    codebook_size = uniform). A training diagnostic; float32 scalar, no host sync."""
+    counts_K = torch.bincount(idx_Bxy.reshape(-1), minlength=codebook_size).float()
+    probs_K = counts_K / counts_K.sum().clamp_min(1.0)
+    return torch.exp(-(probs_K * torch.log(probs_K.clamp_min(1e-12))).sum())
 
 
 class SceneVQVAE(nn.Module):

@@ -62,12 +62,12 @@ class VQVAEConfig:
                 f"VQVAEConfig.grid_xyz X and Y must be divisible by the downsample factor {factor} "
                 f"(2^(len(channel_mults)-1)), got {self.grid_xyz!r}"
             )
-        for ch in (*self.level_channels, self.in_channels, self.latent_dim):
-            if ch % self.norm_groups:
-                raise ValueError(
-                    f"VQVAEConfig.norm_groups={self.norm_groups} must divide every channel count "
-                    f"(levels {self.level_channels}, input {self.in_channels}, latent {self.latent_dim})"
-                )
+        # Only the levels' features are group-normalised (the input and the latent are conv'd).
+        if any(ch % self.norm_groups for ch in self.level_channels):
+            raise ValueError(
+                f"VQVAEConfig.norm_groups={self.norm_groups} must divide every level's channel count "
+                f"{self.level_channels}"
+            )
         for name in ("beta", "ce_weight", "lovasz_weight", "vq_weight"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or value < 0:
