@@ -1,0 +1,168 @@
+"""Deterministic meta-action labeller: a trajectory's geometry -> (velocity, direction).
+
+Pure functions on ego-frame waypoints (x forward, y left, metres, key frames 0.5 s apart). `prepare`
+calls `label_future_meta_action` for the frame's meta action (the next 3 s) and
+`label_past_meta_action` for the CoT's history (the past 2 s only, never the future).
+
+How the direction is read (every threshold is a `LabellerConfig` field, measured against the
+synthetic world's true intent, `tests/data/test_labeller.py`):
+  1. stop       — the path is shorter than `stop_distance_m`;
+  2. turn       — the heading at the window's end differs from its start by >= `turn_heading_deg`;
+  3. lane change — the lateral displacement across the road is >= `lane_change_offset_m`.
+The road direction for 3. is not the ego's heading when the window starts or ends inside a lane
+change (the ego is tilted by ~5-30 deg there, and 30 m ahead a 10 deg tilt already reads as 5 m
+of "lateral offset"). A lane change is an S-curve between parallel lanes, so in the road frame all
+its headings have one sign and one end of a 3 s window is aligned with the road (a lane change
+takes less than the window). The labeller therefore tries both end headings as the road direction,
+keeps those under which the headings never change sign, and of those takes the smaller
+displacement (the other is inflated by the tilt). With `lanes`, the nearest lane's direction is
+the road direction instead.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from occvla.constants import KEYFRAME_DT_S
+from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+
+
+@dataclass(frozen=True)
+class LabellerConfig:
+    # Velocity: mean acceleration over the window, estimated as (speed over the last step - speed
+    # over the first step) / elapsed time. Related work thresholds acceleration over the future;
+    # these values sit halfway between "2 of 6 steps" and "3 of 6 steps" spent accelerating at
+    # 1.0 m/s^2 / braking at 1.5 m/s^2, the synthetic ego's magnitudes (majority = intent).
+    accelerate_mps2: float = 0.45
+    decelerate_mps2: float = 0.67
+    # Turn: related work uses a 20 deg heading change; the synthetic world's truth is "the window
+    # holds the turn's midpoint", i.e. >= half of a 90 deg turn, so the measured best is ~45 deg.
+    turn_heading_deg: float = 40.0
+    # Lane change: related work uses 1.5-2 m of lateral offset; one lane is 3.5 m and the truth is
+    # "the lane boundary (half a lane) is crossed inside the window".
+    lane_change_offset_m: float = 1.75
+    # Stop: "barely moves" over the window.
+    stop_distance_m: float = 1.0
+    # Headings within this of the road direction count as aligned (chord noise).
+    aligned_tolerance_deg: float = 1.5
+    dt_s: float = KEYFRAME_DT_S
+
+    def __post_init__(self) -> None:
+        for name in ("accelerate_mps2", "decelerate_mps2", "turn_heading_deg", "lane_change_offset_m",
+                     "stop_distance_m", "aligned_tolerance_deg", "dt_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"LabellerConfig.{name} must be a finite number > 0, got {value!r}")
+        if self.turn_heading_deg >= 180:
+            raise ValueError(f"LabellerConfig.turn_heading_deg must be < 180, got {self.turn_heading_deg}")
+
+
+def _check_path(name: str, xy: np.ndarray, min_points: int) -> np.ndarray:
+    arr = np.asarray(xy, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < min_points:
+        raise ValueError(f"{name} must have shape (T >= {min_points}, 2), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} holds non-finite values: {arr.tolist()}")
+    return arr
+
+
+def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float | None,
+           road_heading: float | None, cfg: LabellerConfig, window_steps: int) -> MetaAction:
+    """Core labeller on a path of P points (P - 1 steps of dt). Headings are known exactly at
+    the end where the ego frame sits; the other end's heading comes from its last chord."""
+    seg = np.diff(path_P2, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    travelled = float(seg_len.sum())
+    scale = window_steps / (len(path_P2) - 1)  # thresholds are stated for the 3 s window
+
+    # velocity
+    speed_first, speed_last = seg_len[0] / cfg.dt_s, seg_len[-1] / cfg.dt_s
+    accel = (speed_last - speed_first) / (cfg.dt_s * (len(seg) - 1))
+    if accel >= cfg.accelerate_mps2:
+        velocity = VelocityAction.ACCELERATE
+    elif accel <= -cfg.decelerate_mps2:
+        velocity = VelocityAction.DECELERATE
+    else:
+        velocity = VelocityAction.MAINTAIN_SPEED
+
+    if travelled < cfg.stop_distance_m / scale:
+        return MetaAction(velocity, DirectionAction.STOP)
+    moving = seg_len > 1e-3
+    headings = np.arctan2(seg[:, 1], seg[:, 0])
+    headings = headings[moving]
+    h_start = start_heading if start_heading is not None else float(headings[0])
+    h_end = end_heading if end_heading is not None else float(headings[-1])
+    turn = float(_wrap(h_end - h_start))
+    if abs(turn) >= math.radians(cfg.turn_heading_deg) * scale:
+        return MetaAction(velocity, DirectionAction.TURN_LEFT if turn > 0 else DirectionAction.TURN_RIGHT)
+
+    displacement = path_P2[-1] - path_P2[0]
+
+    def lateral(theta: float) -> float:
+        return float(-math.sin(theta) * displacement[0] + math.cos(theta) * displacement[1])
+
+    if road_heading is not None:
+        offset = lateral(road_heading)
+    else:
+        tol = math.radians(cfg.aligned_tolerance_deg)
+        candidates = []
+        for theta in (h_start, h_end):
+            rel = _wrap(np.concatenate([headings, [h_start, h_end]]) - theta)
+            if np.all(rel >= -tol) or np.all(rel <= tol):
+                candidates.append(lateral(theta))
+        if not candidates:
+            candidates = [lateral(h_start), lateral(h_end)]
+        offset = min(candidates, key=abs)
+    if abs(offset) >= cfg.lane_change_offset_m:
+        return MetaAction(velocity, DirectionAction.CHANGE_LANE_LEFT if offset > 0 else DirectionAction.CHANGE_LANE_RIGHT)
+    return MetaAction(velocity, DirectionAction.GO_STRAIGHT)
+
+
+def _road_heading(lanes, origin_xy: np.ndarray) -> float | None:
+    """Direction of the lane centreline nearest to `origin_xy` (ego frame), or None."""
+    best, best_d = None, math.inf
+    for lane in lanes or ():
+        pts = np.asarray(lane["centerline_xy"], dtype=np.float64)
+        for a, b in zip(pts[:-1], pts[1:], strict=False):
+            ab = b - a
+            t = float(np.clip(np.dot(origin_xy - a, ab) / max(np.dot(ab, ab), 1e-9), 0, 1))
+            d = float(np.linalg.norm(origin_xy - (a + t * ab)))
+            if d < best_d:
+                best, best_d = math.atan2(ab[1], ab[0]), d
+    return best
+
+
+FUTURE_WINDOW_STEPS = 6
+
+
+def label_future_meta_action(future_xy_T2: np.ndarray, velocity_xy: np.ndarray, config: LabellerConfig,
+                             lanes: list[dict] | None = None) -> MetaAction:
+    """Meta action over the future waypoints (T x 2, current ego frame; T = 6 for 3 s).
+
+    `velocity_xy` (current velocity, ego frame) is checked but the speeds come from the waypoints,
+    which cover exactly the window being labelled. `lanes`: optional lane dicts (synth_lanes.json
+    form) with `centerline_xy` in the current ego frame; the lane nearest the ego sets the road
+    direction for lane changes.
+    """
+    future = _check_path("future_xy_T2", future_xy_T2, 2)
+    _check_path("velocity_xy", np.asarray(velocity_xy, dtype=np.float64).reshape(1, 2), 1)
+    path = np.vstack([np.zeros((1, 2)), future])
+    road = _road_heading(lanes, np.zeros(2)) if lanes else None
+    return _label(path, 0.0, None, road, config, FUTURE_WINDOW_STEPS)
+
+
+def label_past_meta_action(history_xy_T2: np.ndarray, velocity_xy: np.ndarray, config: LabellerConfig) -> MetaAction:
+    """Meta action the ego executed over the past (history T x 2 oldest first, current ego frame,
+    T = 4 for 2 s, the current position being the origin). Uses no future information; the
+    thresholds are scaled to the shorter window."""
+    history = _check_path("history_xy_T2", history_xy_T2, 2)
+    _check_path("velocity_xy", np.asarray(velocity_xy, dtype=np.float64).reshape(1, 2), 1)
+    path = np.vstack([history, np.zeros((1, 2))])
+    return _label(path, None, 0.0, None, config, FUTURE_WINDOW_STEPS)

@@ -1,0 +1,352 @@
+"""The ego vehicle: a rule policy on 3D geometry -> a meta action -> a kinematic path.
+
+Every key-frame step (0.5 s) the policy looks at distances and speeds around it — the lead
+object in its lane (near, slow, or static = a blocked lane), free adjacent lanes, pedestrians on
+the crosswalk ahead, its route at the intersection (given by the painted arrow of the lane it has
+to be in) — and picks a longitudinal mode (accelerate / maintain / decelerate with fixed
+magnitudes, held for a minimum time) and a lateral manoeuvre (keep lane, change lane, turn).
+The path is a lane centreline, a cosine lane-change curve laid out in space, or a circular turn
+arc; speed is integrated with constant acceleration inside each step.
+
+The world's ground-truth intent for key frame t is read from what the ego then executes over
+[t, t + 3 s] (`intent_at`), never from the trajectory's shape: a turn if the window contains the
+turn arc's midpoint, a lane change if it contains the lane-boundary crossing, stop if the ego
+stands still for most of the window; velocity is the majority longitudinal mode.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from occvla.constants import EGO_LENGTH_M, FUTURE_STEPS, KEYFRAME_DT_S
+from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.sim.agents import LANE_HALF_CORRIDOR_M, Agent, Motion, advance
+from occvla.sim.world import CROSSWALK_HALF_WIDTH_M, LANE_WIDTH_M, Layout, Turn
+
+# Longitudinal modes: one magnitude each, so "how many steps of the window" maps to a net speed
+# change the labeller can threshold (see labeller.py).
+ACCEL_MPS2 = 1.0
+DECEL_MPS2 = 1.5
+EMERGENCY_DECEL_MPS2 = 4.0  # only when the comfortable magnitude cannot stop in time
+MIN_MODE_HOLD_STEPS = 4  # 2 s: a chosen mode is kept unless safety needs braking
+SPEED_TOLERANCE_MPS = 0.5
+TURN_SPEED_MPS = 5.0
+FOLLOW_GAP_BASE_M = 5.0
+FOLLOW_HEADWAY_S = 1.5
+FOLLOW_GAP_SLACK_M = 8.0
+STOP_MARGIN_M = 4.0  # stop this far before an obstacle / crosswalk edge
+# Lane changes
+LC_DURATION_S = 2.5  # laid out as a path of length v * duration, so braking slows it down too
+LC_MIN_LENGTH_M = 12.0
+LC_MIN_SPEED_MPS = 4.0
+LC_COOLDOWN_STEPS = 12  # 6 s between lane changes so one window never holds two
+LC_LOOK_BEHIND_M = 15.0
+LC_LOOK_AHEAD_M = 30.0
+LC_STATIC_LOOK_AHEAD_M = 60.0
+BLOCKER_REACT_M = 45.0
+SLOW_LEAD_MARGIN_MPS = 3.0
+SLOW_LEAD_REACT_M = 30.0
+ROUTE_LC_DEADLINE_M = 25.0  # lane changes must end this far before the intersection
+ROUTE_COMMIT_M = 150.0  # within this distance of the intersection the ego keeps its route lane
+# Turn arcs
+RIGHT_TURN_RADIUS_M = 7.0
+LEFT_TURN_MIN_RADIUS_M = 9.0
+# Ground-truth intent
+STOP_MIN_STEPS = 4  # "stop": at rest for at least 2 s of the 3 s window
+# Pedestrians on the crosswalk block the ego's half of the road until they have passed this y.
+PED_CLEAR_Y_M = 1.0
+
+
+@dataclass
+class LaneChange:
+    x_start: float
+    length: float
+    y_from: float
+    y_to: float
+
+    def offset(self, x: float) -> tuple[float, float]:
+        """(y, yaw) on the lane-change curve at x."""
+        u = min(max((x - self.x_start) / self.length, 0.0), 1.0)
+        dy = self.y_to - self.y_from
+        y = self.y_from + dy * (1 - math.cos(math.pi * u)) / 2
+        slope = dy * math.pi / (2 * self.length) * math.sin(math.pi * u)
+        return y, math.atan(slope)
+
+    @property
+    def x_mid(self) -> float:
+        return self.x_start + self.length / 2
+
+
+@dataclass
+class StepLog:
+    accel: float
+    stopped: bool  # at rest over the whole step
+    lane_cross: DirectionAction | None  # a lane boundary was crossed during this step
+    turn_mid: DirectionAction | None  # the turn arc's midpoint was passed during this step
+
+
+@dataclass
+class Ego:
+    layout: Layout
+    lane: int
+    v: float
+    v_des: float
+    route: Turn
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    phase: str = "main"  # main -> arc -> cross
+    lc: LaneChange | None = None
+    lc_cooldown: int = 0
+    mode: int = 0  # -1 / 0 / +1
+    mode_hold: int = 0
+    arc_len: float = 0.0  # distance travelled on the arc
+    cross_len: float = 0.0  # distance travelled on the crossing road
+    log: list[StepLog] = field(default_factory=list)
+    poses: list[tuple[float, float, float]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.y = self.layout.forward_lane_y(self.lane)
+        self.poses.append((self.x, self.y, self.yaw))
+
+    # --- geometry of the planned turn ----------------------------------------------------------
+    def _arc(self) -> tuple[float, float, float] | None:
+        """(arc start x, radius, side +1 left / -1 right) of the route's turn, if any."""
+        lay = self.layout
+        if lay.intersection_x is None or self.route not in (Turn.LEFT, Turn.RIGHT):
+            return None
+        if lay.lane_turns[self.lane] != self.route or self.lc is not None:
+            return None
+        y0 = lay.forward_lane_y(self.lane)
+        if self.route == Turn.RIGHT:
+            radius = RIGHT_TURN_RADIUS_M
+            return lay.intersection_x - 0.5 * LANE_WIDTH_M - radius, radius, -1.0
+        radius = max(LEFT_TURN_MIN_RADIUS_M, lay.road_left_y - y0 + 1.5)
+        return lay.intersection_x + 0.5 * LANE_WIDTH_M - radius, radius, 1.0
+
+    def as_obstacle(self) -> tuple[float, float, float, float]:
+        return (self.x, self.y, EGO_LENGTH_M, self.v)
+
+    # --- perception ------------------------------------------------------------------------------
+    def _lead(self, lane_y: float, agents: list[Agent]) -> tuple[float | None, float, bool]:
+        """(gap, speed, static) of the nearest object ahead in the lane at y = lane_y."""
+        best = (None, 0.0, False)
+        for a in agents:
+            if a.motion == Motion.SIDEWALK or (a.motion == Motion.LANE and (a.axis != 0 or a.direction < 0)):
+                continue
+            if abs(a.y - lane_y) > LANE_HALF_CORRIDOR_M:
+                continue
+            ahead = a.x - self.x
+            if ahead <= 0:
+                continue
+            gap = ahead - EGO_LENGTH_M / 2 - a.length / 2
+            if best[0] is None or gap < best[0]:
+                best = (gap, a.v, a.motion == Motion.PARKED)
+        return best
+
+    def _lane_free(self, lane: int, agents: list[Agent]) -> bool:
+        lane_y = self.layout.forward_lane_y(lane)
+        for a in agents:
+            if a.motion == Motion.SIDEWALK or abs(a.y - lane_y) > LANE_HALF_CORRIDOR_M:
+                continue
+            rel = a.x - self.x
+            reach = LC_STATIC_LOOK_AHEAD_M if a.motion == Motion.PARKED else LC_LOOK_AHEAD_M
+            if -LC_LOOK_BEHIND_M <= rel <= reach:
+                return False
+        return True
+
+    def _crosswalk_blocked(self, agents: list[Agent]) -> bool:
+        lay = self.layout
+        if self.x + EGO_LENGTH_M / 2 > lay.crosswalk_x - CROSSWALK_HALF_WIDTH_M:
+            return False  # already on or past it
+        for a in agents:
+            if a.motion != Motion.CROSSING or not a.started:
+                continue
+            heading_right = a.cross_to_y < a.y
+            if heading_right and a.y > lay.road_right_y - 0.5:
+                return True
+            if not heading_right and a.y < PED_CLEAR_Y_M:
+                return True
+        return False
+
+    # --- policy --------------------------------------------------------------------------------
+    def _maybe_change_lane(self, agents: list[Agent]) -> None:
+        lay = self.layout
+        if self.phase != "main" or self.lc is not None or self.lc_cooldown > 0 or self.v < LC_MIN_SPEED_MPS:
+            return
+        length = max(self.v * LC_DURATION_S, LC_MIN_LENGTH_M)
+        to_entry = None if lay.intersection_x is None else lay.intersection_entry_x() - self.x
+        if to_entry is not None and to_entry >= 0 and to_entry < length + ROUTE_LC_DEADLINE_M:
+            return
+        target = None
+        route_lane = None
+        if to_entry is not None and to_entry > 0 and self.route != Turn.NONE:
+            matches = [i for i, t in enumerate(lay.lane_turns) if t == self.route]
+            route_lane = min(matches, key=lambda i: abs(i - self.lane)) if matches else None
+        gap, v_lead, static = self._lead(lay.forward_lane_y(self.lane), agents)
+        blocked = gap is not None and static and gap < BLOCKER_REACT_M
+        slow = gap is not None and not static and gap < SLOW_LEAD_REACT_M and v_lead < self.v_des - SLOW_LEAD_MARGIN_MPS
+        if route_lane is not None and route_lane != self.lane and not blocked:
+            step = 1 if route_lane > self.lane else -1
+            target = self.lane + step
+        elif blocked or slow:
+            committed = route_lane is not None and to_entry is not None and to_entry < ROUTE_COMMIT_M
+            for cand in (self.lane - 1, self.lane + 1):  # prefer passing on the left
+                if 0 <= cand < lay.n_forward and not (committed and not blocked and cand != route_lane):
+                    if self._lane_free(cand, agents):
+                        target = cand
+                        break
+        if target is None or not self._lane_free(target, agents):
+            return
+        self.lc = LaneChange(self.x, length, lay.forward_lane_y(self.lane), lay.forward_lane_y(target))
+        self._lc_target = target
+
+    def _stop_distance(self, agents: list[Agent]) -> float | None:
+        """Distance to the nearest point the ego must stop before, if any."""
+        lay = self.layout
+        stops = []
+        if self.phase == "main":
+            lanes_y = [self.y] if self.lc is None else [self.lc.y_from, self.lc.y_to]
+            for lane_y in lanes_y:
+                gap, v_lead, static = self._lead(lane_y, agents)
+                if gap is not None and (static or v_lead < 0.3):
+                    stops.append(gap - STOP_MARGIN_M)
+            if self._crosswalk_blocked(agents):
+                stops.append(lay.crosswalk_x - CROSSWALK_HALF_WIDTH_M - EGO_LENGTH_M / 2 - self.x - STOP_MARGIN_M / 2)
+        return min(stops) if stops else None
+
+    def _choose_accel(self, agents: list[Agent]) -> float:
+        v_target = self.v_des
+        arc = self._arc()
+        if self.phase == "arc" or (arc is not None and self.phase == "main"):
+            to_arc = 0.0 if self.phase == "arc" else arc[0] - self.x
+            if self.phase == "arc" or to_arc <= (self.v**2 - TURN_SPEED_MPS**2) / (2 * DECEL_MPS2) + self.v * 2 * KEYFRAME_DT_S:
+                v_target = TURN_SPEED_MPS
+        wanted = 0
+        safety = False
+        stop = self._stop_distance(agents)
+        if stop is not None:
+            if stop <= 0.5 and self.v < 0.1:
+                return self._set_mode(0, safety=True, accel=0.0)
+            needed = self.v**2 / (2 * max(stop, 0.5))
+            if needed >= DECEL_MPS2 * 0.8 or stop < self.v * 2 * KEYFRAME_DT_S:
+                accel = DECEL_MPS2 if needed <= DECEL_MPS2 * 1.05 else min(EMERGENCY_DECEL_MPS2, needed * 1.1)
+                return self._set_mode(-1, safety=True, accel=-accel)
+            v_target = min(v_target, self.v)  # hold speed until braking is due
+        if self.phase == "main":
+            lane_y = self.y if self.lc is None else self.lc.y_to
+            gap, v_lead, _ = self._lead(lane_y, agents)
+            if gap is not None:
+                desired = FOLLOW_GAP_BASE_M + FOLLOW_HEADWAY_S * self.v
+                if gap < desired and self.v > v_lead - 0.3:
+                    wanted, safety = -1, True
+                elif gap < desired + FOLLOW_GAP_SLACK_M:
+                    v_target = min(v_target, max(v_lead, 0.0))
+        if wanted == 0:
+            if self.v + ACCEL_MPS2 * KEYFRAME_DT_S <= v_target + SPEED_TOLERANCE_MPS / 2:
+                wanted = 1
+            elif self.v - DECEL_MPS2 * KEYFRAME_DT_S >= v_target - SPEED_TOLERANCE_MPS:
+                wanted = -1
+        accel = {1: ACCEL_MPS2, 0: 0.0, -1: -DECEL_MPS2}
+        mode = self._set_mode(wanted, safety=safety, accel=None)
+        if mode == 1 and self.v + ACCEL_MPS2 * KEYFRAME_DT_S > v_target + SPEED_TOLERANCE_MPS:
+            mode = self._set_mode(0, safety=True, accel=None)  # never overshoot the target a lot
+        return accel[mode]
+
+    def _set_mode(self, wanted: int, safety: bool, accel: float | None):
+        """Apply hysteresis; returns the acceleration when `accel` is given, else the mode."""
+        if wanted != self.mode and (safety or self.mode_hold <= 0):
+            self.mode = wanted
+            self.mode_hold = MIN_MODE_HOLD_STEPS
+        if accel is not None:
+            self.mode = wanted
+            return accel
+        return self.mode
+
+    # --- integration ---------------------------------------------------------------------------
+    def step(self, agents: list[Agent]) -> None:
+        self._maybe_change_lane(agents)
+        a = self._choose_accel(agents)
+        if self.v <= 0.0 and a < 0:
+            a = 0.0
+        self.mode_hold -= 1
+        self.lc_cooldown = max(0, self.lc_cooldown - 1)
+        dist, v_new = advance(self.v, a, KEYFRAME_DT_S)
+        stopped = self.v <= 0.0 and v_new <= 0.0
+        lane_cross = turn_mid = None
+        arc = self._arc()
+        if self.phase == "main":
+            x_new = self.x + dist
+            if self.lc is not None and self.x < self.lc.x_mid <= x_new:
+                lane_cross = DirectionAction.CHANGE_LANE_LEFT if self.lc.y_to > self.lc.y_from else DirectionAction.CHANGE_LANE_RIGHT
+            if arc is not None and x_new >= arc[0]:
+                self.phase = "arc"
+                self._arc_params = arc
+                self._arc_y0 = self.y
+                self.arc_len = x_new - arc[0]
+                self.x = arc[0]
+            else:
+                self.x = x_new
+                if self.lc is not None:
+                    self.y, self.yaw = self.lc.offset(self.x)
+                    if self.x >= self.lc.x_start + self.lc.length:
+                        self.lane, self.lc = self._lc_target, None
+                        self.y, self.yaw = self.layout.forward_lane_y(self.lane), 0.0
+                        self.lc_cooldown = LC_COOLDOWN_STEPS
+        else:
+            if self.phase == "arc":
+                self.arc_len += dist
+            else:
+                self.cross_len += dist
+        if self.phase in ("arc", "cross"):
+            cx, radius, side = self._arc_params
+            quarter = radius * math.pi / 2
+            before = self.arc_len - dist if self.phase == "arc" else quarter + self.cross_len - dist
+            if self.phase == "arc" and self.arc_len >= quarter:
+                self.phase = "cross"
+                self.cross_len = self.arc_len - quarter
+            travelled = self.arc_len if self.phase == "arc" else quarter + self.cross_len
+            if before < quarter / 2 <= travelled:
+                turn_mid = DirectionAction.TURN_LEFT if side > 0 else DirectionAction.TURN_RIGHT
+            if self.phase == "arc":
+                theta = self.arc_len / radius
+                self.x = cx + radius * math.sin(theta)
+                self.y = self._arc_y0 + side * radius * (1 - math.cos(theta))
+                self.yaw = side * theta
+            else:
+                self.x = cx + radius
+                self.y = self._arc_y0 + side * (radius + self.cross_len)
+                self.yaw = side * math.pi / 2
+        self.v = v_new
+        self.log.append(StepLog(a, stopped, lane_cross, turn_mid))
+        self.poses.append((self.x, self.y, self.yaw))
+
+
+def intent_at(log: list[StepLog], frame: int) -> MetaAction:
+    """Ground-truth meta action of key frame `frame`: what the ego executes over the next 3 s."""
+    window = log[frame : frame + FUTURE_STEPS]
+    assert len(window) == FUTURE_STEPS, "simulate FUTURE_STEPS extra steps past the last frame"
+    direction = DirectionAction.GO_STRAIGHT
+    turns = [s.turn_mid for s in window if s.turn_mid is not None]
+    crosses = [s.lane_cross for s in window if s.lane_cross is not None]
+    if turns:
+        direction = turns[0]
+    elif crosses:
+        direction = crosses[0]
+    elif sum(s.stopped for s in window) >= STOP_MIN_STEPS:
+        direction = DirectionAction.STOP
+    n_acc = sum(s.accel > 0 for s in window)
+    n_dec = sum(s.accel < 0 for s in window)
+    n_keep = FUTURE_STEPS - n_acc - n_dec
+    # Majority of the window's steps; a tie with "maintain" goes to the manoeuvre in progress.
+    if n_acc > n_dec and n_acc >= n_keep:
+        velocity = VelocityAction.ACCELERATE
+    elif n_dec > n_acc and n_dec >= n_keep:
+        velocity = VelocityAction.DECELERATE
+    elif n_acc == n_dec and n_acc >= n_keep:
+        net = sum(s.accel for s in window)
+        velocity = VelocityAction.ACCELERATE if net > 0 else VelocityAction.DECELERATE
+    else:
+        velocity = VelocityAction.MAINTAIN_SPEED
+    return MetaAction(velocity, direction)

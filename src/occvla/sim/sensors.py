@@ -1,0 +1,180 @@
+"""Camera images, lidar points and the Occ3D visibility masks of one voxelised frame.
+
+Everything that depends only on the rig (ray paths, where every voxel centre projects in every
+camera and in the lidar's beam/azimuth image) is precomputed once per image size. Per frame:
+cast the rays (first occupied voxel), shade, and depth-test voxel centres against the per-pixel
+hit depth — a voxel is camera-visible if its centre lies in front of the first surface on its
+pixel's line of sight, or it is that surface. This is dense at any image size (it is not limited
+to the voxels the training-size rays happen to cross).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from occvla.constants import NUM_OCC_CLASSES, OCC_GRID_SHAPE, OCC_VOXEL_SIZE_M
+from occvla.sim.occupancy import XC, YC, ZC, ego_to_global_xy
+from occvla.sim.raycast import NUM_VOXELS, RayPaths, flat_with_sentinel
+from occvla.sim.rig import (
+    LIDAR_AZIMUTH_BINS,
+    LIDAR_BEAMS,
+    LIDAR_ELEVATION_DEG,
+    Camera,
+    camera_rays,
+    lidar_rays,
+    make_rig,
+)
+from occvla.sim.world import DRIVEABLE, GROUND_TOP_Z, MARK_WHITE, MARK_YELLOW, Layout
+
+# Class colours (RGB) for rendering; index = Occ3D class id.
+PALETTE = np.array(
+    [
+        (120, 120, 120), (255, 120, 50), (255, 150, 200), (235, 215, 30), (40, 110, 220), (0, 200, 200),
+        (200, 60, 160), (230, 30, 30), (255, 160, 0), (135, 60, 0), (150, 60, 210), (72, 72, 78),
+        (139, 130, 120), (165, 160, 170), (105, 145, 60), (196, 176, 150), (30, 115, 35), (0, 0, 0),
+    ],
+    dtype=np.float32,
+)
+assert len(PALETTE) == NUM_OCC_CLASSES
+MARK_COLOURS = {MARK_WHITE: (235, 235, 235), MARK_YELLOW: (230, 195, 40)}
+SKY_TOP, SKY_HORIZON = np.array((90, 140, 215), np.float32), np.array((200, 220, 240), np.float32)
+HAZE = np.array((190, 200, 210), np.float32)
+HAZE_DISTANCE_M = 90.0
+FACE_SHADE = np.array([0.82, 0.68, 1.0], np.float32)  # entry face along x / y / z (tops are lit)
+SURFACE_TOLERANCE_M = 0.5 * OCC_VOXEL_SIZE_M * math.sqrt(3)  # centre of a surface voxel behind its entry point
+LIDAR_POINT_STRIDE = 4  # the written point cloud keeps every 4th beam and azimuth (file size)
+LIDAR_INTENSITY = np.linspace(10, 100, NUM_OCC_CLASSES).astype(np.float32)
+
+_CENTRES_N3 = np.stack(np.meshgrid(XC, YC, ZC, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+@dataclass
+class _Projection:
+    voxel: np.ndarray  # int32 voxel ids inside the view
+    pixel: np.ndarray  # int32 pixel / bin id of each
+    dist: np.ndarray  # float32 distance from the sensor origin
+
+
+def _project_camera(cam: Camera) -> _Projection:
+    rel = _CENTRES_N3 - np.asarray(cam.translation)
+    pc = rel @ cam.rotation_ego_from_cam  # into the optical frame (R^T x)
+    z = pc[:, 2]
+    front = z > 0.05
+    uvw = pc[front] @ cam.intrinsic.T
+    u = np.floor(uvw[:, 0] / uvw[:, 2]).astype(np.int64)
+    v = np.floor(uvw[:, 1] / uvw[:, 2]).astype(np.int64)
+    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    vox = np.nonzero(front)[0][ok]
+    return _Projection(vox.astype(np.int32), (v[ok] * cam.width + u[ok]).astype(np.int32),
+                       np.linalg.norm(rel[vox], axis=1).astype(np.float32))
+
+
+def _project_lidar(origin: np.ndarray) -> _Projection:
+    rel = _CENTRES_N3 - origin
+    dist = np.linalg.norm(rel, axis=1)
+    elev = np.degrees(np.arcsin(rel[:, 2] / np.maximum(dist, 1e-6)))
+    e0, e1 = LIDAR_ELEVATION_DEG
+    beam = np.rint((elev - e0) / (e1 - e0) * (LIDAR_BEAMS - 1)).astype(np.int64)
+    az = np.arctan2(rel[:, 1], rel[:, 0])
+    abin = np.floor((az + np.pi) / (2 * np.pi) * LIDAR_AZIMUTH_BINS).astype(np.int64) % LIDAR_AZIMUTH_BINS
+    ok = (beam >= 0) & (beam < LIDAR_BEAMS)
+    vox = np.nonzero(ok)[0]
+    return _Projection(vox.astype(np.int32), (beam[ok] * LIDAR_AZIMUTH_BINS + abin[ok]).astype(np.int32),
+                       dist[ok].astype(np.float32))
+
+
+@dataclass
+class FrameObservation:
+    images: list[np.ndarray]  # per camera (H, W, 3) uint8
+    mask_camera: np.ndarray  # uint8 (X, Y, Z)
+    mask_lidar: np.ndarray  # uint8 (X, Y, Z)
+    lidar_points_N5: np.ndarray  # float32 x, y, z (lidar frame), intensity, ring
+    lidar_hit_voxels: np.ndarray  # int64 voxel of every full-resolution lidar return
+
+
+class SensorModel:
+    def __init__(self, image_size: int) -> None:
+        self.rig = make_rig(image_size)
+        origins, dirs = [], []
+        for cam in self.rig:
+            o, d = camera_rays(cam)
+            origins.append(np.broadcast_to(o, d.shape))
+            dirs.append(d)
+        self.pixels_per_cam = image_size * image_size
+        self.cam_paths = RayPaths.build(np.concatenate(origins), np.concatenate(dirs))
+        self.cam_proj = [_project_camera(cam) for cam in self.rig]
+        lo, ld, self.lidar_beam = lidar_rays()
+        self.lidar_origin = lo
+        self.lidar_paths = RayPaths.build(lo, ld)
+        self.lidar_proj = _project_lidar(lo)
+        d = self.cam_paths.dirs_R3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_ground = np.where(d[:, 2] < 0, (GROUND_TOP_Z - self.cam_paths.origins_R3[:, 2]) / d[:, 2], np.inf)
+        self.ground_t = t_ground
+        self.ground_xy_ego = self.cam_paths.origins_R3[:, :2] + d[:, :2] * np.where(np.isfinite(t_ground), t_ground, 0)[:, None]
+        elev = d[:, 2]
+        self.sky = SKY_HORIZON[None] + (SKY_TOP - SKY_HORIZON)[None] * np.clip(elev / 0.5, 0, 1)[:, None]
+        sub = np.zeros((LIDAR_BEAMS, LIDAR_AZIMUTH_BINS), dtype=bool)
+        sub[::LIDAR_POINT_STRIDE, ::LIDAR_POINT_STRIDE] = True
+        self.lidar_subsample = sub.ravel()
+
+    def observe(self, semantics_XYZ: np.ndarray, layout: Layout, ego_pose: tuple[float, float, float]) -> FrameObservation:
+        occ_flat = flat_with_sentinel(semantics_XYZ)
+        hits = self.cam_paths.cast(occ_flat)
+        images = self._shade(hits, occ_flat, layout, ego_pose)
+        mask_cam = np.zeros(NUM_VOXELS, dtype=bool)
+        for c, proj in enumerate(self.cam_proj):
+            depth = hits.depth_R[c * self.pixels_per_cam : (c + 1) * self.pixels_per_cam]
+            visible = proj.dist < depth[proj.pixel] + SURFACE_TOLERANCE_M
+            mask_cam[proj.voxel[visible]] = True
+        mask_cam[hits.voxel_R[hits.voxel_R >= 0]] = True
+        lid = self.lidar_paths.cast(occ_flat)
+        visible = self.lidar_proj.dist < lid.depth_R[self.lidar_proj.pixel] + SURFACE_TOLERANCE_M
+        mask_lidar = mask_cam.copy()
+        mask_lidar[self.lidar_proj.voxel[visible]] = True
+        mask_lidar[lid.voxel_R[lid.voxel_R >= 0]] = True
+        points = self._lidar_points(lid, occ_flat)
+        return FrameObservation(
+            images,
+            mask_cam.reshape(OCC_GRID_SHAPE).astype(np.uint8),
+            mask_lidar.reshape(OCC_GRID_SHAPE).astype(np.uint8),
+            points,
+            lid.voxel_R[lid.voxel_R >= 0],
+        )
+
+    def _lidar_points(self, lid, occ_flat: np.ndarray) -> np.ndarray:
+        keep = (lid.voxel_R >= 0) & self.lidar_subsample
+        d = self.lidar_paths.dirs_R3[keep]
+        xyz = d * (lid.depth_R[keep] + 0.02)[:, None]  # lidar frame: translation-only mount
+        inten = LIDAR_INTENSITY[occ_flat[lid.voxel_R[keep]]]
+        ring = self.lidar_beam[keep].astype(np.float32)
+        return np.column_stack([xyz.astype(np.float32), inten, ring]).astype(np.float32)
+
+    def _shade(self, hits, occ_flat: np.ndarray, layout: Layout, ego_pose) -> list[np.ndarray]:
+        n = len(hits.voxel_R)
+        cls = np.where(hits.voxel_R >= 0, occ_flat[np.maximum(hits.voxel_R, 0)], -1)
+        colour = np.zeros((n, 3), np.float32)
+        got = cls >= 0
+        colour[got] = PALETTE[cls[got]] * FACE_SHADE[hits.face_R[got]][:, None]
+        # road paint and the ground beyond the grid, from the analytic layout at the ray's ground point
+        ground_ray = np.isfinite(self.ground_t) & (~got | (cls == DRIVEABLE))
+        gx, gy = ego_to_global_xy(ego_pose, self.ground_xy_ego[ground_ray, 0], self.ground_xy_ego[ground_ray, 1])
+        mark = layout.marking(gx, gy)
+        idx = np.nonzero(ground_ray)[0]
+        beyond = ~got[idx]
+        if beyond.any():
+            colour[idx[beyond]] = PALETTE[layout.ground_class(gx[beyond], gy[beyond])]
+        for m, rgb in MARK_COLOURS.items():
+            sel = mark == m
+            colour[idx[sel]] = rgb
+        depth = np.where(got, hits.depth_R, np.where(np.isfinite(self.ground_t), self.ground_t, np.inf))
+        sky = ~got & ~np.isfinite(self.ground_t)
+        fog = (1.0 - np.exp(-np.where(np.isfinite(depth), depth, 0.0) / HAZE_DISTANCE_M))[:, None]
+        colour = colour * (1 - fog) + HAZE[None] * fog
+        colour[sky] = self.sky[sky]
+        rgb = np.clip(colour, 0, 255).astype(np.uint8)
+        size = self.rig[0].width
+        return [rgb[c * self.pixels_per_cam : (c + 1) * self.pixels_per_cam].reshape(size, size, 3) for c in range(len(self.rig))]

@@ -1,0 +1,396 @@
+"""`occvla synth`: write a synthetic world in the nuScenes / Occ3D / NuScenes-QA formats.
+
+Scenes are simulated and rendered independently (one task per scene, any number of worker
+processes); each task writes its scene's files and returns its table records, which the parent
+merges in scene order, so the output never depends on the worker count or scheduling. Everything
+goes into a temporary sibling directory that is renamed into place after `synth_meta.json`, the
+completion marker, has been written: an interrupted run leaves no complete-looking DIR.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from occvla.constants import OCC_GRID_SHAPE
+from occvla.sim import nuscenes_tables as nt
+from occvla.sim.occupancy import global_to_ego_xy, voxelise
+from occvla.sim.qa import STATUS_BY_ATTRIBUTE, QAObject, generate_questions, question_text
+from occvla.sim.rig import LIDAR_NAME, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, make_rig, yaw_quaternion
+from occvla.sim.scenario import SceneSim, frame_boxes, simulate_scene
+from occvla.sim.sensors import SensorModel
+from occvla.sim.world import GROUND_TOP_Z
+
+SYNTH_VERSION = "occvla-synth-1"
+NUSCENES_VERSION = "v1.0-synth"
+META_FILE = "synth_meta.json"
+JPEG_QUALITY = 90
+ANNOTATION_RANGE_M = 50.0  # nuScenes annotates objects around the ego within about this range
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed member timestamps: npz bytes depend only on content
+MIN_FRAMES_PER_SCENE = 2
+MAP_PNG_SIZE = 64
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    out: Path
+    scenes: int = 4
+    frames_per_scene: int = 40  # 20 s at 2 Hz, like nuScenes
+    image_size: int = 112
+    seed: int = 0
+    workers: int = 2
+    val_fraction: float = 0.2
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.scenes, int) or self.scenes < 1:
+            raise ValueError(f"scenes must be an integer >= 1, got {self.scenes!r}")
+        if not isinstance(self.frames_per_scene, int) or self.frames_per_scene < MIN_FRAMES_PER_SCENE:
+            raise ValueError(f"frames_per_scene must be an integer >= {MIN_FRAMES_PER_SCENE}, got {self.frames_per_scene!r}")
+        if not isinstance(self.image_size, int) or not MIN_IMAGE_SIZE <= self.image_size <= MAX_IMAGE_SIZE:
+            raise ValueError(f"image_size must be an integer in [{MIN_IMAGE_SIZE}, {MAX_IMAGE_SIZE}], got {self.image_size!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
+        if not (isinstance(self.val_fraction, (int, float)) and 0.0 <= self.val_fraction < 1.0):
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
+
+    def args_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("out")
+        d.pop("workers")  # the output does not depend on it
+        d.pop("overwrite")
+        return d
+
+
+def scene_name(index: int) -> str:
+    return f"scene-{index:04d}"
+
+
+def val_scene_indices(cfg: SynthConfig) -> set[int]:
+    n_val = int(round(cfg.scenes * cfg.val_fraction))
+    if cfg.val_fraction > 0 and cfg.scenes >= 2:
+        n_val = max(1, min(n_val, cfg.scenes - 1))
+    order = np.random.default_rng([cfg.seed, 0x5A17]).permutation(cfg.scenes)
+    return {int(i) for i in order[:n_val]}
+
+
+# --- writers -------------------------------------------------------------------------------------
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """A compressed .npz whose bytes depend only on the arrays (numpy's writer stamps the time)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for key, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.ascontiguousarray(arr), allow_pickle=False)
+            zf.writestr(info, member.getvalue())
+    path.write_bytes(buf.getvalue())
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=None, separators=(",", ":"), sort_keys=False) + "\n")
+
+
+def _jpeg_bytes(rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=JPEG_QUALITY)
+    return buf.getvalue()
+
+
+def _r(v: float) -> float:
+    """Round floats written to tables so their text is short and platform-stable."""
+    return float(round(float(v), 6))
+
+
+# --- one scene -----------------------------------------------------------------------------------
+_SENSORS: dict[int, SensorModel] = {}
+
+
+def _sensors(image_size: int) -> SensorModel:
+    if image_size not in _SENSORS:
+        _SENSORS[image_size] = SensorModel(image_size)
+    return _SENSORS[image_size]
+
+
+def build_scene(cfg: SynthConfig, index: int, root: Path, split: str) -> dict:
+    """Simulate, render and write one scene; returns its table records and side outputs."""
+    seed = cfg.seed
+    sensors = _sensors(cfg.image_size)
+    sim = simulate_scene(seed, index, cfg.frames_per_scene)
+    name = scene_name(index)
+    tok = lambda *p: nt.make_token(seed, name, *p)  # noqa: E731
+    scene_token, log_token = tok("scene"), tok("log")
+    sample_tokens = [tok("sample", f) for f in range(sim.num_frames)]
+    rec: dict[str, list] = {k: [] for k in ("ego_pose", "sample", "sample_data", "sample_annotation", "instance")}
+    truth, questions, occ_infos = [], [], {}
+    ann_chain: dict[int, list[str]] = {}
+    nbytes = 0
+    for f in range(sim.num_frames):
+        ts = nt.frame_timestamp(index, f)
+        ex, ey, eyaw = sim.ego_poses[f]
+        pose_token = tok("ego_pose", f)
+        rec["ego_pose"].append({"token": pose_token, "timestamp": ts, "rotation": [_r(v) for v in yaw_quaternion(eyaw)],
+                                "translation": [_r(ex), _r(ey), 0.0]})
+        rec["sample"].append({"token": sample_tokens[f], "timestamp": ts,
+                              "prev": sample_tokens[f - 1] if f > 0 else "",
+                              "next": sample_tokens[f + 1] if f + 1 < sim.num_frames else "", "scene_token": scene_token})
+        semantics, instance = voxelise(sim.layout, sim.ego_poses[f], frame_boxes(sim, f))
+        obs = sensors.observe(semantics, sim.layout, sim.ego_poses[f])
+        label = hollow(semantics)
+        for c, cam in enumerate(sensors.rig):
+            rel = f"samples/{cam.name}/{name}__{cam.name}__{ts}.jpg"
+            data = _jpeg_bytes(obs.images[c])
+            (root / "nuscenes" / rel).write_bytes(data)
+            nbytes += len(data)
+            rec["sample_data"].append(_sample_data(seed, tok, f, sim.num_frames, cam.name, sample_tokens[f], pose_token,
+                                                   ts, rel, "jpg", cam.height, cam.width))
+        rel = f"samples/{LIDAR_NAME}/{name}__{LIDAR_NAME}__{ts}.pcd.bin"
+        data = obs.lidar_points_N5.astype(np.float32).tobytes()
+        (root / "nuscenes" / rel).write_bytes(data)
+        nbytes += len(data)
+        rec["sample_data"].append(_sample_data(seed, tok, f, sim.num_frames, LIDAR_NAME, sample_tokens[f], pose_token,
+                                               ts, rel, "pcd", 0, 0))
+        gt_dir = root / "occ3d" / "gts" / name / sample_tokens[f]
+        gt_dir.mkdir(parents=True)
+        write_npz(gt_dir / "labels.npz", {"semantics": label, "mask_lidar": obs.mask_lidar, "mask_camera": obs.mask_camera})
+        nbytes += (gt_dir / "labels.npz").stat().st_size
+        occ_infos[sample_tokens[f]] = {
+            "timestamp": ts,
+            "ego_pose": {"translation": [_r(ex), _r(ey), 0.0], "rotation": [_r(v) for v in yaw_quaternion(eyaw)]},
+            "gt_path": f"gts/{name}/{sample_tokens[f]}/labels.npz",
+            "prev": sample_tokens[f - 1] if f > 0 else "",
+            "next": sample_tokens[f + 1] if f + 1 < sim.num_frames else "",
+        }
+        objects = _annotate(seed, tok, sim, f, sample_tokens[f], instance, obs, rec, ann_chain)
+        qrng = np.random.default_rng([seed, index, f, 0x0A])
+        for spec, ans in generate_questions(qrng, objects):
+            questions.append({"split": split, "sample_token": sample_tokens[f], "question": question_text(spec),
+                              "answer": ans, "num_hop": spec.num_hop, "template_type": spec.template_type})
+        intent = sim.intents[f]
+        truth.append({"sample_token": sample_tokens[f], "scene_name": name, "frame_index": f,
+                      "velocity_intent": intent.velocity.text, "direction_intent": intent.direction.text,
+                      "features": {k: _r(v) for k, v in sim.features[f].items()}})
+    _link_annotations(rec, ann_chain)
+    for agent_id, chain in ann_chain.items():
+        rec["instance"].append({"token": tok("instance", agent_id),
+                                "category_token": nt.category_token(seed, sim.agents[agent_id].cls.category),
+                                "nbr_annotations": len(chain), "first_annotation_token": chain[0],
+                                "last_annotation_token": chain[-1]})
+    scene = {"token": scene_token, "log_token": log_token, "nbr_samples": sim.num_frames,
+             "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1], "name": name,
+             "description": _describe(sim)}
+    log = {"token": log_token, "logfile": f"{name}-log", "vehicle": "synth-ego", "date_captured": "2020-09-13",
+           "location": nt.LOCATION}
+    lanes = [_round_lane(lane) for lane in sim.layout.lanes()]
+    return {"index": index, "name": name, "records": rec, "scene": scene, "log": log, "truth": truth,
+            "questions": questions, "occ_infos": occ_infos, "lanes": lanes, "bytes": nbytes,
+            "frames": sim.num_frames}
+
+
+def hollow(semantics_XYZ: np.ndarray) -> np.ndarray:
+    """Occupied voxels whose six neighbours are all occupied are unobservable from anywhere; like
+    Occ3D (labels come from accumulated lidar), they are stored as free."""
+    from occvla.constants import OCC_FREE_CLASS
+
+    occ = semantics_XYZ != OCC_FREE_CLASS
+    inner = occ.copy()
+    inner[0, :, :] = inner[-1, :, :] = False
+    inner[:, 0, :] = inner[:, -1, :] = False
+    inner[:, :, 0] = inner[:, :, -1] = False
+    c = occ[1:-1, 1:-1, 1:-1]
+    inner[1:-1, 1:-1, 1:-1] = (c & occ[:-2, 1:-1, 1:-1] & occ[2:, 1:-1, 1:-1] & occ[1:-1, :-2, 1:-1]
+                               & occ[1:-1, 2:, 1:-1] & occ[1:-1, 1:-1, :-2] & occ[1:-1, 1:-1, 2:])
+    out = semantics_XYZ.copy()
+    out[inner] = OCC_FREE_CLASS
+    return out
+
+
+def _sample_data(seed, tok, f, n, channel, sample_token, pose_token, ts, filename, fmt, h, w) -> dict:
+    return {"token": tok("sample_data", channel, f), "sample_token": sample_token, "ego_pose_token": pose_token,
+            "calibrated_sensor_token": nt.calibrated_sensor_token(seed, channel), "timestamp": ts,
+            "fileformat": fmt, "is_key_frame": True, "height": h, "width": w, "filename": filename,
+            "prev": tok("sample_data", channel, f - 1) if f > 0 else "",
+            "next": tok("sample_data", channel, f + 1) if f + 1 < n else ""}
+
+
+def _annotate(seed, tok, sim: SceneSim, f, sample_token, instance, obs, rec, ann_chain) -> list[QAObject]:
+    """sample_annotation records of the agents near the ego; returns the frame's QA scene graph."""
+    pose = sim.ego_poses[f]
+    lidar_counts = np.bincount(instance.ravel()[obs.lidar_hit_voxels], minlength=len(sim.agents) + 1)
+    inst_flat = instance.reshape(-1, OCC_GRID_SHAPE[2])
+    seen_cols = obs.mask_camera.reshape(-1, OCC_GRID_SHAPE[2]).astype(bool)
+    owner = inst_flat.max(axis=1)
+    owned = owner > 0
+    col_total = np.bincount(owner[owned], minlength=len(sim.agents) + 1)
+    col_seen = np.bincount(owner[owned & (seen_cols & (inst_flat > 0)).any(axis=1)], minlength=len(sim.agents) + 1)
+    objects = []
+    for i, a in enumerate(sim.agents):
+        x, y, yaw, _ = a.history[f]
+        lx, ly = global_to_ego_xy(pose, x, y)
+        if abs(float(lx)) > ANNOTATION_RANGE_M or abs(float(ly)) > ANNOTATION_RANGE_M:
+            continue
+        vx, vy = _velocity(a, f)
+        attr = _attribute(a, f, vx, vy)
+        w, length, h = a.cls.size_wlh
+        token = tok("sample_annotation", i, f)
+        n_pts = int(lidar_counts[i + 1])
+        vis = col_seen[i + 1] / col_total[i + 1] if col_total[i + 1] else 0.0
+        rec["sample_annotation"].append({
+            "token": token, "sample_token": sample_token, "instance_token": tok("instance", i),
+            "visibility_token": nt.visibility_token(float(vis)),
+            "attribute_tokens": [nt.attribute_token(seed, attr)] if attr else [],
+            "translation": [_r(x), _r(y), _r(GROUND_TOP_Z + h / 2)], "size": [w, length, h],
+            "rotation": [_r(v) for v in yaw_quaternion(yaw)], "prev": "", "next": "",
+            "num_lidar_pts": n_pts, "num_radar_pts": 0})
+        ann_chain.setdefault(i, []).append(token)
+        if n_pts > 0:
+            objects.append(QAObject(a.cls.qa_name, STATUS_BY_ATTRIBUTE.get(attr), float(lx), float(ly)))
+    return objects
+
+
+def _velocity(a, f) -> tuple[float, float]:
+    x, y, yaw, v = a.history[f]
+    return v * math.cos(yaw), v * math.sin(yaw)
+
+
+def _attribute(a, f, vx, vy) -> str:
+    # The attribute is a function of the agent's state at this frame (speed), evaluated like Agent.attribute.
+    saved = a.v
+    a.v = a.history[f][3]
+    try:
+        return a.attribute()
+    finally:
+        a.v = saved
+
+
+def _link_annotations(rec: dict, chains: dict[int, list[str]]) -> None:
+    by_token = {r["token"]: r for r in rec["sample_annotation"]}
+    for chain in chains.values():
+        for prev, nxt in zip(chain[:-1], chain[1:], strict=False):
+            by_token[prev]["next"] = nxt
+            by_token[nxt]["prev"] = prev
+
+
+def _describe(sim: SceneSim) -> str:
+    lay = sim.layout
+    parts = [f"{lay.n_forward}+{lay.n_backward} lanes"]
+    if lay.intersection_x is not None:
+        parts.append("4-way intersection")
+    return ", ".join(parts)
+
+
+def _round_lane(lane: dict) -> dict:
+    out = dict(lane)
+    out["centerline_xy"] = [[_r(x), _r(y)] for x, y in lane["centerline_xy"]]
+    return out
+
+
+# --- orchestration ---------------------------------------------------------------------------------
+def _task(args: tuple[SynthConfig, int, str, str]) -> dict:
+    cfg, index, root, split = args
+    return build_scene(cfg, index, Path(root), split)
+
+
+def synthesize(cfg: SynthConfig, progress: bool = True) -> dict:
+    """Write the world to cfg.out; returns the meta record. Raises FileExistsError / ValueError."""
+    out = Path(cfg.out)
+    if out.exists() and not cfg.overwrite:
+        raise FileExistsError(f"{out} already exists (pass --overwrite to replace it)")
+    if not out.parent.exists():
+        raise ValueError(f"parent directory of --out does not exist: {out.parent}")
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        meta = _write_all(cfg, tmp, progress)
+        if out.exists():
+            trash = out.parent / f".{out.name}.old-{os.getpid()}"
+            os.replace(out, trash)
+            shutil.rmtree(trash)
+        os.replace(tmp, out)
+        return meta
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _write_all(cfg: SynthConfig, tmp: Path, progress: bool) -> dict:
+    nus = tmp / "nuscenes"
+    for ch in nt.CHANNELS:
+        (nus / "samples" / ch).mkdir(parents=True)
+    (nus / "maps").mkdir()
+    (nus / NUSCENES_VERSION).mkdir()
+    (tmp / "occ3d" / "gts").mkdir(parents=True)
+    (tmp / "nuscenes_qa").mkdir()
+    val = val_scene_indices(cfg)
+    tasks = [(cfg, i, str(tmp), "val" if i in val else "train") for i in range(cfg.scenes)]
+    results: list[dict] = []
+    bar = tqdm(total=cfg.scenes, desc="synth scenes", unit="scene", disable=not progress)
+    if cfg.workers == 1 or cfg.scenes == 1:
+        for t in tasks:
+            results.append(_task(t))
+            bar.update(1)
+    else:
+        ctx = multiprocessing.get_context("fork")
+        with ctx.Pool(min(cfg.workers, cfg.scenes)) as pool:
+            for res in pool.imap_unordered(_task, tasks):
+                results.append(res)
+                bar.update(1)
+    bar.close()
+    results.sort(key=lambda r: r["index"])  # merge in scene order: independent of scheduling
+    return _write_tables(cfg, tmp, results, val)
+
+
+def _write_tables(cfg: SynthConfig, tmp: Path, results: list[dict], val: set[int]) -> dict:
+    seed = cfg.seed
+    rig = make_rig(cfg.image_size)
+    tables = nt.static_tables(seed, rig, [r["log"]["token"] for r in results])
+    for key in ("instance", "ego_pose", "sample", "sample_data", "sample_annotation"):
+        tables[key] = [row for r in results for row in r["records"][key]]
+    tables["scene"] = [r["scene"] for r in results]
+    tables["log"] = [r["log"] for r in results]
+    table_dir = tmp / "nuscenes" / NUSCENES_VERSION
+    for name in nt.TABLE_NAMES:
+        write_json(table_dir / f"{name}.json", tables[name])
+    Image.fromarray(np.zeros((MAP_PNG_SIZE, MAP_PNG_SIZE), np.uint8)).save(tmp / "nuscenes" / nt.MAP_FILENAME)
+    train_names = [r["name"] for r in results if r["index"] not in val]
+    val_names = [r["name"] for r in results if r["index"] in val]
+    write_json(tmp / "occ3d" / "annotations.json", {
+        "train_split": train_names, "val_split": val_names,
+        "scene_infos": {r["name"]: r["occ_infos"] for r in results}})
+    for split, names in (("train", train_names), ("val", val_names)):
+        qs = [q for r in results if r["name"] in names for q in r["questions"]]
+        write_json(tmp / "nuscenes_qa" / f"NuScenes_{split}_questions.json",
+                   {"info": {"description": f"synthetic NuScenes-QA ({split})", "version": SYNTH_VERSION,
+                             "seed": seed}, "questions": qs})
+    with open(tmp / "synth_truth.jsonl", "w") as fh:
+        for r in results:
+            for row in r["truth"]:
+                fh.write(json.dumps(row, separators=(",", ":")) + "\n")
+    write_json(tmp / "synth_lanes.json", {r["name"]: r["lanes"] for r in results})
+    frames = sum(r["frames"] for r in results)
+    meta = {
+        "version": SYNTH_VERSION, "seed": seed, "args": cfg.args_dict(), "nuscenes_version": NUSCENES_VERSION,
+        "counts": {"scenes": len(results), "train_scenes": len(train_names), "val_scenes": len(val_names),
+                   "frames": frames, "annotations": len(tables["sample_annotation"]),
+                   "questions": sum(len(r["questions"]) for r in results)},
+        "bytes_per_frame_samples_and_labels": round(sum(r["bytes"] for r in results) / max(frames, 1)),
+    }
+    part = tmp / (META_FILE + ".tmp")
+    write_json(part, meta)
+    os.replace(part, tmp / META_FILE)
+    return meta
