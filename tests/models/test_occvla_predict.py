@@ -1,0 +1,75 @@
+"""predict(): stock HF greedy generation, parsed meta action, planning head; occupancy only when asked,
+from the prefill cache, equal to the joint training forward's; text and waypoints unaffected by it."""
+
+import pytest
+import torch
+
+from occvla.data.meta_action import FALLBACK_META_ACTION
+from occvla.data.tokenizer import build_tiny_tokenizer
+from occvla.models.occvla import OccVLA
+from occvla.models.presets import tiny
+from occvla.models.random_batch import random_driving_batch
+
+MAX_NEW_TOKENS = 12
+
+
+@pytest.fixture(scope="module")
+def setup():
+    tokenizer = build_tiny_tokenizer(["Meta action: decelerate, turn left. A car waits at the crossing."])
+    config = tiny().with_tokenizer(tokenizer)
+    assert config.backbone.vocab_size == len(tokenizer)
+    torch.manual_seed(0)
+    model = OccVLA(config).eval().attach_tokenizer(tokenizer)
+    return config, model, random_driving_batch(config, batch_size=2, seed=5)
+
+
+def test_predict_gives_the_same_text_and_waypoints_with_occupancy_on_and_off(setup):
+    config, model, batch = setup
+    off = model.predict(batch, with_occupancy=False, max_new_tokens=MAX_NEW_TOKENS)
+    on = model.predict(batch, with_occupancy=True, max_new_tokens=MAX_NEW_TOKENS)
+    assert off.occupancy_BXYZ is None
+    assert on.texts == off.texts and all(on.texts)  # 12 greedy tokens, no early eos
+    assert torch.equal(on.waypoints_BT2, off.waypoints_BT2)
+    assert on.waypoints_BT2.shape == (2, 6, 2)
+    assert on.occupancy_BXYZ.shape == (2, *config.grid_xyz) and on.occupancy_BXYZ.dtype == torch.int64
+    # A random model writes no meta action: the flagged fallback, never an exception.
+    assert on.meta_action_parsed == [False, False] and on.meta_actions == [FALLBACK_META_ACTION] * 2
+
+
+def test_predict_text_is_stock_generate_text(setup):
+    _, model, batch = setup
+    with torch.no_grad():
+        sequences = model.backbone.generate(**model.generate_inputs(batch, MAX_NEW_TOKENS))
+    new = sequences[:, batch.prompt_ids_BP.shape[1] :]
+    eos = model.config.backbone.eos_token_id
+    expected = []
+    for row in new.tolist():
+        row = row[: row.index(eos)] if eos in row else row
+        expected.append(model.tokenizer.decode(row, skip_special_tokens=True))
+    assert model.predict(batch, max_new_tokens=MAX_NEW_TOKENS).texts == expected
+
+
+def test_occupancy_from_the_prefill_cache_equals_the_joint_training_forward(setup):
+    _, model, batch = setup
+    with torch.no_grad():
+        generated = model._generate(batch, MAX_NEW_TOKENS)  # predict's own generate call and its cache
+        from_cache = model.occupancy_from_cache(generated.cache, batch.prompt_ids_BP, batch.prompt_mask_BP)
+        joint = model.joint_forward(batch, with_occupancy=True)
+    torch.testing.assert_close(from_cache, joint.query_hidden_BQD, rtol=1e-5, atol=1e-5)
+    classes_cache = model.occ_head(from_cache).argmax(dim=1)
+    classes_joint = joint.occ_logits_BCXYZ.argmax(dim=1)
+    # Class ids agree wherever the top two logits are not within float rounding of each other.
+    top2 = joint.occ_logits_BCXYZ.topk(2, dim=1).values
+    clear = (top2[:, 0] - top2[:, 1]) > 1e-4
+    assert clear.float().mean() > 0.99
+    assert torch.equal(classes_cache[clear], classes_joint[clear])
+    # predict(with_occupancy=True) returns exactly that decode.
+    assert torch.equal(
+        model.predict(batch, with_occupancy=True, max_new_tokens=MAX_NEW_TOKENS).occupancy_BXYZ, classes_cache
+    )
+
+
+def test_predict_without_a_tokenizer_is_a_clear_error(setup):
+    config, _, batch = setup
+    with pytest.raises(ValueError, match="attach_tokenizer"):
+        OccVLA(config).eval().predict(batch)

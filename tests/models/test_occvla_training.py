@@ -1,0 +1,107 @@
+"""What trains in each stage: the occupancy loss reaches the queries, projector, adapters and vision
+tower and no frozen weight; the text loss never reaches the queries; the VQ-VAE decoder is in the graph
+with learning rate 0; stage 3 trains the planning head alone."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from occvla.models.config import PlanningMetaSource
+from occvla.models.occvla import OccVLA
+from occvla.models.presets import tiny
+from occvla.models.random_batch import random_driving_batch
+from occvla.models.stage import Stage
+from occvla.models.trainable import ParamKind, configure_stage, param_kind
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    config = tiny()
+    model = OccVLA(config)
+    return config, model, random_driving_batch(config, batch_size=2)
+
+
+def _grads(model):
+    return {n: p.grad for n, p in model.named_parameters()}
+
+
+def test_occupancy_loss_reaches_queries_projector_adapters_and_vision_but_no_frozen_weight(setup):
+    config, model, batch = setup
+    plan = configure_stage(model, Stage.JOINT_OCC_LANGUAGE)
+    model.zero_grad(set_to_none=True)
+    out = model.joint_forward(batch, with_occupancy=True)
+    model.occ_head.loss(out.occ_logits_BCXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ).backward()
+    grads = _grads(model)
+
+    def nonzero(name):
+        return grads[name] is not None and grads[name].abs().sum() > 0
+
+    assert nonzero("stream.queries_QD")
+    assert nonzero("occ_head.projector.weight")
+    assert nonzero("occ_head.decoder.conv_in.weight")  # lr 0, yet in the graph
+    # The up-projections start at zero, so at init only they receive gradient (down's is exactly 0).
+    assert all(nonzero(f"adapters.layers.{i}.attn.up.weight") for i in range(config.backbone.text_num_layers))
+    assert nonzero("backbone.model.vision_tower.embeddings.patch_embedding.weight")
+    assert nonzero("backbone.model.multi_modal_projector.linear.weight")
+    frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
+    assert frozen and all(grads[n] is None for n in frozen)
+    assert all(param_kind(n) is ParamKind.TEXT_BASE or param_kind(n) is ParamKind.PLANNING for n in frozen)
+    assert {g.name: g.lr_scale for g in plan.groups} == {"main": 1.0, "vqvae_decoder": 0.0}
+
+
+def test_text_loss_never_reaches_the_occupancy_queries(setup):
+    _, model, batch = setup
+    configure_stage(model, Stage.JOINT_OCC_LANGUAGE)
+    model.zero_grad(set_to_none=True)
+    out = model.joint_forward(batch, with_occupancy=True)
+    out.text_loss.backward()
+    assert model.stream.queries_QD.grad is None
+    assert model.occ_head.projector.weight.grad is None
+    assert model.adapters.layers[0].mlp.up.weight.grad.abs().sum() > 0
+
+
+def test_a_stage_two_step_moves_projector_and_queries_but_not_the_lr0_decoder(setup):
+    _, model, batch = setup
+    plan = configure_stage(model, Stage.JOINT_OCC_LANGUAGE)
+    optimizer = torch.optim.AdamW(plan.optimizer_groups(lr=1e-3, weight_decay=0.01))
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    model.zero_grad(set_to_none=True)
+    loss = model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+    assert set(loss.terms) == {"text", "occ"}
+    torch.testing.assert_close(
+        loss.total, loss.terms["text"] + model.config.occ_loss_weight * loss.terms["occ"]
+    )
+    loss.total.backward()
+    optimizer.step()
+    after = dict(model.named_parameters())
+    assert not torch.equal(after["stream.queries_QD"], before["stream.queries_QD"])
+    assert not torch.equal(after["occ_head.projector.weight"], before["occ_head.projector.weight"])
+    for name in before:
+        if name.startswith("occ_head.decoder.") or param_kind(name) is ParamKind.TEXT_BASE:
+            assert torch.equal(after[name], before[name]), name
+    with torch.no_grad():  # leave the shared fixture as it was
+        for name, p in model.named_parameters():
+            p.copy_(before[name])
+
+
+def test_stage_one_trains_adapters_and_vision_only_and_stage_three_the_planning_head_only(setup):
+    config, model, batch = setup
+    stage1 = configure_stage(model, Stage.DRIVING_FINETUNE)
+    assert {param_kind(n) for n in stage1.trainable_names} == {ParamKind.ADAPTER, ParamKind.VISION}
+    assert set(model.compute_loss(batch, Stage.DRIVING_FINETUNE).terms) == {"text"}
+
+    gt_config = dataclasses.replace(config, planning_meta_source=PlanningMetaSource.GROUND_TRUTH)
+    planner = OccVLA(gt_config)
+    planner.load_state_dict(model.state_dict())
+    stage3 = configure_stage(planner, Stage.PLANNING_HEAD)
+    assert {param_kind(n) for n in stage3.trainable_names} == {ParamKind.PLANNING}
+    loss = planner.compute_loss(batch, Stage.PLANNING_HEAD)
+    loss.total.backward()
+    grads = _grads(planner)
+    assert all(grads[n] is not None for n in stage3.trainable_names)
+    assert all(g is None for n, g in grads.items() if n not in stage3.trainable_names)
+
+    with pytest.raises(ValueError, match="standalone SceneVQVAE"):
+        configure_stage(model, Stage.VQVAE)
