@@ -1,0 +1,57 @@
+"""`occvla prepare`: write a prepared split from nuScenes + Occ3D + NuScenes-QA (real or synthetic).
+
+    occvla prepare --nuscenes DIR --version v1.0-trainval --occ3d DIR --qa DIR --split train --out PREP
+    occvla prepare --synthetic WORLD --split val --out PREP_VAL --tokenizer-from PREP_TRAIN/tokenizer
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from occvla.data.errors import DataFormatError
+from occvla.data.prepare import SPLITS, PrepareConfig, PrepareSources, prepare_split
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--synthetic", type=Path, help="a world written by `occvla synth --out DIR` (sets the sources)")
+    parser.add_argument("--nuscenes", type=Path, help="nuScenes dataroot (holds v1.0-*/ and samples/)")
+    parser.add_argument("--version", help="nuScenes table version, e.g. v1.0-trainval, v1.0-mini, v1.0-synth")
+    parser.add_argument("--occ3d", type=Path, help="Occ3D-nuScenes root (holds gts/ and annotations.json)")
+    parser.add_argument("--qa", type=Path, help="folder with NuScenes_{train,val}_questions.json (optional)")
+    parser.add_argument("--lanes", type=Path, help="lane map JSON (synthetic worlds: synth_lanes.json)")
+    parser.add_argument("--split", required=True, choices=SPLITS)
+    parser.add_argument("--out", required=True, type=Path, help="the prepared split directory to create")
+    parser.add_argument("--tokenizer-from", type=Path,
+                        help="reuse this tokenizer directory (e.g. the train split's) instead of building one")
+    parser.add_argument("--skip-bad", action="store_true", help="skip bad frames and list them in summary.json")
+    parser.add_argument("--no-verify-images", action="store_true", help="do not decode every image once")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+
+
+def _sources(args: argparse.Namespace) -> PrepareSources:
+    if args.synthetic is not None:
+        if any(v is not None for v in (args.nuscenes, args.version, args.occ3d, args.qa)):
+            raise ValueError("--synthetic sets the sources: do not combine it with --nuscenes/--version/--occ3d/--qa")
+        return PrepareSources.synthetic(args.synthetic)
+    missing = [flag for flag, v in (("--nuscenes", args.nuscenes), ("--version", args.version), ("--occ3d", args.occ3d)) if v is None]
+    if missing:
+        raise ValueError(f"give --synthetic DIR, or all of --nuscenes --version --occ3d (missing {' '.join(missing)})")
+    return PrepareSources(args.nuscenes, args.version, args.occ3d, args.qa, args.lanes)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        sources = _sources(args)
+        config = PrepareConfig(skip_bad=args.skip_bad, verify_images=not args.no_verify_images)
+        summary = prepare_split(sources, args.split, args.out, config, tokenizer_from=args.tokenizer_from,
+                                overwrite=args.overwrite, progress=True)
+    except (DataFormatError, ValueError, FileExistsError) as exc:
+        print(f"occvla prepare: error: {exc}", file=sys.stderr)
+        return 2
+    brief = {k: v for k, v in summary.items() if k != "skipped"}
+    print(json.dumps(brief, indent=2))
+    print(f"wrote {args.out} ({summary['num_frames']} frames, {summary['num_skipped']} skipped)")
+    return 0

@@ -1,0 +1,100 @@
+"""DrivingDataset + collate_driving on the prepared micro world: the DrivingBatch contract."""
+
+import numpy as np
+import pytest
+import torch
+
+from occvla.constants import FUTURE_STEPS, HISTORY_STEPS, NUM_VIEWS
+from occvla.data.dataset import DatasetConfig, DrivingDataset, OccMaskMode, TextTask
+from occvla.data.errors import DataFormatError
+from occvla.data.occ3d import load_occ3d_label
+from occvla.data.occ_pool import pool_mask, pool_semantics
+from occvla.data.records import read_index
+from occvla.data.tokenizer import IGNORE_INDEX, load_tokenizer
+
+ALL_TASKS = (TextTask.COT, TextTask.QA, TextTask.DESCRIPTION)
+
+
+@pytest.fixture(scope="module")
+def tokenizer(micro_splits):
+    return load_tokenizer(micro_splits["train"] / "tokenizer")
+
+
+def test_batch_follows_the_driving_batch_contract(micro_splits, tokenizer):
+    config = DatasetConfig.tiny(tasks=ALL_TASKS)
+    ds = DrivingDataset(micro_splits["train"], config, tokenizer)
+    index = read_index(micro_splits["train"])
+    assert len(ds) == len(index.entries) * 2 + sum(e.num_qa for e in index.entries)
+    rows = [0, 1, 2]  # frame 0: cot, its first question, ... (frame-major, task order)
+    batch = ds.collate_fn([ds[i] for i in rows])
+    b, n_img = len(rows), NUM_VIEWS * config.image_tokens_per_view
+    assert batch.images_BVCHW.shape == (b, NUM_VIEWS, 3, 112, 112) and batch.images_BVCHW.dtype == torch.float32
+    assert -1.0 <= batch.images_BVCHW.min() and batch.images_BVCHW.max() <= 1.0
+    assert batch.occ_labels_BXYZ.shape == (b, 100, 100, 8) and batch.occ_labels_BXYZ.dtype == torch.int64
+    assert batch.occ_mask_BXYZ.dtype == torch.bool
+    assert batch.ego_history_BT2.shape == (b, HISTORY_STEPS, 2) and batch.ego_future_BT2.shape == (b, FUTURE_STEPS, 2)
+    assert batch.future_valid_BT.dtype == torch.bool and batch.meta_velocity_B.dtype == torch.int64
+    assert batch.tasks[0] == "cot" and batch.target_texts[0].endswith(".")
+    image_id = tokenizer.convert_tokens_to_ids("<image>")
+    for row in range(b):
+        real = batch.attention_mask_BL[row].bool()
+        ids = batch.input_ids_BL[row][real]
+        assert ids[:n_img].eq(image_id).all() and ids[n_img] == tokenizer.bos_token_id
+        target = batch.labels_BL[row] != IGNORE_INDEX
+        assert tokenizer.decode(batch.input_ids_BL[row][target]) == batch.target_texts[row] + "<eos>"
+        assert batch.token_type_ids_BL[row][target].eq(1).all() and batch.token_type_ids_BL[row][real & ~target].eq(0).all()
+        assert real[: int(real.sum())].all()  # right padded
+        prompt = batch.prompt_ids_BP[row][batch.prompt_mask_BP[row].bool()]
+        assert batch.prompt_mask_BP[row][-1] == 1  # left padded
+        assert tokenizer.decode(prompt[n_img + 1 :]) == batch.prompt_texts[row] + "\n"
+        assert torch.equal(prompt, ids[: len(prompt)])
+
+
+def test_occupancy_is_the_pooled_label_with_the_configured_mask(micro_splits, tokenizer):
+    split = micro_splits["train"]
+    ds_cam = DrivingDataset(split, DatasetConfig.tiny(), tokenizer)
+    record = ds_cam.record(0)
+    label = load_occ3d_label(ds_cam.occ3d_root / record.occ_path)
+    sample = ds_cam[0]
+    assert np.array_equal(sample.occ_labels_XYZ.numpy(), pool_semantics(label.semantics_XYZ, (100, 100, 8)))
+    assert np.array_equal(sample.occ_mask_XYZ.numpy(), pool_mask(label.mask_camera_XYZ, (100, 100, 8)))
+    lidar = DrivingDataset(split, DatasetConfig.tiny(occ_mask=OccMaskMode.LIDAR), tokenizer)[0]
+    assert np.array_equal(lidar.occ_mask_XYZ.numpy(), pool_mask(label.mask_lidar_XYZ, (100, 100, 8)))
+    assert DrivingDataset(split, DatasetConfig.tiny(occ_mask=OccMaskMode.NONE), tokenizer)[0].occ_mask_XYZ.all()
+    full = DrivingDataset(split, DatasetConfig.tiny(occ_grid_xyz=(200, 200, 16)), tokenizer)[0]
+    assert np.array_equal(full.occ_labels_XYZ.numpy(), label.semantics_XYZ)
+
+
+def test_items_are_deterministic_and_the_val_split_shares_the_train_tokenizer(micro_splits, tokenizer):
+    a = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(tasks=ALL_TASKS), tokenizer)
+    b = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(tasks=ALL_TASKS), tokenizer)
+    b.set_epoch(3)
+    for i in (0, len(a) - 1):
+        x, y = a[i], b[i]
+        assert torch.equal(x.images_VCHW, y.images_VCHW) and x.input_ids == y.input_ids
+    val_tok = load_tokenizer(micro_splits["val"] / "tokenizer")
+    assert val_tok.get_vocab() == tokenizer.get_vocab()
+
+
+def test_missing_image_at_load_time_names_the_file(micro_splits, tokenizer, tmp_path):
+    import shutil
+
+    ds = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(), tokenizer)
+    moved = tmp_path / "nuscenes"
+    shutil.copytree(ds.nuscenes_dataroot, moved)
+    path = moved / ds.record(0).cameras[2].path
+    path.unlink()
+    broken = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(), tokenizer, nuscenes_dataroot=moved)
+    with pytest.raises(DataFormatError, match=f"camera image {path} is missing"):
+        broken[0]
+
+
+def test_dataset_config_is_validated():
+    with pytest.raises(ValueError, match="axis 1 size 30 must divide"):
+        DatasetConfig.tiny(occ_grid_xyz=(100, 30, 8))
+    with pytest.raises(ValueError, match="occ_mask must be one of"):
+        DatasetConfig.tiny(occ_mask="camera")
+    with pytest.raises(ValueError, match="tasks must be a non-empty tuple"):
+        DatasetConfig.tiny(tasks=())
+    with pytest.raises(ValueError, match="image_size"):
+        DatasetConfig(image_size=0)
