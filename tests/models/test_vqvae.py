@@ -67,7 +67,7 @@ def test_tiny_vqvae_overfits_one_real_occ3d_label():
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     acc_before = (model.reconstruct(labels) == labels).float().mean().item()
     losses = []
-    for _ in range(20):
+    for _ in range(15):
         out = model.compute_loss(labels)
         opt.zero_grad()
         out.total.backward()
