@@ -51,7 +51,7 @@ def test_the_vqvae_loss_falls_and_the_run_is_observable(reference_run):
     losses = train_losses(out)
     assert sorted(losses) == list(range(1, STEPS + 1))
     assert losses[STEPS] < 0.9 * losses[1], losses
-    assert {"loss", "ce", "lovasz", "vq", "occ_miou_pct", "occ_geo_iou_pct"} <= set(result.validation)
+    assert {"loss", "ce", "lovasz", "vq", "occ_miou_pct", "occ_geometric_iou_pct"} <= set(result.validation)
     assert read_json(out / "config.json")["stage"] == "vqvae"
     assert list((out / "tensorboard").glob("events.out.tfevents.*"))
     assert [s for s, _ in list_checkpoints(out / CHECKPOINTS_DIR)] == [2, 4]

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch.distributed.checkpoint.state_dict import (
     StateDictOptions,
@@ -53,6 +53,7 @@ _STEP_DIR = re.compile(r"^step_(\d{8})$")
 _TMP_PREFIX = ".tmp-"
 _KEY_SEP = "::"
 _HASH_CHUNK = 1 << 22
+_TIED_KEY = "tied_aliases"
 
 
 class CheckpointError(RuntimeError):
@@ -193,6 +194,35 @@ def resolve_checkpoint(path: Path) -> Path:
     return newest
 
 
+# --- Tied weights ---------------------------------------------------------------------------------
+# safetensors refuses tensors that share memory (PaliGemma ties lm_head to the token embedding): each
+# shared tensor is stored once and its other names are listed in the file's metadata.
+
+
+def _untie(state: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    first_by_storage: dict[tuple[int, int, tuple[int, ...]], str] = {}
+    tensors: dict[str, torch.Tensor] = {}
+    tied: dict[str, str] = {}
+    for name, value in state.items():
+        value = value.detach().cpu()
+        key = (value.untyped_storage().data_ptr(), value.storage_offset(), tuple(value.shape))
+        if key in first_by_storage:
+            tied[name] = first_by_storage[key]
+        else:
+            first_by_storage[key] = name
+            tensors[name] = value.contiguous()
+    return tensors, tied
+
+
+def _load_tied(path: Path) -> dict[str, torch.Tensor]:
+    tensors = load_file(str(path))
+    with safe_open(str(path), framework="pt") as f:
+        metadata = f.metadata() or {}
+    for alias, source in json.loads(metadata.get(_TIED_KEY, "{}")).items():
+        tensors[alias] = tensors[source]
+    return tensors
+
+
 # --- Optimizer state flattening -------------------------------------------------------------------
 
 
@@ -252,7 +282,8 @@ def save_checkpoint(
     model_sd = get_model_state_dict(model, options=options)
     optim_sd = get_optimizer_state_dict(model, optimizer, options=options)
     if rank == 0:
-        save_file({k: v.detach().cpu().contiguous() for k, v in model_sd.items()}, str(tmp / MODEL_FILE))
+        tensors, tied = _untie(model_sd)
+        save_file(tensors, str(tmp / MODEL_FILE), metadata={_TIED_KEY: json.dumps(tied)})
         optim_tensors, optim_meta = _flatten_optimizer(optim_sd)
         save_file(optim_tensors, str(tmp / OPTIM_TENSORS_FILE))
         _fsync_write_text(tmp / OPTIM_JSON_FILE, json.dumps(optim_meta))
@@ -288,7 +319,7 @@ def load_model_weights(path: Path) -> dict[str, torch.Tensor]:
     """The model state dict of a checkpoint (verified first), on CPU."""
     checkpoint = resolve_checkpoint(Path(path))
     try:
-        return load_file(str(checkpoint / MODEL_FILE))
+        return _load_tied(checkpoint / MODEL_FILE)
     except SafetensorError as exc:
         raise CheckpointError(f"checkpoint {checkpoint}: {MODEL_FILE} unreadable ({exc})") from exc
 
@@ -317,7 +348,7 @@ def load_training_state(path: Path, model: torch.nn.Module, optimizer: torch.opt
     model_sd: dict[str, torch.Tensor] = {}
     optim_sd: dict[str, Any] = {}
     if rank == 0 or not distributed:
-        model_sd = load_file(str(path / MODEL_FILE))
+        model_sd = _load_tied(path / MODEL_FILE)
         optim_sd = _unflatten_optimizer(
             load_file(str(path / OPTIM_TENSORS_FILE)), json.loads((path / OPTIM_JSON_FILE).read_text())
         )

@@ -31,6 +31,7 @@ class MetaActionSource(enum.Enum):
 
 
 MODEL_PRESETS: tuple[str, ...] = ("tiny", "small", "paligemma2-3b-224")
+TEXT_TASKS: tuple[str, ...] = ("cot", "qa", "description")  # occvla.data.dataset.TextTask values
 
 
 def _positive_int(owner: str, name: str, value: Any) -> None:
@@ -122,10 +123,14 @@ class TrainConfig:
     num_workers: int = 0  # DataLoader worker processes
     occ_mask: str = "camera"  # which Occ3D mask the occupancy loss sees: camera | lidar | none
     # Weights to start from: a checkpoint directory (or a run directory: its newest checkpoint).
+    backbone_dir: str | None = None  # a local Hugging Face PaliGemma2 directory (stage 1's start)
     init_from: str | None = None  # the previous OccVLA stage (stages 2 and 3)
     vqvae_from: str | None = None  # the trained scene VQ-VAE, whose decoder the occupancy head uses
     meta_action_source: MetaActionSource = MetaActionSource.PREDICTED  # stage 3 only
     plan_cache_batch_size: int = 4  # frames per predict() call when filling the stage-3 cache
+    # Text items per frame (cot, qa, description); empty = the stage's default (stages.py).
+    text_tasks: tuple[str, ...] = ()
+    max_text_length: int | None = None  # tokens incl. image tokens; None = the backbone's positions
 
     def __post_init__(self) -> None:
         owner = "TrainConfig"
@@ -145,6 +150,11 @@ class TrainConfig:
             )
         if self.occ_mask not in ("camera", "lidar", "none"):
             raise ValueError(f"{owner}.occ_mask must be one of camera, lidar, none, got {self.occ_mask!r}")
+        for task in self.text_tasks:
+            if task not in TEXT_TASKS:
+                raise ValueError(f"{owner}.text_tasks entries must be among {', '.join(TEXT_TASKS)}, got {task!r}")
+        if self.max_text_length is not None:
+            _positive_int(owner, "max_text_length", self.max_text_length)
         if not isinstance(self.meta_action_source, MetaActionSource):
             allowed = ", ".join(s.value for s in MetaActionSource)
             raise ValueError(f"{owner}.meta_action_source must be one of {allowed}, got {self.meta_action_source!r}")
@@ -215,6 +225,8 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
                 value = float(value)
             except ValueError:
                 raise ValueError(f"{where}.{name}: {value!r} is not a number") from None
+        elif name == "text_tasks":
+            value = tuple(str(v) for v in value)
         elif name == "group_lr_scale":
             value = tuple((str(k), float(v)) for k, v in (value.items() if isinstance(value, dict) else value))
         kwargs[name] = value

@@ -11,6 +11,7 @@ model never learns it is being parallelised.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -24,7 +25,7 @@ from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import (
     checkpoint_wrapper,
 )
 from torch.distributed.device_mesh import init_device_mesh
-from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+from torch.distributed.fsdp import FSDPModule, MixedPrecisionPolicy, fully_shard
 from torch.nn.parallel import DistributedDataParallel
 
 from occvla.train.config import ParallelStrategy
@@ -75,6 +76,24 @@ def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
         dist.all_reduce(values, op=dist.ReduceOp.SUM)
         values /= dist.get_world_size()
     return values
+
+
+@contextlib.contextmanager
+def gathered_for_inference(train_module: nn.Module):
+    """Eval mode, no grad, and (under FSDP2) the root's own parameters gathered, so the bare model's
+    `predict` / `reconstruct` can run; decoder layers gather themselves in their forward."""
+    fsdp_root = train_module if isinstance(train_module, FSDPModule) else None
+    was_training = train_module.training
+    train_module.eval()
+    if fsdp_root is not None:
+        fsdp_root.unshard()
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        if fsdp_root is not None:
+            fsdp_root.reshard()
+        train_module.train(was_training)
 
 
 def apply_activation_checkpoint(model: nn.Module, unit_types: tuple[type[nn.Module], ...]) -> None:

@@ -34,6 +34,7 @@ from occvla.train.distributed import (
     DistInfo,
     all_reduce_mean,
     apply_activation_checkpoint,
+    gathered_for_inference,
     init_distributed,
     teardown_distributed,
     wrap_for_training,
@@ -206,8 +207,8 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
     model = task.model.to(info.device)
     on_cuda = info.device.type == "cuda"
     if on_cuda and config.parallel.activation_checkpointing:
-        apply_activation_checkpoint(model, task.shard_unit_types)
-    units = [m for m in model.modules() if task.shard_unit_types and isinstance(m, task.shard_unit_types)]
+        apply_activation_checkpoint(model, task.checkpoint_unit_types)
+    units = task.shard_units(model)
     loss_module = LossModule(model, task.loss_fn)
     train_module = wrap_for_training(
         loss_module,
@@ -235,7 +236,8 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
         tmp.write_text(json.dumps(config_to_dict(config), indent=1))
         os.replace(tmp, run_dir / RESOLVED_CONFIG_FILE)
     if task.prepare is not None:
-        task.prepare(model, info.device)
+        with gathered_for_inference(train_module):
+            task.prepare(model, info.device, run_dir)
 
     sampler = GlobalBatchSampler(
         len(task.train_dataset), config.global_batch_size, config.micro_batch_size,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import torch
@@ -62,14 +63,16 @@ class StageTask:
     val_dataset: Dataset | None
     collate: Callable[[list[Any]], Any]
     param_groups: Callable[[nn.Module], Sequence[ParamGroup]]
-    # Modules FSDP2 shards one by one (and activation checkpointing recomputes): decoder layers.
-    shard_unit_types: tuple[type[nn.Module], ...] = ()
+    # The modules FSDP2 shards one by one (each is gathered in its own forward); the root holds the rest.
+    shard_units: Callable[[nn.Module], list[nn.Module]] = field(default=lambda model: [])
+    # Module types whose activations are recomputed in backward (CUDA only).
+    checkpoint_unit_types: tuple[type[nn.Module], ...] = ()
     # Built fresh for each validation pass.
     make_val_metrics: Callable[[], list[ValidationMetric]] = field(default=lambda: [])
     # Called once after the model is on its device and wrapped, before the first step (stage 3's
     # cache of predicted meta actions is filled here, with the whole process group available).
-    prepare: Callable[[nn.Module, torch.device], None] | None = None
-    # Applied to every collated batch before the loss (stage 3 swaps in cached meta actions).
+    prepare: Callable[[nn.Module, torch.device, Path], None] | None = None
+    # Applied to every collated training batch before the loss (stage 3 swaps in cached meta actions).
     transform_batch: Callable[[Any], Any] | None = None
     samples_in: Callable[[Any], int] = field(default=lambda batch: batch.batch_size)
     describe_item: Callable[[int], str] = field(default=lambda index: f"dataset index {index}")

@@ -6,12 +6,13 @@ terms are averaged over processes and the metric accumulators all-reduce their o
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import nn
-from torch.distributed.fsdp import FSDPModule
 from torch.utils.data import DataLoader
 
-from occvla.train.distributed import DistInfo, all_reduce_mean
+from occvla.train.distributed import DistInfo, all_reduce_mean, gathered_for_inference
 from occvla.train.task import StageTask
 
 
@@ -25,7 +26,6 @@ def _val_indices(num_samples: int, micro_batch: int, batches: int, info: DistInf
     return out
 
 
-@torch.no_grad()
 def run_validation(
     task: StageTask,
     train_module: nn.Module,
@@ -43,22 +43,13 @@ def run_validation(
         num_workers=0,
     )
     metrics = task.make_val_metrics()
-    was_training = train_module.training
-    train_module.eval()
-    # The metrics call the bare model (predict, reconstruct); under FSDP2 its root-level
-    # parameters must be gathered first (decoder layers gather themselves in their forward).
-    fsdp_root = train_module if isinstance(train_module, FSDPModule) else None
-    if fsdp_root is not None:
-        fsdp_root.unshard()
     sums: torch.Tensor | None = None
     names: list[str] = []
     count = 0
-    try:
+    with gathered_for_inference(train_module):
         for batch in loader:
             batch = batch.to(info.device)
-            if task.transform_batch is not None:
-                batch = task.transform_batch(batch)
-            with autocast if autocast is not None else torch.autocast("cpu", enabled=False):
+            with autocast if autocast is not None else contextlib.nullcontext():
                 out = train_module(batch)
                 for metric in metrics:
                     metric.update(batch, task.model)
@@ -66,10 +57,6 @@ def run_validation(
             values = torch.stack([out.total.detach().float()] + [out.terms[k].detach().float() for k in names[1:]])
             sums = values if sums is None else sums + values
             count += 1
-    finally:
-        if fsdp_root is not None:
-            fsdp_root.reshard()
-        train_module.train(was_training)
     result: dict[str, float] = {}
     if sums is not None:
         means = all_reduce_mean(sums.cpu() / count).tolist()

@@ -12,6 +12,7 @@ from torch import nn
 
 from occvla.data.occ3d import load_scene_split
 from occvla.eval.metrics.occupancy import OccupancyMetric
+from occvla.eval.metrics.scalars import to_scalars
 from occvla.models.outputs import LossOutput
 from occvla.models.presets import preset
 from occvla.models.vqvae import SceneVQVAE
@@ -36,13 +37,7 @@ class ReconstructionMetric:
         self.metric.update(model.reconstruct(batch.labels_BXYZ), batch.labels_BXYZ, batch.mask_BXYZ)
 
     def compute(self) -> dict[str, float]:
-        result = self.metric.compute()
-        out = {}
-        if result.miou_pct is not None:
-            out["occ_miou_pct"] = result.miou_pct
-        if result.geometric_iou_pct is not None:
-            out["occ_geo_iou_pct"] = result.geometric_iou_pct
-        return out
+        return to_scalars(self.metric.compute())
 
 
 def _all_parameters(model: nn.Module) -> list[ParamGroup]:
@@ -64,7 +59,8 @@ def build_vqvae_task(config: TrainConfig, info: DistInfo, occ3d_root: Path) -> S
         val_dataset=val_set,
         collate=collate_occupancy,
         param_groups=_all_parameters,
-        shard_unit_types=(Level,),
+        shard_units=lambda model: [m for m in model.modules() if isinstance(m, Level)],
+        checkpoint_unit_types=(Level,),
         make_val_metrics=lambda: [ReconstructionMetric()],
         describe_item=train_set.describe,
     )

@@ -1,0 +1,216 @@
+"""Stages 1-3 of OccVLA on a prepared data directory (`<data>/train`, optional `<data>/val`).
+
+  stage 1  driving-domain VLM fine-tuning: text loss on CoT, QA and scene descriptions
+  stage 2  L = L_text + lambda * L_occ; the VQ-VAE decoder sits in the graph at learning rate 0
+  stage 3  the planning head (MSE on 6 waypoints) on the meta actions the VLM predicts, cached once
+
+Which parameters train, and the decoder's lr 0, come from `occvla.models.trainable.configure_stage`
+(decided there and nowhere else); this file only wires data, weights and metrics to the loop.
+Starting weights: `backbone_dir` (a local PaliGemma2 directory), `init_from` (a previous stage's
+checkpoint or run) and `vqvae_from` (the stage-0 VQ-VAE, whose decoder goes into the occupancy head).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from occvla.data.batch import DrivingBatch
+from occvla.data.dataset import DatasetConfig, DrivingDataset, OccMaskMode, TextTask
+from occvla.data.errors import DataFormatError
+from occvla.data.records import INDEX_FILENAME
+from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
+from occvla.eval.metrics.meta_action import MetaActionAccuracyMetric
+from occvla.eval.metrics.occupancy import OccupancyMetric
+from occvla.eval.metrics.planning import PlanningL2Metric
+from occvla.eval.metrics.scalars import to_scalars
+from occvla.models.checkpoint import load_state_strict, load_vqvae_decoder
+from occvla.models.config import PlanningMetaSource
+from occvla.models.occvla import OccVLA
+from occvla.models.presets import preset
+from occvla.models.stage import Stage
+from occvla.models.trainable import configure_stage
+from occvla.train import checkpoint as ckpt
+from occvla.train import plan_cache
+from occvla.train.config import MetaActionSource, TrainConfig
+from occvla.train.distributed import DistInfo
+from occvla.train.task import ParamGroup, StageTask
+
+# Stage 3 trains on one item per frame (its CoT row carries the meta action being planned from).
+_DEFAULT_TASKS = {
+    Stage.DRIVING_FINETUNE: ("cot", "description", "qa"),
+    Stage.JOINT_OCC_LANGUAGE: ("cot", "description", "qa"),
+    Stage.PLANNING_HEAD: ("cot",),
+}
+_RANDOM_INIT = "random-init"
+
+
+def locate_splits(data: Path) -> tuple[Path, Path | None]:
+    """`data` holds `train/` (and optionally `val/`) prepared splits, or is itself one split."""
+    data = Path(data)
+    if (data / INDEX_FILENAME).is_file():
+        return data, None
+    train = data / "train"
+    if not (train / INDEX_FILENAME).is_file():
+        raise DataFormatError(f"{data}: neither a prepared split nor a directory with a prepared train/ split")
+    val = data / "val"
+    return train, (val if (val / INDEX_FILENAME).is_file() else None)
+
+
+def _weights_fingerprint(path: Path | None) -> str:
+    if path is None:
+        return _RANDOM_INIT
+    resolved = ckpt.resolve_checkpoint(path)
+    digest = hashlib.sha256((resolved / ckpt.MODEL_FILE).read_bytes()).hexdigest()
+    return f"{resolved.name}:{digest}"
+
+
+def build_model(config: TrainConfig, tokenizer) -> OccVLA:
+    model_config = preset(config.model_preset).with_tokenizer(tokenizer)
+    if config.stage is Stage.PLANNING_HEAD and config.meta_action_source is MetaActionSource.PREDICTED:
+        # The batch carries the cached predictions in its meta-action fields, so the model plans from
+        # the batch (its "ground truth" path) instead of generating text at every step.
+        model_config = replace(model_config, planning_meta_source=PlanningMetaSource.GROUND_TRUTH)
+    if config.backbone_dir is not None:
+        model = OccVLA.from_backbone_dir(model_config, config.backbone_dir)
+    else:
+        model = OccVLA(model_config)
+    model.attach_tokenizer(tokenizer)
+    if config.init_from is not None:
+        source = ckpt.resolve_checkpoint(Path(config.init_from))
+        load_state_strict(model, ckpt.load_model_weights(source), source=str(source))
+    if config.vqvae_from is not None:
+        source = ckpt.resolve_checkpoint(Path(config.vqvae_from))
+        load_vqvae_decoder(model.occ_head.decoder, ckpt.load_model_weights(source), source=str(source))
+    return model
+
+
+class PredictionMetrics:
+    """One `predict` per validation batch: meta-action accuracy on CoT rows, plus occupancy mIoU
+    (stage 2) or planning L2 (stage 3)."""
+
+    def __init__(self, stage: Stage):
+        self.stage = stage
+        self.meta = MetaActionAccuracyMetric()
+        self.occupancy = OccupancyMetric() if stage is Stage.JOINT_OCC_LANGUAGE else None
+        self.planning = PlanningL2Metric() if stage is Stage.PLANNING_HEAD else None
+
+    def update(self, batch: DrivingBatch, model: nn.Module) -> None:
+        prediction = model.predict(batch, with_occupancy=self.occupancy is not None)
+        cot = torch.tensor([t == TextTask.COT.value for t in batch.tasks], device=batch.meta_velocity_B.device)
+        if bool(cot.any()):
+            rows = cot.nonzero()[:, 0].tolist()
+            self.meta.update_from_actions(
+                [prediction.meta_actions[r] for r in rows],
+                batch.meta_velocity_B[cot],
+                batch.meta_direction_B[cot],
+                [prediction.meta_action_parsed[r] for r in rows],
+            )
+        if self.occupancy is not None:
+            self.occupancy.update(prediction.occupancy_BXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
+        if self.planning is not None:
+            self.planning.update(prediction.waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT)
+
+    def compute(self) -> dict[str, float]:
+        out = dict(to_scalars(self.meta.compute()))
+        if self.occupancy is not None:
+            out.update(to_scalars(self.occupancy.compute()))
+        if self.planning is not None:
+            out.update(to_scalars(self.planning.compute()))
+        return out
+
+
+def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageTask:
+    stage = config.stage
+    train_dir, val_dir = locate_splits(data)
+    tokenizer = load_tokenizer(train_dir / TOKENIZER_DIRNAME)
+    model = build_model(config, tokenizer)
+    configure_stage(model, stage)  # requires_grad before DDP registers its hooks
+    backbone = model.config.backbone
+    dataset_config = DatasetConfig(
+        image_size=backbone.image_size,
+        image_tokens_per_view=backbone.tokens_per_view,
+        occ_grid_xyz=model.config.grid_xyz,
+        occ_mask=OccMaskMode(config.occ_mask),
+        tasks=tuple(TextTask(t) for t in (config.text_tasks or _DEFAULT_TASKS[stage])),
+        max_text_length=config.max_text_length or backbone.max_position_embeddings,
+        seed=config.seed,
+    )
+    train_set = DrivingDataset(train_dir, dataset_config, tokenizer)
+    val_set = DrivingDataset(val_dir, dataset_config, tokenizer) if val_dir is not None else None
+
+    def token_of(index: int) -> str:
+        return train_set.index.entries[train_set.items[index].frame].sample_token
+
+    def describe(index: int) -> str:
+        return f"{token_of(index)} (item {index}, task {train_set.items[index].task.value}, split {train_dir})"
+
+    def param_groups(m: nn.Module) -> list[ParamGroup]:
+        # Called after wrapping: under FSDP2 the parameters are the sharded ones.
+        plan = configure_stage(m, stage)
+        return [ParamGroup(g.name, g.params, g.lr_scale) for g in plan.groups]
+
+    task = StageTask(
+        name=stage.value,
+        model=model,
+        loss_fn=lambda m, batch: m.compute_loss(batch, stage),
+        train_dataset=train_set,
+        val_dataset=val_set,
+        collate=train_set.collate_fn,
+        param_groups=param_groups,
+        shard_units=shard_units,
+        checkpoint_unit_types=checkpoint_unit_types(),
+        make_val_metrics=lambda: [PredictionMetrics(stage)],
+        describe_item=describe,
+    )
+    if stage is Stage.PLANNING_HEAD and config.meta_action_source is MetaActionSource.PREDICTED:
+        source = _weights_fingerprint(Path(config.init_from) if config.init_from else None)
+        holder: dict[str, plan_cache.PlanCache] = {}
+
+        def prepare(m: nn.Module, device: torch.device, run_dir: Path) -> None:
+            holder["cache"] = plan_cache.load_or_build(
+                run_dir, m, train_set, train_set.collate_fn, token_of, device, config.plan_cache_batch_size, source
+            )
+
+        task.prepare = prepare
+        # Training batches only: validation keeps the labelled meta actions (its loss is the head's
+        # error given the right action; its metrics score what predict() produces).
+        task.transform_batch = lambda batch: holder["cache"].apply(batch)
+    return task
+
+
+def shard_units(model: nn.Module) -> list[nn.Module]:
+    """FSDP2 units: each parameter-holding part of every Gemma2 decoder layer (norms, the four
+    attention projections, the MLP) and every SigLIP encoder layer.
+
+    Not whole decoder layers: the occupancy stream runs the layers' norms, projections and MLP
+    *outside* the layer's own forward (after the text forward, on its cached K/V), so each part must
+    gather its parameters in its own forward for both streams.
+    """
+    from transformers.models.siglip.modeling_siglip import SiglipEncoderLayer
+
+    units: list[nn.Module] = []
+    for layer in model.language_model.layers:
+        for name, child in layer.named_children():
+            if name == "self_attn":
+                units += [m for m in child.children() if any(True for _ in m.parameters())]
+            elif any(True for _ in child.parameters()):
+                units.append(child)
+    units += [m for m in model.backbone.model.vision_tower.modules() if isinstance(m, SiglipEncoderLayer)]
+    return units
+
+
+def checkpoint_unit_types() -> tuple[type[nn.Module], ...]:
+    """Recompute the Gemma2 MLPs (the widest activations) and whole SigLIP layers in backward.
+
+    Whole Gemma2 decoder layers are not checkpointed: their forward writes K/V into the cache that
+    the occupancy stream reads, and a recomputation would write them again.
+    """
+    from transformers.models.gemma2.modeling_gemma2 import Gemma2MLP
+    from transformers.models.siglip.modeling_siglip import SiglipEncoderLayer
+
+    return (Gemma2MLP, SiglipEncoderLayer)
