@@ -12,7 +12,9 @@ The latent is continuous: it is not snapped to the codebook.
 Memory. The logits hold B * 18 * X * Y * Z values: 11.52 M per sample at the Occ3D grid
 (200 x 200 x 16), i.e. 46 MB in fp32 or 23 MB in bf16, and the cross-entropy keeps an fp32
 log-softmax of the same size for backward. The decoder's activations dominate, not the logits:
-see benchmarks/vqvae_heads_memory.py for the measured saved-for-backward bytes.
+benchmarks/vqvae_heads_memory.py measures what one sample's forward + CE saves for backward at the
+Occ3D grid (D = 2304, 625 queries, p = 2): 526 MiB in fp32, 345 MiB under bf16 autocast (on CPU,
+where SDPA also keeps the three 2,500 x 2,500 attention maps; fused GPU kernels do not).
 """
 
 from __future__ import annotations

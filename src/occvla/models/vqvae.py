@@ -201,13 +201,13 @@ class SceneVQVAE(nn.Module):
         `mask_BXYZ` (bool) restricts CE and Lovasz to True voxels; None uses every voxel (OccWorld
         trains its VAE on the full grid). `terms` holds the unweighted, detached components.
         """
-        logits_BCXYZ, vq_loss, _ = self(labels_BXYZ)
-        labels_BXYZ = labels_BXYZ.long()
         if mask_BXYZ is not None and mask_BXYZ.shape != labels_BXYZ.shape:
             raise ValueError(
                 f"SceneVQVAE.compute_loss: mask shape {tuple(mask_BXYZ.shape)} != labels shape "
                 f"{tuple(labels_BXYZ.shape)}"
             )
+        logits_BCXYZ, vq_loss, _ = self(labels_BXYZ)
+        labels_BXYZ = labels_BXYZ.long()
         ce = masked_cross_entropy(logits_BCXYZ, labels_BXYZ, mask_BXYZ)
         lovasz = lovasz_softmax(logits_BCXYZ.float().softmax(dim=1), labels_BXYZ, mask_BXYZ)
         cfg = self.config
