@@ -39,7 +39,10 @@ class BottleneckAdapter(nn.Module):
         nn.init.zeros_(self.up.bias)
 
     def forward(self, x_BSD: torch.Tensor) -> torch.Tensor:
-        return x_BSD + self.up(F.gelu(self.down(x_BSD), approximate="tanh"))
+        # Functional calls, not self.down(...)/self.up(...): at decode time (one token per step) the
+        # module-call overhead is a visible share of an adapter's cost.
+        h = F.gelu(F.linear(x_BSD, self.down.weight, self.down.bias), approximate="tanh")
+        return x_BSD + F.linear(h, self.up.weight, self.up.bias)
 
 
 class ResidualAdapters(nn.Module):
