@@ -40,19 +40,22 @@ class LabellerConfig:
     decelerate_mps2: float = 0.67
     # Turn: related work uses a 20 deg heading change; the synthetic world's truth is "the window
     # holds the turn's midpoint", i.e. >= half of a 90 deg turn, so the measured best is ~45 deg.
-    turn_heading_deg: float = 40.0
+    turn_heading_deg: float = 45.0
     # Lane change: related work uses 1.5-2 m of lateral offset; one lane is 3.5 m and the truth is
     # "the lane boundary (half a lane) is crossed inside the window".
     lane_change_offset_m: float = 1.75
+    # A lane change never turns the ego by more than this (the synthetic ego stays under ~20 deg);
+    # a larger heading change below the turn threshold is the start or end of a turn, not a lane change.
+    lane_change_max_heading_deg: float = 20.0
     # Stop: "barely moves" over the window.
-    stop_distance_m: float = 1.0
+    stop_distance_m: float = 1.5
     # Headings within this of the road direction count as aligned (chord noise).
     aligned_tolerance_deg: float = 1.5
     dt_s: float = KEYFRAME_DT_S
 
     def __post_init__(self) -> None:
         for name in ("accelerate_mps2", "decelerate_mps2", "turn_heading_deg", "lane_change_offset_m",
-                     "stop_distance_m", "aligned_tolerance_deg", "dt_s"):
+                     "stop_distance_m", "lane_change_max_heading_deg", "aligned_tolerance_deg", "dt_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"LabellerConfig.{name} must be a finite number > 0, got {value!r}")
@@ -74,9 +77,12 @@ def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
 
 
 def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float | None,
-           road_heading: float | None, cfg: LabellerConfig, window_steps: int) -> MetaAction:
+           road_heading: float | None, cfg: LabellerConfig, window_steps: int,
+           outside_heading: float | None = None) -> MetaAction:
     """Core labeller on a path of P points (P - 1 steps of dt). Headings are known exactly at
-    the end where the ego frame sits; the other end's heading comes from its last chord."""
+    the end where the ego frame sits; the other end's heading comes from its last chord.
+    `outside_heading`: direction of the chord just outside the window at the known end (from the
+    current velocity), to tell whether the path bends there."""
     seg = np.diff(path_P2, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
     travelled = float(seg_len.sum())
@@ -99,10 +105,22 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
     headings = headings[moving]
     h_start = start_heading if start_heading is not None else float(headings[0])
     h_end = end_heading if end_heading is not None else float(headings[-1])
+    # how much the path bends at each end (the aligned end of a lane change is straight); at the
+    # end with the known heading, the chord just outside the window (`outside_heading`) is compared
+    inner_start = abs(float(_wrap(headings[1] - headings[0]))) if len(headings) > 1 else 0.0
+    inner_end = abs(float(_wrap(headings[-1] - headings[-2]))) if len(headings) > 1 else 0.0
+    if start_heading is not None:
+        ref = outside_heading if outside_heading is not None else h_start
+        start_curvature, end_curvature = abs(float(_wrap(headings[0] - ref))), inner_end
+    else:
+        ref = outside_heading if outside_heading is not None else h_end
+        start_curvature, end_curvature = inner_start, abs(float(_wrap(ref - headings[-1])))
     turn = float(_wrap(h_end - h_start))
     if abs(turn) >= math.radians(cfg.turn_heading_deg) * scale:
         return MetaAction(velocity, DirectionAction.TURN_LEFT if turn > 0 else DirectionAction.TURN_RIGHT)
 
+    if abs(turn) > math.radians(cfg.lane_change_max_heading_deg) * scale:
+        return MetaAction(velocity, DirectionAction.GO_STRAIGHT)
     displacement = path_P2[-1] - path_P2[0]
 
     def lateral(theta: float) -> float:
@@ -112,14 +130,17 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
         offset = lateral(road_heading)
     else:
         tol = math.radians(cfg.aligned_tolerance_deg)
-        candidates = []
-        for theta in (h_start, h_end):
-            rel = _wrap(np.concatenate([headings, [h_start, h_end]]) - theta)
+        every = np.concatenate([headings, [h_start, h_end]])
+        candidates = []  # (curvature at that end, |offset|, offset)
+        for theta, curvature in ((h_start, start_curvature), (h_end, end_curvature)):
+            rel = _wrap(every - theta)
             if np.all(rel >= -tol) or np.all(rel <= tol):
-                candidates.append(lateral(theta))
+                candidates.append((curvature, abs(lateral(theta)), lateral(theta)))
         if not candidates:
-            candidates = [lateral(h_start), lateral(h_end)]
-        offset = min(candidates, key=abs)
+            candidates = [(0.0, abs(lateral(h_start)), lateral(h_start)), (0.0, abs(lateral(h_end)), lateral(h_end))]
+        # the aligned end is the straight one (the other sits inside the S-curve); on a tie the
+        # smaller displacement (the tilted frame inflates it)
+        offset = min(candidates, key=lambda c: (round(c[0] / tol), c[1]))[2]
     if abs(offset) >= cfg.lane_change_offset_m:
         return MetaAction(velocity, DirectionAction.CHANGE_LANE_LEFT if offset > 0 else DirectionAction.CHANGE_LANE_RIGHT)
     return MetaAction(velocity, DirectionAction.GO_STRAIGHT)
@@ -140,6 +161,7 @@ def _road_heading(lanes, origin_xy: np.ndarray) -> float | None:
 
 
 FUTURE_WINDOW_STEPS = 6
+MIN_SPEED_FOR_HEADING_MPS = 0.5  # below this a velocity's direction is noise
 
 
 def label_future_meta_action(future_xy_T2: np.ndarray, velocity_xy: np.ndarray, config: LabellerConfig,
@@ -155,7 +177,9 @@ def label_future_meta_action(future_xy_T2: np.ndarray, velocity_xy: np.ndarray, 
     _check_path("velocity_xy", np.asarray(velocity_xy, dtype=np.float64).reshape(1, 2), 1)
     path = np.vstack([np.zeros((1, 2)), future])
     road = _road_heading(lanes, np.zeros(2)) if lanes else None
-    return _label(path, 0.0, None, road, config, FUTURE_WINDOW_STEPS)
+    vel = np.asarray(velocity_xy, dtype=np.float64).reshape(2)
+    outside = math.atan2(vel[1], vel[0]) if np.linalg.norm(vel) > MIN_SPEED_FOR_HEADING_MPS else None
+    return _label(path, 0.0, None, road, config, FUTURE_WINDOW_STEPS, outside)
 
 
 def label_past_meta_action(history_xy_T2: np.ndarray, velocity_xy: np.ndarray, config: LabellerConfig) -> MetaAction:

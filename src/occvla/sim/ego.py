@@ -35,11 +35,14 @@ TURN_SPEED_MPS = 5.0
 FOLLOW_GAP_BASE_M = 5.0
 FOLLOW_HEADWAY_S = 1.5
 FOLLOW_GAP_SLACK_M = 8.0
-STOP_MARGIN_M = 4.0  # stop this far before an obstacle / crosswalk edge
+CLOSE_GAP_FRACTION = 0.7  # closer than this fraction of the following gap: brake at once
+STOP_MARGIN_M = 4.0
+CREEP_SPEED_MPS = 1.0
+CREEP_STOP_RANGE_M = 10.0  # stop this far before an obstacle / crosswalk edge
 # Lane changes
-LC_DURATION_S = 2.5  # laid out as a path of length v * duration, so braking slows it down too
-LC_MIN_LENGTH_M = 12.0
-LC_MIN_SPEED_MPS = 4.0
+LC_DURATION_S = 2.5
+LC_MIN_LENGTH_M = 15.0
+LC_MIN_SPEED_MPS = 6.0  # keeps the ego's tilt in a lane change under ~20 deg
 LC_COOLDOWN_STEPS = 12  # 6 s between lane changes so one window never holds two
 LC_LOOK_BEHIND_M = 15.0
 LC_LOOK_AHEAD_M = 30.0
@@ -53,37 +56,41 @@ ROUTE_COMMIT_M = 150.0  # within this distance of the intersection the ego keeps
 RIGHT_TURN_RADIUS_M = 7.0
 LEFT_TURN_MIN_RADIUS_M = 9.0
 # Ground-truth intent
-STOP_MIN_STEPS = 4  # "stop": at rest for at least 2 s of the 3 s window
+STOP_MIN_STEPS = 4
+CRAWL_SPEED_MPS = 0.5  # "barely moves": a crawl in a queue is a stop
+TURN_JUDGED_BEFORE_END_STEPS = 0.5  # "stop": at rest for at least 2 s of the 3 s window
 # Pedestrians on the crosswalk block the ego's half of the road until they have passed this y.
 PED_CLEAR_Y_M = 1.0
 
 
 @dataclass
 class LaneChange:
-    x_start: float
-    length: float
+    """A cosine lateral profile over LC_DURATION_S; progress is by time, so it always completes."""
+
     y_from: float
     y_to: float
+    elapsed_s: float = 0.0
 
-    def offset(self, x: float) -> tuple[float, float]:
-        """(y, yaw) on the lane-change curve at x."""
-        u = min(max((x - self.x_start) / self.length, 0.0), 1.0)
+    def offset(self, speed: float) -> tuple[float, float]:
+        """(y, yaw) at the current progress, for forward speed `speed`."""
+        u = min(self.elapsed_s / LC_DURATION_S, 1.0)
         dy = self.y_to - self.y_from
         y = self.y_from + dy * (1 - math.cos(math.pi * u)) / 2
-        slope = dy * math.pi / (2 * self.length) * math.sin(math.pi * u)
-        return y, math.atan(slope)
+        lateral_speed = dy * math.pi / (2 * LC_DURATION_S) * math.sin(math.pi * u)
+        return y, math.atan2(lateral_speed, max(speed, LC_MIN_SPEED_MPS / 2))
 
     @property
-    def x_mid(self) -> float:
-        return self.x_start + self.length / 2
+    def done(self) -> bool:
+        return self.elapsed_s >= LC_DURATION_S - 1e-9
 
 
 @dataclass
 class StepLog:
     accel: float
-    stopped: bool  # at rest over the whole step
+    stopped: bool  # at rest or crawling (<= CRAWL_SPEED_MPS) over the whole step
     lane_cross: DirectionAction | None  # a lane boundary was crossed during this step
-    turn_mid: DirectionAction | None  # the turn arc's midpoint was passed during this step
+    turn_mid: DirectionAction | None  # the turn arc's midpoint was passed during this step ...
+    turn_mid_frac: float = 0.0  # ... at this fraction of the step
 
 
 @dataclass
@@ -199,7 +206,7 @@ class Ego:
                         break
         if target is None or not self._lane_free(target, agents):
             return
-        self.lc = LaneChange(self.x, length, lay.forward_lane_y(self.lane), lay.forward_lane_y(target))
+        self.lc = LaneChange(lay.forward_lane_y(self.lane), lay.forward_lane_y(target))
         self._lc_target = target
 
     def _stop_distance(self, agents: list[Agent]) -> float | None:
@@ -207,10 +214,11 @@ class Ego:
         lay = self.layout
         stops = []
         if self.phase == "main":
-            lanes_y = [self.y] if self.lc is None else [self.lc.y_from, self.lc.y_to]
+            # mid lane change only the target lane matters: the ego is leaving the other one
+            lanes_y = [self.y] if self.lc is None else [self.lc.y_to]
             for lane_y in lanes_y:
                 gap, v_lead, static = self._lead(lane_y, agents)
-                if gap is not None and (static or v_lead < 0.3):
+                if gap is not None and (static or v_lead < CRAWL_SPEED_MPS):
                     stops.append(gap - STOP_MARGIN_M)
             if self._crosswalk_blocked(agents):
                 stops.append(lay.crosswalk_x - CROSSWALK_HALF_WIDTH_M - EGO_LENGTH_M / 2 - self.x - STOP_MARGIN_M / 2)
@@ -229,6 +237,8 @@ class Ego:
         if stop is not None:
             if stop <= 0.5 and self.v < 0.1:
                 return self._set_mode(0, safety=True, accel=0.0)
+            if self.v < CREEP_SPEED_MPS and stop < CREEP_STOP_RANGE_M:
+                return self._set_mode(-1, safety=True, accel=-DECEL_MPS2)  # no creeping up to a stop
             needed = self.v**2 / (2 * max(stop, 0.5))
             if needed >= DECEL_MPS2 * 0.8 or stop < self.v * 2 * KEYFRAME_DT_S:
                 accel = DECEL_MPS2 if needed <= DECEL_MPS2 * 1.05 else min(EMERGENCY_DECEL_MPS2, needed * 1.1)
@@ -240,7 +250,7 @@ class Ego:
             if gap is not None:
                 desired = FOLLOW_GAP_BASE_M + FOLLOW_HEADWAY_S * self.v
                 if gap < desired and self.v > v_lead - 0.3:
-                    wanted, safety = -1, True
+                    wanted, safety = -1, gap < CLOSE_GAP_FRACTION * desired
                 elif gap < desired + FOLLOW_GAP_SLACK_M:
                     v_target = min(v_target, max(v_lead, 0.0))
         if wanted == 0:
@@ -256,6 +266,8 @@ class Ego:
 
     def _set_mode(self, wanted: int, safety: bool, accel: float | None):
         """Apply hysteresis; returns the acceleration when `accel` is given, else the mode."""
+        if wanted == -self.mode != 0 and not safety:
+            wanted = 0  # accelerate <-> decelerate passes through "maintain" unless safety forbids it
         if wanted != self.mode and (safety or self.mode_hold <= 0):
             self.mode = wanted
             self.mode_hold = MIN_MODE_HOLD_STEPS
@@ -273,13 +285,18 @@ class Ego:
         self.mode_hold -= 1
         self.lc_cooldown = max(0, self.lc_cooldown - 1)
         dist, v_new = advance(self.v, a, KEYFRAME_DT_S)
-        stopped = self.v <= 0.0 and v_new <= 0.0
+        stopped = self.v <= CRAWL_SPEED_MPS and v_new <= CRAWL_SPEED_MPS
         lane_cross = turn_mid = None
+        turn_frac = 0.0
         arc = self._arc()
         if self.phase == "main":
             x_new = self.x + dist
-            if self.lc is not None and self.x < self.lc.x_mid <= x_new:
-                lane_cross = DirectionAction.CHANGE_LANE_LEFT if self.lc.y_to > self.lc.y_from else DirectionAction.CHANGE_LANE_RIGHT
+            if self.lc is not None:
+                before = self.lc.elapsed_s
+                self.lc.elapsed_s += KEYFRAME_DT_S
+                if before < LC_DURATION_S / 2 <= self.lc.elapsed_s:
+                    lane_cross = (DirectionAction.CHANGE_LANE_LEFT if self.lc.y_to > self.lc.y_from
+                                  else DirectionAction.CHANGE_LANE_RIGHT)
             if arc is not None and x_new >= arc[0]:
                 self.phase = "arc"
                 self._arc_params = arc
@@ -289,8 +306,8 @@ class Ego:
             else:
                 self.x = x_new
                 if self.lc is not None:
-                    self.y, self.yaw = self.lc.offset(self.x)
-                    if self.x >= self.lc.x_start + self.lc.length:
+                    self.y, self.yaw = self.lc.offset(v_new)
+                    if self.lc.done:
                         self.lane, self.lc = self._lc_target, None
                         self.y, self.yaw = self.layout.forward_lane_y(self.lane), 0.0
                         self.lc_cooldown = LC_COOLDOWN_STEPS
@@ -309,6 +326,7 @@ class Ego:
             travelled = self.arc_len if self.phase == "arc" else quarter + self.cross_len
             if before < quarter / 2 <= travelled:
                 turn_mid = DirectionAction.TURN_LEFT if side > 0 else DirectionAction.TURN_RIGHT
+                turn_frac = (quarter / 2 - before) / max(dist, 1e-9)
             if self.phase == "arc":
                 theta = self.arc_len / radius
                 self.x = cx + radius * math.sin(theta)
@@ -319,7 +337,7 @@ class Ego:
                 self.y = self._arc_y0 + side * (radius + self.cross_len)
                 self.yaw = side * math.pi / 2
         self.v = v_new
-        self.log.append(StepLog(a, stopped, lane_cross, turn_mid))
+        self.log.append(StepLog(a, stopped, lane_cross, turn_mid, turn_frac))
         self.poses.append((self.x, self.y, self.yaw))
 
 
@@ -328,7 +346,10 @@ def intent_at(log: list[StepLog], frame: int) -> MetaAction:
     window = log[frame : frame + FUTURE_STEPS]
     assert len(window) == FUTURE_STEPS, "simulate FUTURE_STEPS extra steps past the last frame"
     direction = DirectionAction.GO_STRAIGHT
-    turns = [s.turn_mid for s in window if s.turn_mid is not None]
+    # A turn counts when the ego passes the arc's midpoint (half the 90 deg) before the middle of the
+    # window's last interval — where the last waypoint pair's direction measures the heading.
+    turns = [s.turn_mid for k, s in enumerate(window)
+             if s.turn_mid is not None and k + s.turn_mid_frac <= FUTURE_STEPS - TURN_JUDGED_BEFORE_END_STEPS]
     crosses = [s.lane_cross for s in window if s.lane_cross is not None]
     if turns:
         direction = turns[0]

@@ -27,7 +27,7 @@ from occvla.sim.agents import (
     spawn_positions,
     step_agent,
 )
-from occvla.sim.ego import Ego, intent_at
+from occvla.sim.ego import LC_DURATION_S, Ego, intent_at
 from occvla.sim.occupancy import Box
 from occvla.sim.world import (
     GROUND_TOP_Z,
@@ -126,7 +126,7 @@ def _features(ego: Ego, agents: list[Agent]) -> dict[str, float]:
         "arrow_straight": float(arrow == Turn.STRAIGHT),
         "arrow_right": float(arrow == Turn.RIGHT),
         "turning": float(ego.phase == "arc"),
-        "lane_change_progress": 0.0 if ego.lc is None else float(np.clip((ego.x - ego.lc.x_start) / ego.lc.length, 0, 1)),
+        "lane_change_progress": 0.0 if ego.lc is None else float(min(ego.lc.elapsed_s / LC_DURATION_S, 1.0)),
         "stop_distance": FEATURE_CAP_M if stop is None else float(np.clip(stop, -FEATURE_CAP_M, FEATURE_CAP_M)),
     }
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occvla.constants import NUM_OCC_CLASSES, OCC_GRID_SHAPE, OCC_VOXEL_SIZE_M
+from occvla.constants import NUM_OCC_CLASSES, OCC_GRID_SHAPE, OCC_RANGE_MIN_M, OCC_VOXEL_SIZE_M
 from occvla.sim.occupancy import XC, YC, ZC, ego_to_global_xy
 from occvla.sim.raycast import NUM_VOXELS, RayPaths, flat_with_sentinel
 from occvla.sim.rig import (
@@ -45,6 +45,10 @@ HAZE = np.array((190, 200, 210), np.float32)
 HAZE_DISTANCE_M = 90.0
 FACE_SHADE = np.array([0.82, 0.68, 1.0], np.float32)  # entry face along x / y / z (tops are lit)
 SURFACE_TOLERANCE_M = 0.5 * OCC_VOXEL_SIZE_M * math.sqrt(3)  # centre of a surface voxel behind its entry point
+# The camera mask's depth buffer has a fixed resolution, whatever the image size: at 112 px a pixel
+# of the front camera spans about one voxel at the grid's 40 m edge, so every voxel centre falls in a
+# pixel that sees it, and the labels are identical for every image size.
+MASK_IMAGE_SIZE = 112
 LIDAR_POINT_STRIDE = 4  # the written point cloud keeps every 4th beam and azimuth (file size)
 LIDAR_INTENSITY = np.linspace(10, 100, NUM_OCC_CLASSES).astype(np.float32)
 
@@ -64,12 +68,28 @@ def _project_camera(cam: Camera) -> _Projection:
     z = pc[:, 2]
     front = z > 0.05
     uvw = pc[front] @ cam.intrinsic.T
-    u = np.floor(uvw[:, 0] / uvw[:, 2]).astype(np.int64)
-    v = np.floor(uvw[:, 1] / uvw[:, 2]).astype(np.int64)
-    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    # a voxel whose centre projects just outside the image still shows its near half inside it:
+    # accept centres within the voxel's own projected radius of the border
+    radius = max(cam.intrinsic[0, 0], cam.intrinsic[1, 1]) * SURFACE_TOLERANCE_M / z[front]
+    ok = (u >= -radius) & (u < cam.width + radius) & (v >= -radius) & (v < cam.height + radius)
+    # the 2 x 2 block of pixel centres around the projected centre (index into the block-max image)
+    i0 = np.clip(np.floor(u[ok] - 0.5), 0, cam.width - 2).astype(np.int64)
+    j0 = np.clip(np.floor(v[ok] - 0.5), 0, cam.height - 2).astype(np.int64)
     vox = np.nonzero(front)[0][ok]
-    return _Projection(vox.astype(np.int32), (v[ok] * cam.width + u[ok]).astype(np.int32),
+    return _Projection(vox.astype(np.int32), (j0 * (cam.width - 1) + i0).astype(np.int32),
                        np.linalg.norm(rel[vox], axis=1).astype(np.float32))
+
+
+def _block_max(depth_HW: np.ndarray) -> np.ndarray:
+    """Max depth over each 2 x 2 block of neighbouring pixels, flattened ((H-1) * (W-1),).
+
+    A voxel centre falls between four pixel centres; the depth at its exact direction lies between
+    theirs on smooth surfaces. Testing against the largest keeps grazing ground visible (a pixel
+    centre's ray can hit the road a metre before the voxel centre's ray does); at silhouettes it
+    admits at most one pixel's worth of voxels behind the edge."""
+    return np.maximum(np.maximum(depth_HW[:-1, :-1], depth_HW[1:, :-1]),
+                      np.maximum(depth_HW[:-1, 1:], depth_HW[1:, 1:])).ravel()
 
 
 def _project_lidar(origin: np.ndarray) -> _Projection:
@@ -95,17 +115,31 @@ class FrameObservation:
     lidar_hit_voxels: np.ndarray  # int64 voxel of every full-resolution lidar return
 
 
+def _voxel_of(point: np.ndarray) -> int:
+    ijk = np.floor((point - np.asarray(OCC_RANGE_MIN_M)) / OCC_VOXEL_SIZE_M).astype(np.int64)
+    return int(np.ravel_multi_index(tuple(ijk), OCC_GRID_SHAPE))
+
+
+def _rig_paths(rig: tuple[Camera, ...]) -> RayPaths:
+    origins, dirs = [], []
+    for cam in rig:
+        o, d = camera_rays(cam)
+        origins.append(np.broadcast_to(o, d.shape))
+        dirs.append(d)
+    return RayPaths.build(np.concatenate(origins), np.concatenate(dirs))
+
+
 class SensorModel:
     def __init__(self, image_size: int) -> None:
         self.rig = make_rig(image_size)
-        origins, dirs = [], []
-        for cam in self.rig:
-            o, d = camera_rays(cam)
-            origins.append(np.broadcast_to(o, d.shape))
-            dirs.append(d)
         self.pixels_per_cam = image_size * image_size
-        self.cam_paths = RayPaths.build(np.concatenate(origins), np.concatenate(dirs))
-        self.cam_proj = [_project_camera(cam) for cam in self.rig]
+        self.cam_paths = _rig_paths(self.rig)
+        mask_rig = make_rig(MASK_IMAGE_SIZE)
+        self.mask_pixels_per_cam = MASK_IMAGE_SIZE * MASK_IMAGE_SIZE
+        self.mask_paths = self.cam_paths if image_size == MASK_IMAGE_SIZE else _rig_paths(mask_rig)
+        self.cam_proj = [_project_camera(cam) for cam in mask_rig]
+        # the voxel each camera sits in is seen from inside (its centre may be behind the lens)
+        self.cam_origin_voxels = np.array([_voxel_of(np.asarray(c.translation)) for c in mask_rig], dtype=np.int64)
         lo, ld, self.lidar_beam = lidar_rays()
         self.lidar_origin = lo
         self.lidar_paths = RayPaths.build(lo, ld)
@@ -125,11 +159,15 @@ class SensorModel:
         occ_flat = flat_with_sentinel(semantics_XYZ)
         hits = self.cam_paths.cast(occ_flat)
         images = self._shade(hits, occ_flat, layout, ego_pose)
+        mhits = hits if self.mask_paths is self.cam_paths else self.mask_paths.cast(occ_flat)
         mask_cam = np.zeros(NUM_VOXELS, dtype=bool)
         for c, proj in enumerate(self.cam_proj):
-            depth = hits.depth_R[c * self.pixels_per_cam : (c + 1) * self.pixels_per_cam]
+            depth = mhits.depth_R[c * self.mask_pixels_per_cam : (c + 1) * self.mask_pixels_per_cam]
+            depth = _block_max(depth.reshape(MASK_IMAGE_SIZE, MASK_IMAGE_SIZE))
             visible = proj.dist < depth[proj.pixel] + SURFACE_TOLERANCE_M
             mask_cam[proj.voxel[visible]] = True
+        mask_cam[mhits.voxel_R[mhits.voxel_R >= 0]] = True
+        mask_cam[self.cam_origin_voxels] = True
         mask_cam[hits.voxel_R[hits.voxel_R >= 0]] = True
         lid = self.lidar_paths.cast(occ_flat)
         visible = self.lidar_proj.dist < lid.depth_R[self.lidar_proj.pixel] + SURFACE_TOLERANCE_M
