@@ -105,3 +105,14 @@ def test_stage_one_trains_adapters_and_vision_only_and_stage_three_the_planning_
 
     with pytest.raises(ValueError, match="standalone SceneVQVAE"):
         configure_stage(model, Stage.VQVAE)
+
+
+def test_hf_gradient_checkpointing_dropping_the_cache_is_a_clear_error(setup):
+    _, model, batch = setup
+    model.train()
+    model.backbone.gradient_checkpointing_enable()
+    try:
+        with pytest.raises(ValueError, match="K/V cache"):
+            model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+    finally:
+        model.backbone.gradient_checkpointing_disable()

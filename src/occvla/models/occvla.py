@@ -173,6 +173,13 @@ class OccVLA(nn.Module):
         self, cache: Cache, input_ids_BL: torch.Tensor, attention_mask_BL: torch.Tensor
     ) -> torch.Tensor:
         """(B, Q, D) occupancy-query states from a text forward's cache; images are not re-encoded."""
+        if cache is None or len(cache.layers) != len(self.language_model.layers):
+            # Hugging Face's gradient_checkpointing_enable() drops the cache inside checkpointed layers.
+            raise ValueError(
+                "the occupancy stream needs the text forward's K/V cache of every layer; it is missing "
+                "(Hugging Face gradient checkpointing sets cache=None; checkpoint only modules that do not "
+                "write the cache, e.g. each layer's mlp)"
+            )
         start_B = first_image_index(input_ids_BL, self.config.backbone.image_token_id)
         image_kv = image_kv_from_cache(cache, start_B, self.config.backbone.num_image_tokens)
         rope_position_B = position_ids_from_mask(attention_mask_BL).gather(1, start_B[:, None])[:, 0]
@@ -185,6 +192,10 @@ class OccVLA(nn.Module):
         return summed_BD / self.config.backbone.num_image_tokens
 
     # ---- the two verbs --------------------------------------------------------------------------
+
+    def forward(self, batch: DrivingBatch, stage: Stage) -> LossOutput:
+        """= compute_loss, so DDP/FSDP wrappers that need a forward() call see the training step."""
+        return self.compute_loss(batch, stage)
 
     def compute_loss(self, batch: DrivingBatch, stage: Stage) -> LossOutput:
         if stage is Stage.DRIVING_FINETUNE:
