@@ -37,20 +37,23 @@ def bytes_per_frame(split_dir: Path) -> dict[str, float]:
     return {"split_records": _dir_bytes(split_dir / "frames") / n, "images_and_occupancy": source / n}
 
 
-def throughput(dataset: DrivingDataset, workers: int, batch_size: int, batches: int) -> float:
+def throughput(dataset: DrivingDataset, workers: int, batch_size: int, batches: int) -> tuple[float, float]:
+    """(samples/s wall clock, CPU seconds per sample of this process). With 0 workers the CPU time
+    is the whole cost of a sample, a number that a busy shared machine does not distort."""
     # One long epoch drawn with replacement: a micro split has few items, and restarting an epoch
     # every few batches would time the DataLoader's ramp-up instead of the loading.
     sampler = RandomSampler(dataset, replacement=True, num_samples=(batches + WARMUP_BATCHES) * batch_size,
                             generator=torch.Generator().manual_seed(0))
     loader = DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
                         collate_fn=dataset.collate_fn)
-    seen, start = 0, None
+    seen, start, cpu_start = 0, None, None
     for done, batch in enumerate(loader, start=1):
         if done == WARMUP_BATCHES:
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
         elif done > WARMUP_BATCHES:
             seen += batch.batch_size
-    return seen / (time.perf_counter() - start)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+    return seen / wall, cpu / seen
 
 
 def main() -> None:
@@ -58,15 +61,18 @@ def main() -> None:
     parser.add_argument("--split", type=Path, required=True)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--batches", type=int, default=60)
+    parser.add_argument("--batches", type=int, default=100)
     args = parser.parse_args()
     torch.set_num_threads(1)
     tokenizer = load_tokenizer(args.split / TOKENIZER_DIRNAME)
-    dataset = DrivingDataset(args.split, DatasetConfig.tiny(tasks=(TextTask.COT,)), tokenizer)
-    print(f"split {args.split}: {len(dataset)} items")
-    for workers in sorted({0, args.workers}):
-        rate = throughput(dataset, workers, args.batch_size, args.batches)
-        print(f"loader: {rate:.0f} samples/s with {workers} workers (batch {args.batch_size}, 112 px, grid 100x100x8)")
+    print(f"split {args.split}; tiny config: 112 px, grid 100x100x8, CoT text, batch {args.batch_size}")
+    for cache_mib, label in ((0, "cold (frame cache off)"), (DatasetConfig().frame_cache_mib, "frame cache on")):
+        dataset = DrivingDataset(args.split, DatasetConfig.tiny(tasks=(TextTask.COT,), frame_cache_mib=cache_mib), tokenizer)
+        rate, cpu = throughput(dataset, 0, args.batch_size, args.batches)
+        print(f"{label}: 0 workers {rate:.0f} samples/s wall; {cpu * 1e3:.2f} ms CPU per sample "
+              f"= {1 / cpu:.0f} samples/s per free core")
+        rate, _ = throughput(dataset, args.workers, args.batch_size, args.batches)
+        print(f"{label}: {args.workers} workers {rate:.0f} samples/s wall")
     for name, value in bytes_per_frame(args.split).items():
         print(f"bytes per frame, {name}: {value / 1024:.1f} KiB")
 

@@ -65,6 +65,27 @@ def test_occupancy_is_the_pooled_label_with_the_configured_mask(micro_splits, to
     assert np.array_equal(full.occ_labels_XYZ.numpy(), label.semantics_XYZ)
 
 
+def test_frame_cache_is_bounded_and_changes_nothing(micro_splits, tokenizer):
+    split = micro_splits["train"]
+    uncached = DrivingDataset(split, DatasetConfig.tiny(frame_cache_mib=0), tokenizer)
+    # 2 MiB hold 5 frames of 6 x 112 x 112 x 3 views (226 kB) + (100 x 100 x 8) labels and masks (160 kB).
+    cached = DrivingDataset(split, DatasetConfig.tiny(frame_cache_mib=2), tokenizer)
+    for _ in range(2):
+        for i in range(len(cached)):
+            a, b = cached[i], uncached[i]
+            assert torch.equal(a.occ_labels_XYZ, b.occ_labels_XYZ) and torch.equal(a.occ_mask_XYZ, b.occ_mask_XYZ)
+            assert torch.equal(a.images_VCHW, b.images_VCHW)
+    assert len(uncached._frames.entries) == 0
+    assert len(cached._frames.entries) == min(len(cached.index.entries), 5)
+    assert cached._frames.nbytes <= 2 << 20
+    sample = cached[0]
+    sample.occ_mask_XYZ[:] = False  # a caller changing its sample must not reach the cache
+    sample.images_VCHW[:] = 0
+    again = cached[0]
+    assert torch.equal(again.occ_mask_XYZ, uncached[0].occ_mask_XYZ)
+    assert torch.equal(again.images_VCHW, uncached[0].images_VCHW)
+
+
 def test_items_are_deterministic_and_the_val_split_shares_the_train_tokenizer(micro_splits, tokenizer):
     a = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(tasks=ALL_TASKS), tokenizer)
     b = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(tasks=ALL_TASKS), tokenizer)

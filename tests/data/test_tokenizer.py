@@ -62,5 +62,8 @@ def test_paligemma_layout_puts_images_bos_prompt_newline_then_target_eos():
     assert encoded.token_type_ids == [0] * n_prompt + [1] * (len(encoded.input_ids) - n_prompt)
     assert encoded.labels[:n_prompt] == [IGNORE_INDEX] * n_prompt
     assert encoded.labels[n_prompt:] == encoded.input_ids[n_prompt:]
+    # The fast path through the Rust tokenizer gives the wrapper's ids.
+    for text in CORPUS + ["Scene: bicycle 87 m behind left (without rider).\n"]:
+        assert layout._ids(text) == tokenizer(text, add_special_tokens=False)["input_ids"]
     with pytest.raises(ValueError, match="exceed max_text_length 20"):
         TextLayout(tokenizer, num_image_tokens=6, max_length=20).encode("How many cars?", CORPUS[0], where="frame x")

@@ -33,6 +33,7 @@ from occvla.data.tokenizer import IGNORE_INDEX, TextLayout
 # SigLIP's preprocessing: (x / 255 - 0.5) / 0.5 -> [-1, 1].
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
 RECORD_CACHE_SIZE = 256  # frames kept parsed per worker (QA items revisit their frame)
+BYTES_PER_MIB = 1 << 20
 
 
 class OccMaskMode(enum.Enum):
@@ -56,6 +57,10 @@ class DatasetConfig:
     tasks: tuple[TextTask, ...] = (TextTask.COT,)
     max_text_length: int = 2048
     seed: int = 0
+    # Decoded frames (resized uint8 views + pooled occupancy and mask) kept per worker, LRU, MiB:
+    # JPEG decoding and label decompression + pooling are nearly all of an item's cost, and QA items
+    # and later epochs revisit the same frames. 0 disables it.
+    frame_cache_mib: int = 512
 
     def __post_init__(self):
         if not (isinstance(self.image_size, int) and self.image_size > 0):
@@ -71,6 +76,8 @@ class DatasetConfig:
                 or not all(isinstance(t, TextTask) for t in self.tasks)):
             raise ValueError(f"DatasetConfig.tasks must be a non-empty tuple of distinct "
                              f"{[t.value for t in TextTask]}, got {self.tasks!r}")
+        if not (isinstance(self.frame_cache_mib, int) and self.frame_cache_mib >= 0):
+            raise ValueError(f"DatasetConfig.frame_cache_mib must be an int >= 0, got {self.frame_cache_mib!r}")
         if not (isinstance(self.max_text_length, int) and self.max_text_length > 0):
             raise ValueError(f"DatasetConfig.max_text_length must be a positive int, got {self.max_text_length!r}")
 
@@ -103,6 +110,44 @@ class DrivingSample:
     prompt_text: str
     target_text: str
     task: str
+
+
+@dataclass(frozen=True)
+class FrameArrays:
+    images_VHWC: np.ndarray  # uint8, resized to the config's image size
+    semantics_XYZ: np.ndarray  # uint8 class ids at the model grid
+    mask_XYZ: np.ndarray  # bool
+
+    @property
+    def nbytes(self) -> int:
+        return self.images_VHWC.nbytes + self.semantics_XYZ.nbytes + self.mask_XYZ.nbytes
+
+
+class _ArrayCache:
+    """LRU of FrameArrays bounded in bytes; cached arrays are made read-only so no caller can
+    change what a later item will see."""
+
+    def __init__(self, budget_bytes: int):
+        self.budget_bytes = budget_bytes
+        self.entries: OrderedDict[int, FrameArrays] = OrderedDict()
+        self.nbytes = 0
+
+    def get(self, key: int) -> FrameArrays | None:
+        arrays = self.entries.get(key)
+        if arrays is not None:
+            self.entries.move_to_end(key)
+        return arrays
+
+    def put(self, key: int, arrays: FrameArrays) -> None:
+        if arrays.nbytes > self.budget_bytes:
+            return
+        for array in (arrays.images_VHWC, arrays.semantics_XYZ, arrays.mask_XYZ):
+            array.flags.writeable = False
+        self.entries[key] = arrays
+        self.nbytes += arrays.nbytes
+        while self.nbytes > self.budget_bytes:
+            _, old = self.entries.popitem(last=False)
+            self.nbytes -= old.nbytes
 
 
 @dataclass(frozen=True)
@@ -149,6 +194,7 @@ class DrivingDataset(Dataset):
                     self.items.append(_Item(frame, task, 0))
         self.epoch = 0
         self._records: OrderedDict[int, FrameRecord] = OrderedDict()
+        self._frames = _ArrayCache(config.frame_cache_mib * BYTES_PER_MIB)
 
     def __len__(self) -> int:
         return len(self.items)
@@ -167,7 +213,23 @@ class DrivingDataset(Dataset):
                 self._records.popitem(last=False)
         return self._records[frame]
 
-    def _occupancy(self, record: FrameRecord) -> tuple[np.ndarray, np.ndarray]:
+    def frame_arrays(self, frame: int) -> FrameArrays:
+        """The decoded views and the model-grid occupancy of a frame, through the LRU cache."""
+        arrays = self._frames.get(frame)
+        if arrays is None:
+            record = self.record(frame)
+            where = f"{self.split_dir} frame {record.sample_token}"
+            size = self.config.image_size
+            images = np.stack([load_image(self.nuscenes_dataroot / c.path, size, where) for c in record.cameras])
+            try:
+                semantics, mask = self._load_occupancy(record)
+            except DataFormatError as exc:
+                raise DataFormatError(f"{where}: {exc}") from exc
+            arrays = FrameArrays(images, semantics, mask)
+            self._frames.put(frame, arrays)
+        return arrays
+
+    def _load_occupancy(self, record: FrameRecord) -> tuple[np.ndarray, np.ndarray]:
         mode = self.config.occ_mask
         keys = {OccMaskMode.CAMERA: ("semantics", "mask_camera"), OccMaskMode.LIDAR: ("semantics", "mask_lidar"),
                 OccMaskMode.NONE: ("semantics",)}[mode]
@@ -194,19 +256,16 @@ class DrivingDataset(Dataset):
         item = self.items[i]
         record = self.record(item.frame)
         where = f"{self.split_dir} frame {record.sample_token}"
-        size = self.config.image_size
-        images = np.stack([load_image(self.nuscenes_dataroot / c.path, size, where) for c in record.cameras])
-        images_VCHW = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
-        try:
-            semantics, mask = self._occupancy(record)
-        except DataFormatError as exc:
-            raise DataFormatError(f"{where}: {exc}") from exc
+        arrays = self.frame_arrays(item.frame)
+        # astype copies, so the cached (read-only) uint8 views are never touched.
+        images_VCHW = torch.from_numpy(arrays.images_VHWC.astype(np.float32)).permute(0, 3, 1, 2)
+        images_VCHW = images_VCHW.div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
         prompt, target = self._text(record, item)
         text = self.layout.encode(prompt, target, where=f"{where} task {item.task.value}")
         return DrivingSample(
             images_VCHW=images_VCHW,
-            occ_labels_XYZ=torch.from_numpy(semantics.astype(np.int64)),
-            occ_mask_XYZ=torch.from_numpy(mask),
+            occ_labels_XYZ=torch.from_numpy(arrays.semantics_XYZ.astype(np.int64)),
+            occ_mask_XYZ=torch.from_numpy(arrays.mask_XYZ.copy()),
             ego_history_T2=torch.tensor(record.ego_history, dtype=torch.float32),
             ego_future_T2=torch.tensor(record.ego_future, dtype=torch.float32),
             future_valid_T=torch.tensor(record.future_valid, dtype=torch.bool),

@@ -72,26 +72,34 @@ def pool_semantics(semantics_XYZ: np.ndarray, grid_xyz: tuple[int, int, int]) ->
     fx, fy, fz = block_factors(semantics_XYZ.shape, grid_xyz)
     semantics_XYZ = np.ascontiguousarray(semantics_XYZ, dtype=np.uint8)
     pooled = np.full(grid_xyz, OCC_FREE_CLASS, dtype=np.uint8)
-    # Most blocks are all free; only the others (a few percent) need class counts.
+    # Most blocks are all free; only the others need a look.
     blocks_K = np.flatnonzero(~_free_blocks(semantics_XYZ, grid_xyz))
     if blocks_K.size == 0:
         return pooled
     _, full_y, full_z = semantics_XYZ.shape
     bx, by, bz = np.unravel_index(blocks_K, grid_xyz)
     first_K = (bx * fx) * (full_y * full_z) + (by * fy) * full_z + bz * fz
-    ox, oy, oz = np.meshgrid(np.arange(fx), np.arange(fy), np.arange(fz), indexing="ij")
-    offsets_F = (ox * (full_y * full_z) + oy * full_z + oz).ravel()
-    voxels_KF = semantics_XYZ.ravel()[first_K[:, None] + offsets_F[None]]
-    n_blocks = blocks_K.size
-    # One bincount over (block * classes + class) counts every class in every occupied block.
-    flat = (np.arange(n_blocks, dtype=np.int64)[:, None] * NUM_OCC_CLASSES + voxels_KF).ravel()
-    counts_KC = np.bincount(flat, minlength=n_blocks * NUM_OCC_CLASSES).reshape(n_blocks, NUM_OCC_CLASSES)
-    score_KC = counts_KC[:, :OCC_FREE_CLASS].astype(np.int32)
-    objects = score_KC[:, :FIRST_STUFF_CLASS]
-    objects[objects > 0] += _OBJECT_BONUS
-    # argmax: any object beats any stuff, more voxels win, ties go to the lowest id. Every block here
-    # holds a non-free voxel, so the winner is never a class with zero count.
-    pooled.ravel()[blocks_K] = score_KC.argmax(axis=1)
+    flat = semantics_XYZ.reshape(-1)
+    # One array per position inside the block: elementwise ops over these are far cheaper than
+    # reductions along a short inner axis.
+    voxels = [np.take(flat, first_K + (i * full_y * full_z + j * full_z + k))
+              for i in range(fx) for j in range(fy) for k in range(fz)]
+    # Free is the largest id: the minimum is the smallest non-free class, the maximum with free
+    # read as 0 the largest; when they agree the block holds a single non-free class, the answer.
+    lowest_K = np.minimum.reduce(voxels)
+    highest_K = np.maximum.reduce([np.where(v == OCC_FREE_CLASS, 0, v) for v in voxels])
+    mixed_M = np.flatnonzero(highest_K != lowest_K)
+    if mixed_M.size:
+        n = mixed_M.size
+        voxels_MF = np.stack([v[mixed_M] for v in voxels], axis=1).astype(np.int64)
+        # One bincount over (block * classes + class) counts every class in every mixed block.
+        flat_ids = (np.arange(n, dtype=np.int64)[:, None] * NUM_OCC_CLASSES + voxels_MF).ravel()
+        counts_MC = np.bincount(flat_ids, minlength=n * NUM_OCC_CLASSES).reshape(n, NUM_OCC_CLASSES)
+        score_MC = counts_MC[:, :OCC_FREE_CLASS]
+        score_MC[:, :FIRST_STUFF_CLASS] += (score_MC[:, :FIRST_STUFF_CLASS] > 0) * _OBJECT_BONUS
+        # argmax: any object beats any stuff, more voxels win, ties go to the lowest id.
+        lowest_K[mixed_M] = score_MC.argmax(axis=1)
+    pooled.reshape(-1)[blocks_K] = lowest_K
     return pooled
 
 

@@ -99,8 +99,13 @@ class TextLayout:
         self.max_length = max_length
         self.image_token_id = tokenizer.convert_tokens_to_ids(IMAGE_TOKEN)
         self.pad_token_id = tokenizer.pad_token_id
+        # The Rust tokenizer directly: same ids as tokenizer(text, add_special_tokens=False), without
+        # the Python wrapper's per-call overhead (a large share of a loader item's time).
+        self._backend = getattr(tokenizer, "backend_tokenizer", None)
 
     def _ids(self, text: str) -> list[int]:
+        if self._backend is not None:
+            return self._backend.encode(text, add_special_tokens=False).ids
         return self.tokenizer(text, add_special_tokens=False)["input_ids"]
 
     def encode(self, prompt: str, target: str, where: str = "text") -> TokenizedText:
