@@ -46,6 +46,16 @@ BATCH = 2
 GENERATE_TOKENS = 32
 
 
+def print_parameter_counts() -> None:
+    with torch.device("meta"):
+        model = OccVLA(preset("paligemma2-3b-224"))
+    counts = model.parameter_counts()
+    print(
+        f"[0] paligemma2-3b-224 (meta device): backbone {counts.pop('backbone'):,} parameters; new modules: "
+        + ", ".join(f"{k} {v:,}" for k, v in counts.items())
+    )
+
+
 def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
     for fn in fns.values():  # warm-up (allocator, first-call paths)
         fn()
@@ -263,6 +273,7 @@ def main() -> None:
     print(
         f"torch {torch.__version__}, {args.threads} thread(s), CPU, medians of {args.repeats} interleaved repeats"
     )
+    print_parameter_counts()
     if args.only in (None, "predict"):
         bench_predict_vs_generate(args.repeats)
     if args.only in (None, "steps"):

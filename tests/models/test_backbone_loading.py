@@ -21,16 +21,12 @@ def test_3b_preset_on_meta_has_the_stock_parameter_count_and_new_modules_are_sep
     config = paligemma2_3b_224()
     with torch.device("meta"):
         model = OccVLA(config)
-    backbone = count_parameters(model.backbone)
-    new = {
-        "adapters": count_parameters(model.adapters),
-        "occupancy queries": count_parameters(model.stream),
-        "occupancy projector": count_parameters(model.occ_head.projector),
-        "VQ-VAE decoder": count_parameters(model.occ_head.decoder),
-        "planning head": count_parameters(model.planning_head),
-    }
+    counts = model.parameter_counts()
+    backbone = counts.pop("backbone")
+    new = counts
     print(f"\nbackbone {backbone:,}; new modules: " + ", ".join(f"{k} {v:,}" for k, v in new.items()))
     assert backbone == PALIGEMMA2_3B_224_PARAMETERS
+    assert count_parameters(model.backbone) == backbone  # bottleneck adapters live outside the backbone
     assert count_parameters(model) == backbone + sum(new.values())
     assert new["occupancy queries"] == config.num_queries * config.backbone.text_hidden_size
     assert config.num_queries == 625 and config.backbone.num_image_tokens == 6 * 256

@@ -3,6 +3,7 @@ from the prefill cache, equal to the joint training forward's; text and waypoint
 
 import pytest
 import torch
+from transformers import PaliGemmaForConditionalGeneration
 
 from occvla.data.meta_action import FALLBACK_META_ACTION
 from occvla.data.tokenizer import build_tiny_tokenizer
@@ -36,10 +37,12 @@ def test_predict_gives_the_same_text_and_waypoints_with_occupancy_on_and_off(set
     assert on.meta_action_parsed == [False, False] and on.meta_actions == [FALLBACK_META_ACTION] * 2
 
 
-def test_predict_text_is_stock_generate_text(setup):
-    _, model, batch = setup
+def test_predict_text_is_stock_paligemma_generate_text(setup):
+    config, model, batch = setup
+    stock = PaliGemmaForConditionalGeneration(config.backbone.to_hf_config()).eval()
+    stock.load_state_dict(model.backbone.state_dict())  # same weights, no OccVLA modules attached
     with torch.no_grad():
-        sequences = model.backbone.generate(**model.generate_inputs(batch, MAX_NEW_TOKENS))
+        sequences = stock.generate(**model.generate_inputs(batch, MAX_NEW_TOKENS))
     new = sequences[:, batch.prompt_ids_BP.shape[1] :]
     eos = model.config.backbone.eos_token_id
     expected = []

@@ -24,7 +24,7 @@ from transformers.cache_utils import Cache
 from occvla.data.batch import DrivingBatch
 from occvla.data.meta_action import parse_meta_action
 from occvla.models.adapters import ResidualAdapters, inject_lora
-from occvla.models.backbone import build_backbone, load_backbone
+from occvla.models.backbone import build_backbone, count_parameters, load_backbone
 from occvla.models.config import AdapterKind, OccVLAConfig, PlanningMetaSource
 from occvla.models.occupancy_head import OccupancyHead
 from occvla.models.occupancy_stream import OccupancyStream, first_image_index, image_kv_from_cache
@@ -98,6 +98,21 @@ class OccVLA(nn.Module):
         """Anything with `decode(ids, skip_special_tokens=True)` (the HF tokenizer of occvla.data.tokenizer)."""
         self.tokenizer = tokenizer
         return self
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters of the stock backbone and of each module OccVLA adds (tied weights once)."""
+        counts = {"backbone": count_parameters(self.backbone)}
+        if self.config.adapters.kind is AdapterKind.BOTTLENECK:
+            counts["adapters"] = count_parameters(self.adapters)
+        elif self.config.adapters.kind is AdapterKind.LORA:
+            lora = sum(p.numel() for n, p in self.backbone.named_parameters() if ".lora_" in n)
+            counts["backbone"] -= lora
+            counts["lora"] = lora
+        counts["occupancy queries"] = count_parameters(self.stream)
+        counts["occupancy projector"] = count_parameters(self.occ_head.projector)
+        counts["VQ-VAE decoder"] = count_parameters(self.occ_head.decoder)
+        counts["planning head"] = count_parameters(self.planning_head)
+        return counts
 
     @property
     def language_model(self) -> nn.Module:
