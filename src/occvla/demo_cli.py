@@ -1,0 +1,317 @@
+"""`occvla demo --out RUN`: the whole pipeline on the embedded synthetic default, in one process.
+
+    synth -> prepare (train + val) -> VQ-VAE -> stage 1 -> stage 2 -> stage 3 -> eval -> report.md
+
+Each phase calls its part's Python API and prints one progress line when it starts and one when it
+ends. The run directory records the resolved demo config first (`demo_config.json`), each training
+stage its own resolved config, and `report.md` last: a run without `report.md` did not finish.
+
+    RUN/demo_config.json   the resolved DemoConfig
+    RUN/world/             the synthetic nuScenes / Occ3D / NuScenes-QA source
+    RUN/prepared/{train,val}/
+    RUN/vqvae/ RUN/stage1/ RUN/stage2/ RUN/stage3/   training runs (checkpoints, logs, config.json)
+    RUN/eval/              metrics.json, predictions.jsonl, report.md, pictures/
+    RUN/report.md          phase timings, training summary, the evaluation's tables and pictures
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+DEMO_CONFIG_FILE = "demo_config.json"
+REPORT_FILE = "report.md"
+EVAL_DIR = "eval"
+WORLD_DIR = "world"
+PREPARED_DIR = "prepared"
+STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
+# Validation scalars worth a line in the summary (the run's metrics log holds them all).
+_SUMMARY_SUFFIXES = ("loss", "miou_pct", "l2_mean_upto_avg_m", "l2_at_avg_m", "overall_acc_pct")
+
+
+def _validation_summary(validation: dict[str, float]) -> str:
+    kept = {k: v for k, v in validation.items() if k == "loss" or k.endswith(_SUMMARY_SUFFIXES[1:])}
+    return ", ".join(f"{k} {v:.3g}" for k, v in sorted(kept.items()))
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Defaults sized to finish in < 10 minutes on a 2-core CPU (see the README's measured numbers)."""
+
+    scenes: int = 4
+    frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
+    image_size: int = 112  # the tiny preset's view size
+    seed: int = 0
+    steps_per_stage: int = 20
+    vqvae_steps: int = 0  # 0: steps_per_stage
+    model_preset: str = "tiny"
+    global_batch_size: int = 4
+    micro_batch_size: int = 2
+    eval_max_frames: int = 0  # 0: the whole val split
+    eval_max_questions: int = 16
+    eval_pictures: int = 2
+    workers: int = 1  # synth processes (the output does not depend on it)
+
+    def __post_init__(self) -> None:
+        for name in ("scenes", "frames_per_scene", "image_size", "steps_per_stage", "global_batch_size",
+                     "micro_batch_size", "workers"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"DemoConfig.{name} must be a positive int, got {value!r}")
+        for name in ("seed", "vqvae_steps", "eval_max_frames", "eval_max_questions", "eval_pictures"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"DemoConfig.{name} must be a non-negative int, got {value!r}")
+        if self.global_batch_size % self.micro_batch_size:
+            raise ValueError(f"DemoConfig.global_batch_size ({self.global_batch_size}) must be a multiple of "
+                             f"micro_batch_size ({self.micro_batch_size})")
+
+
+@dataclass
+class PhaseRecord:
+    name: str
+    seconds: float
+    summary: str
+
+
+@dataclass
+class DemoState:
+    out: Path
+    config: DemoConfig
+    phases: list[PhaseRecord] = field(default_factory=list)
+    stage_results: dict[str, object] = field(default_factory=dict)  # stage -> train.loop.TrainResult
+    eval_results: object | None = None
+    trained: object | None = None
+
+
+class MissingPartError(RuntimeError):
+    """A phase needs a part of the system that is not installed in this checkout."""
+
+
+class PhaseError(RuntimeError):
+    """A phase failed; the message names the phase, the cause and where the partial run is."""
+
+
+def _require(module: str, phase: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise MissingPartError(f"phase {phase}: {module} is not available ({exc})") from exc
+
+
+# ---- phases ---------------------------------------------------------------------------------------
+
+def phase_synth(state: DemoState) -> str:
+    synth = _require("occvla.sim.synth", "synth")
+    c = state.config
+    cfg = synth.SynthConfig(out=state.out / WORLD_DIR, scenes=c.scenes, frames_per_scene=c.frames_per_scene,
+                            image_size=c.image_size, seed=c.seed, workers=c.workers)
+    meta = synth.synthesize(cfg, progress=False)
+    counts = meta.get("counts", {})
+    return ", ".join(f"{k} {v}" for k, v in counts.items())
+
+
+def phase_prepare(state: DemoState) -> str:
+    prepare = _require("occvla.data.prepare", "prepare")
+    sources = prepare.PrepareSources.synthetic(state.out / WORLD_DIR)
+    root = state.out / PREPARED_DIR
+    frames = {}
+    for split in ("train", "val"):
+        tokenizer_from = root / "train" / "tokenizer" if split == "val" else None
+        summary = prepare.prepare_split(sources, split, root / split, tokenizer_from=tokenizer_from)
+        frames[split] = summary["num_frames"]
+    return f"train {frames['train']} frames, val {frames['val']} frames"
+
+
+def _train_overrides(c: DemoConfig, steps: int) -> list[str]:
+    return [
+        f"max_steps={steps}",
+        f"global_batch_size={c.global_batch_size}",
+        f"micro_batch_size={c.micro_batch_size}",
+        f"seed={c.seed}",
+        f"checkpoint_every={steps}",
+        "keep_last=1",
+        "val_every=0",
+        "val_batches=1",
+        f"optim.warmup_steps={max(1, steps // 10)}",
+    ]
+
+
+def _train_stage(state: DemoState, stage_key: str, data: Path, extra: list[str]) -> str:
+    loop = _require("occvla.train.loop", f"stage {stage_key}")
+    stages = _require("occvla.train.stages", f"stage {stage_key}")
+    from occvla.models.stage import Stage
+
+    c = state.config
+    steps = (c.vqvae_steps or c.steps_per_stage) if stage_key == "vqvae" else c.steps_per_stage
+    config = stages.resolve_config(c.model_preset, Stage.parse(stage_key), _train_overrides(c, steps) + extra)
+    builder = functools.partial(stages.build_task, data=data)
+    result = loop.train(config, builder, state.out / STAGE_DIRS[stage_key], progress=False)
+    state.stage_results[stage_key] = result
+    losses = result.train_losses
+    first, last = losses.get(min(losses)) if losses else None, losses.get(max(losses)) if losses else None
+    val = _validation_summary(result.validation)
+    loss_text = f"loss {first:.4g} -> {last:.4g}" if losses else "no steps"
+    return f"{result.final_step} steps, {loss_text}" + (f"; validation: {val}" if val else "")
+
+
+def phase_vqvae(state: DemoState) -> str:
+    return _train_stage(state, "vqvae", state.out / WORLD_DIR / "occ3d", [])
+
+
+def phase_stage1(state: DemoState) -> str:
+    return _train_stage(state, "1", state.out / PREPARED_DIR, [])
+
+
+def phase_stage2(state: DemoState) -> str:
+    return _train_stage(state, "2", state.out / PREPARED_DIR, [
+        f"init_from={state.out / STAGE_DIRS['1']}", f"vqvae_from={state.out / STAGE_DIRS['vqvae']}"])
+
+
+def phase_stage3(state: DemoState) -> str:
+    return _train_stage(state, "3", state.out / PREPARED_DIR, [f"init_from={state.out / STAGE_DIRS['2']}"])
+
+
+def phase_eval(state: DemoState) -> str:
+    from occvla.eval.evaluate import EvalConfig, evaluate
+    from occvla.eval.trained_model import load_trained_model
+
+    c = state.config
+    val = state.out / PREPARED_DIR / "val"
+    state.trained = load_trained_model(state.out / STAGE_DIRS["3"], split_dir=val)
+    config = EvalConfig(max_frames=c.eval_max_frames, max_questions=c.eval_max_questions,
+                        num_pictures=c.eval_pictures, progress=False)
+    state.eval_results = evaluate(state.trained, val, state.out / EVAL_DIR, config, title="Evaluation on the val split")
+    s = state.eval_results.scalars()
+    shown = [("L2 avg ST-P3 (m)", "l2_mean_upto_avg_m"), ("L2 avg UniAD (m)", "l2_at_avg_m"),
+             ("meta overall (%)", "meta_overall_acc_pct"), ("Occ3D mIoU (%)", "occ_miou_pct"),
+             ("QA acc (%)", "qa_acc_pct")]
+    return ", ".join(f"{name} {s[key]:.3g}" for name, key in shown if key in s)
+
+
+def phase_report(state: DemoState) -> str:
+    from occvla.eval.report import render_eval_report
+
+    path = state.out / REPORT_FILE
+    body = render_demo_report(state, render_eval_report)
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(body)
+    os.replace(tmp, path)
+    return str(path)
+
+
+PHASES: tuple[tuple[str, Callable[[DemoState], str]], ...] = (
+    ("synth", phase_synth),
+    ("prepare", phase_prepare),
+    ("vqvae", phase_vqvae),
+    ("stage 1", phase_stage1),
+    ("stage 2", phase_stage2),
+    ("stage 3", phase_stage3),
+    ("eval", phase_eval),
+    ("report", phase_report),
+)
+
+
+# ---- report -----------------------------------------------------------------------------------------
+
+def render_demo_report(state: DemoState, render_eval_report) -> str:
+    c = state.config
+    lines = ["# OccVLA demo run", "",
+             f"Synthetic world: {c.scenes} scenes x {c.frames_per_scene} key frames, {c.image_size}-px views, "
+             f"seed {c.seed}; model preset `{c.model_preset}`; {c.steps_per_stage} optimizer steps per stage "
+             f"(global batch {c.global_batch_size}). Resolved config: `{DEMO_CONFIG_FILE}`.", "",
+             "## Phases", "", "| phase | seconds | result |", "| --- | ---: | --- |"]
+    lines += [f"| {p.name} | {p.seconds:.1f} | {p.summary} |" for p in state.phases]
+    lines += [f"| total | {sum(p.seconds for p in state.phases):.1f} | |", "", "## Training", "",
+              "| stage | run | steps | first loss | last loss | validation |", "| --- | --- | ---: | ---: | ---: | --- |"]
+    for key, result in state.stage_results.items():
+        losses = result.train_losses
+        first = f"{losses[min(losses)]:.4g}" if losses else "-"
+        last = f"{losses[max(losses)]:.4g}" if losses else "-"
+        val = _validation_summary(result.validation) or "-"
+        lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {val} |")
+    lines += ["", "A few steps per stage on a tiny random-initialised model: the numbers below show the "
+              "pipeline working end to end, not a trained driver.", ""]
+    lines.append(render_eval_report(state.eval_results, state.trained, state.out / PREPARED_DIR / "val",
+                                    "Evaluation on the val split", picture_prefix=f"{EVAL_DIR}/",
+                                    heading_level_offset=1))
+    return "\n".join(lines) + "\n"
+
+
+# ---- driver -------------------------------------------------------------------------------------------
+
+def _write_json_atomic(path: Path, content: dict) -> None:
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(content, indent=1))
+    os.replace(tmp, path)
+
+
+def run_demo(out: Path, config: DemoConfig, overwrite: bool = False, echo: Callable[[str], None] = print) -> DemoState:
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json_atomic(out / DEMO_CONFIG_FILE, asdict(config))
+    state = DemoState(out=out, config=config)
+    t_all = time.perf_counter()
+    for number, (name, phase) in enumerate(PHASES, start=1):
+        echo(f"[{number}/{len(PHASES)}] {name} ...")
+        t0 = time.perf_counter()
+        try:
+            summary = phase(state)
+        except MissingPartError:
+            raise
+        except Exception as exc:
+            raise PhaseError(f"phase {name} failed ({type(exc).__name__}: {exc}); the unfinished run is in {out} "
+                             f"(no {REPORT_FILE})") from exc
+        seconds = time.perf_counter() - t0
+        state.phases.append(PhaseRecord(name, seconds, summary))
+        echo(f"[{number}/{len(PHASES)}] {name} done in {seconds:.1f} s: {summary}")
+    echo(f"demo finished in {time.perf_counter() - t_all:.1f} s; report: {out / REPORT_FILE}")
+    return state
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = DemoConfig()
+    parser.add_argument("--out", required=True, type=Path, help="run directory (created)")
+    parser.add_argument("--scenes", type=int, default=d.scenes)
+    parser.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
+    parser.add_argument("--steps-per-stage", type=int, default=d.steps_per_stage)
+    parser.add_argument("--vqvae-steps", type=int, default=d.vqvae_steps, help="0: --steps-per-stage")
+    parser.add_argument("--image-size", type=int, default=d.image_size)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--global-batch-size", type=int, default=d.global_batch_size)
+    parser.add_argument("--micro-batch-size", type=int, default=d.micro_batch_size)
+    parser.add_argument("--eval-max-frames", type=int, default=d.eval_max_frames, help="0: the whole val split")
+    parser.add_argument("--eval-max-questions", type=int, default=d.eval_max_questions)
+    parser.add_argument("--eval-pictures", type=int, default=d.eval_pictures)
+    parser.add_argument("--workers", type=int, default=d.workers, help="synth processes")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = DemoConfig(
+            scenes=args.scenes, frames_per_scene=args.frames_per_scene, image_size=args.image_size,
+            seed=args.seed, steps_per_stage=args.steps_per_stage, vqvae_steps=args.vqvae_steps,
+            global_batch_size=args.global_batch_size, micro_batch_size=args.micro_batch_size,
+            eval_max_frames=args.eval_max_frames, eval_max_questions=args.eval_max_questions,
+            eval_pictures=args.eval_pictures, workers=args.workers,
+        )
+        run_demo(args.out, config, overwrite=args.overwrite)
+    except (MissingPartError, PhaseError, ValueError, FileExistsError) as exc:
+        print(f"occvla demo: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

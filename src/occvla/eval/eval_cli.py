@@ -1,0 +1,62 @@
+"""`occvla eval --split PREP --checkpoint RUN_OR_CKPT --out DIR`: the paper's metrics on a prepared split.
+
+    occvla eval --split prep/val --checkpoint runs/stage3 --out runs/eval
+    occvla eval ... --max-frames 20 --no-occupancy --batch-size 4
+
+Writes DIR/metrics.json, DIR/predictions.jsonl, DIR/report.md and DIR/pictures/ (see
+occvla.eval.evaluate). Exit status: 0 done; 2 refused with a message naming the cause.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from occvla.eval.evaluate import EvalConfig
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = EvalConfig()
+    parser.add_argument("--split", required=True, type=Path, help="a prepared split directory (e.g. the val split)")
+    parser.add_argument("--checkpoint", required=True, type=Path,
+                        help="a training run directory (its newest checkpoint) or a checkpoint step directory")
+    parser.add_argument("--out", required=True, type=Path, help="output folder (created; see --overwrite)")
+    parser.add_argument("--tokenizer", type=Path, help="tokenizer directory (default: the run's, else the split's)")
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--max-frames", type=int, default=defaults.max_frames, help="0: every frame")
+    parser.add_argument("--max-questions", type=int, default=defaults.max_questions, help="0: every question")
+    parser.add_argument("--pictures", type=int, default=defaults.num_pictures, help="frames pictured in the report")
+    parser.add_argument("--no-occupancy", action="store_true", help="do not decode occupancy (no mIoU)")
+    parser.add_argument("--collision-exclude", nargs="*", default=list(defaults.collision_exclude),
+                        help="detection names left out of the collision check (UniAD drops pedestrian)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from occvla.data.errors import DataFormatError
+    from occvla.eval.evaluate import evaluate
+    from occvla.eval.trained_model import load_trained_model
+    from occvla.models.backbone import CheckpointKeyError
+    from occvla.train.checkpoint import CheckpointError
+
+    try:
+        config = EvalConfig(
+            batch_size=args.batch_size, max_frames=args.max_frames, max_questions=args.max_questions,
+            with_occupancy=not args.no_occupancy, num_pictures=args.pictures,
+            collision_exclude=tuple(args.collision_exclude), progress=not args.no_progress,
+        )
+        trained = load_trained_model(args.checkpoint, split_dir=args.split, tokenizer_dir=args.tokenizer,
+                                     device=args.device)
+        results = evaluate(trained, args.split, args.out, config, overwrite=args.overwrite)
+    except (DataFormatError, CheckpointError, CheckpointKeyError, ValueError, FileExistsError, FileNotFoundError) as exc:
+        print(f"occvla eval: error: {exc}", file=sys.stderr)
+        return 2
+    scalars = results.scalars()
+    shown = [k for k in ("l2_mean_upto_avg_m", "l2_at_avg_m", "meta_overall_acc_pct", "occ_miou_pct", "qa_acc_pct")
+             if k in scalars]
+    print("occvla eval: " + ", ".join(f"{k}={scalars[k]:.3g}" for k in shown))
+    print(f"wrote {args.out / 'report.md'} and {args.out / 'metrics.json'}")
+    return 0

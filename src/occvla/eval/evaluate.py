@@ -1,0 +1,281 @@
+"""Evaluating a trained OccVLA on a prepared split: the paper's metrics, a JSON and a Markdown report.
+
+Driving frames (the CoT task) go through `OccVLA.predict(with_occupancy=...)`: the generated CoT's
+meta action is scored against the label (Table 4), the planning head's waypoints by planning L2 and
+collision rate in both conventions (Table 1), and the decoded occupancy by the official Occ3D mIoU at
+the label resolution (the prediction upsampled to 200 x 200 x 16, camera mask) and at the model grid.
+NuScenes-QA questions are generated as answers and scored by exact match (Table 3).
+
+Output folder (written under a temporary name and renamed when complete):
+    metrics.json        flat, convention-named scalars + the full result dataclasses + timing
+    predictions.jsonl   one line per driving frame: generated text, parsed meta action, waypoints
+    report.md           the tables and the pictures
+    pictures/           per pictured frame: 6 views tiled, BEV GT | prediction, 3D predicted voxels
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from tqdm import tqdm
+
+from occvla.constants import OCC_GRID_SHAPE
+from occvla.data.dataset import DrivingDataset, TextTask, collate_driving
+from occvla.data.occ3d import load_occ3d_label
+from occvla.eval.metrics import (
+    CollisionMetric,
+    CollisionResult,
+    MetaActionAccuracyMetric,
+    MetaActionResult,
+    OccupancyMetric,
+    OccupancyResult,
+    PlanningL2Metric,
+    PlanningL2Result,
+    QAAccuracyMetric,
+    QAResult,
+    collate_future_agents,
+    to_scalars,
+    upsample_to_grid,
+)
+from occvla.eval.trained_model import TrainedModel, dataset_config_for
+from occvla.viz.prediction import FramePrediction, render_prediction_bev
+from occvla.viz.views import tile_views
+from occvla.viz.voxels3d import render_voxels_3d
+
+METRICS_FILE = "metrics.json"
+PREDICTIONS_FILE = "predictions.jsonl"
+REPORT_FILE = "report.md"
+PICTURES_DIR = "pictures"
+VIEWS_TILE_PX = 224  # each camera view in the tiled picture
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    batch_size: int = 2
+    max_frames: int = 0  # 0: every driving frame of the split
+    max_questions: int = 0  # 0: every question; QA is skipped when the split has none
+    qa_max_new_tokens: int = 8  # answers are one or two words of the closed vocabulary
+    with_occupancy: bool = True
+    num_pictures: int = 2  # frames pictured, spread evenly over the split
+    collision_exclude: tuple[str, ...] = ()  # detection names left out of the collision check
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "qa_max_new_tokens"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"EvalConfig.{name} must be a positive int, got {value!r}")
+        for name in ("max_frames", "max_questions", "num_pictures"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"EvalConfig.{name} must be a non-negative int, got {value!r}")
+
+
+@dataclass
+class EvalResults:
+    planning_l2: PlanningL2Result
+    collision: CollisionResult
+    meta_action: MetaActionResult
+    occupancy: OccupancyResult | None  # official: label resolution, camera mask
+    occupancy_model_grid: OccupancyResult | None  # the model's grid vs the pooled label
+    qa: QAResult | None
+    num_frames: int
+    num_questions: int
+    seconds_per_frame: float  # predict() wall time per driving frame (batched)
+    seconds_total: float
+    pictures: list[dict[str, str]] = field(default_factory=list)  # per frame: kind -> path relative to out
+
+    def scalars(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for result in (self.planning_l2, self.collision, self.meta_action, self.qa):
+            if result is not None:
+                out.update(to_scalars(result))
+        if self.occupancy is not None:
+            out.update(to_scalars(self.occupancy))
+        if self.occupancy_model_grid is not None:
+            out.update({f"model_grid_{k}": v for k, v in to_scalars(self.occupancy_model_grid).items()})
+        return out
+
+
+def _chunks(indices: list[int], size: int) -> list[list[int]]:
+    return [indices[i:i + size] for i in range(0, len(indices), size)]
+
+
+def _picture_frames(num_frames: int, count: int) -> list[int]:
+    if count == 0 or num_frames == 0:
+        return []
+    return sorted(set(np.linspace(0, num_frames - 1, min(count, num_frames)).round().astype(int).tolist()))
+
+
+def _views_picture(dataset: DrivingDataset, record, path: Path) -> None:
+    images = []
+    for camera in record.cameras:
+        with Image.open(dataset.nuscenes_dataroot / camera.path) as image:
+            images.append(np.asarray(image.convert("RGB").resize((VIEWS_TILE_PX, VIEWS_TILE_PX))))
+    tiled = tile_views(images, tuple(c.name for c in record.cameras))
+    tmp = path.with_name(f".{path.name}.partial")
+    Image.fromarray(tiled).save(tmp, format="PNG")
+    os.replace(tmp, path)
+
+
+def _render_pictures(dataset, record, prediction_row: dict, label, pred_occ_XYZ, out_dir: Path) -> dict[str, str]:
+    pictures_dir = out_dir / PICTURES_DIR
+    pictures_dir.mkdir(exist_ok=True)
+    stem = record.sample_token[:12]
+    paths = {"views": pictures_dir / f"{stem}_views.png", "bev": pictures_dir / f"{stem}_bev.png"}
+    _views_picture(dataset, record, paths["views"])
+    render_prediction_bev(
+        FramePrediction(
+            title=f"{record.scene_name} frame {record.frame_index} ({record.sample_token[:8]})",
+            gt_occ_XYZ=label.semantics_XYZ,
+            gt_mask_XYZ=label.mask_camera_XYZ,
+            pred_occ_XYZ=pred_occ_XYZ,
+            history_T2=np.asarray(record.ego_history),
+            future_T2=np.asarray(record.ego_future),
+            future_valid_T=np.asarray(record.future_valid),
+            predicted_T2=np.asarray(prediction_row["waypoints"]),
+            gt_action=record.meta_action,
+            predicted_action=prediction_row["action"],
+            generated_text=prediction_row["text"],
+        ),
+        paths["bev"],
+    )
+    if pred_occ_XYZ is not None:
+        paths["voxels3d"] = render_voxels_3d(pred_occ_XYZ, pictures_dir / f"{stem}_voxels3d.png",
+                                             title=f"predicted occupancy, {record.scene_name} frame {record.frame_index}")
+    return {kind: str(p.relative_to(out_dir)) for kind, p in paths.items()}
+
+
+def _evaluate_driving(trained, split_dir, config, out_dir, predictions_file):
+    model = trained.model
+    device = next(model.parameters()).device
+    dataset = DrivingDataset(split_dir, dataset_config_for(model.config, (TextTask.COT,)), trained.tokenizer)
+    frames = list(range(len(dataset)))[: config.max_frames or None]
+    pictured = set(_picture_frames(len(frames), config.num_pictures))
+    l2, collision, meta = PlanningL2Metric(sync=False), CollisionMetric(sync=False), MetaActionAccuracyMetric(sync=False)
+    occ_official, occ_grid = OccupancyMetric(sync=False), OccupancyMetric(sync=False)
+    pictures, predict_seconds = [], 0.0
+    for chunk in tqdm(_chunks(frames, config.batch_size), desc="eval driving frames", disable=not config.progress,
+                      dynamic_ncols=True):
+        batch = collate_driving([dataset[i] for i in chunk], dataset.pad_token_id).to(device)
+        records = [dataset.record(dataset.items[i].frame) for i in chunk]
+        t0 = time.perf_counter()
+        pred = model.predict(batch, with_occupancy=config.with_occupancy)
+        predict_seconds += time.perf_counter() - t0
+        l2.update(pred.waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT)
+        boxes_BTN5, valid_BTN = collate_future_agents([r.future_agents for r in records], config.collision_exclude)
+        collision.update(pred.waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT,
+                         boxes_BTN5.to(device), valid_BTN.to(device))
+        meta.update_from_actions(pred.meta_actions, batch.meta_velocity_B, batch.meta_direction_B,
+                                 pred.meta_action_parsed)
+        labels = [load_occ3d_label(dataset.occ3d_root / r.occ_path, ("semantics", "mask_camera")) for r in records]
+        if pred.occupancy_BXYZ is not None:
+            occ_grid.update(pred.occupancy_BXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
+            full_BXYZ = upsample_to_grid(pred.occupancy_BXYZ, OCC_GRID_SHAPE)
+            gt_BXYZ = torch.from_numpy(np.stack([lab.semantics_XYZ for lab in labels]).astype(np.int64)).to(device)
+            mask_BXYZ = torch.from_numpy(np.stack([lab.mask_camera_XYZ for lab in labels]).astype(bool)).to(device)
+            occ_official.update(full_BXYZ, gt_BXYZ, mask_BXYZ)
+        for row, (i, record) in enumerate(zip(chunk, records, strict=True)):
+            entry = {
+                "sample_token": record.sample_token,
+                "text": pred.texts[row],
+                "meta_action": {"velocity": pred.meta_actions[row].velocity.text,
+                                "direction": pred.meta_actions[row].direction.text},
+                "meta_action_parsed": bool(pred.meta_action_parsed[row]),
+                "gt_meta_action": {"velocity": record.meta_action.velocity.text,
+                                   "direction": record.meta_action.direction.text},
+                "waypoints": pred.waypoints_BT2[row].cpu().tolist(),
+            }
+            predictions_file.write(json.dumps(entry, allow_nan=False) + "\n")
+            if i in pictured:
+                occ = None if pred.occupancy_BXYZ is None else pred.occupancy_BXYZ[row].cpu().numpy()
+                pictures.append(_render_pictures(dataset, record, {**entry, "action": pred.meta_actions[row]},
+                                                 labels[row], occ, out_dir))
+    with_occ = config.with_occupancy and frames
+    return dict(
+        planning_l2=l2.compute(),
+        collision=collision.compute(),
+        meta_action=meta.compute(),
+        occupancy=occ_official.compute() if with_occ else None,
+        occupancy_model_grid=occ_grid.compute() if with_occ else None,
+        num_frames=len(frames),
+        seconds_per_frame=predict_seconds / max(len(frames), 1),
+        pictures=pictures,
+    )
+
+
+def _evaluate_qa(trained: TrainedModel, split_dir: Path, config: EvalConfig) -> tuple[QAResult | None, int]:
+    model = trained.model
+    device = next(model.parameters()).device
+    dataset = DrivingDataset(split_dir, dataset_config_for(model.config, (TextTask.QA,)), trained.tokenizer)
+    questions = list(range(len(dataset)))[: config.max_questions or None]
+    if not questions:
+        return None, 0
+    metric = QAAccuracyMetric(sync=False)
+    for chunk in tqdm(_chunks(questions, config.batch_size), desc="eval QA", disable=not config.progress,
+                      dynamic_ncols=True):
+        batch = collate_driving([dataset[i] for i in chunk], dataset.pad_token_id).to(device)
+        pairs = [dataset.record(dataset.items[i].frame).qa[dataset.items[i].qa] for i in chunk]
+        answers = model.predict(batch, with_occupancy=False, max_new_tokens=config.qa_max_new_tokens).texts
+        metric.update_from_pairs([a.strip() for a in answers], pairs)
+    return metric.compute(), len(questions)
+
+
+def _json_ready(value):
+    if hasattr(value, "__dataclass_fields__"):
+        return _json_ready(asdict(value))
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    return value
+
+
+def evaluate(trained: TrainedModel, split_dir: Path, out_dir: Path, config: EvalConfig = EvalConfig(),
+             title: str = "OccVLA evaluation", overwrite: bool = False) -> EvalResults:
+    """Score `trained` on the prepared split and write the output folder (see the module docstring)."""
+    from occvla.eval.report import render_eval_report  # the report imports this module's result types
+
+    split_dir, out_dir = Path(split_dir), Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir}: already exists (pass overwrite=True / --overwrite to replace it)")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        t0 = time.perf_counter()
+        with torch.inference_mode(), open(tmp / PREDICTIONS_FILE, "w") as predictions_file:
+            driving = _evaluate_driving(trained, split_dir, config, tmp, predictions_file)
+            qa, num_questions = _evaluate_qa(trained, split_dir, config)
+        results = EvalResults(qa=qa, num_questions=num_questions, seconds_total=time.perf_counter() - t0, **driving)
+        metrics = {
+            "split": str(split_dir),
+            "checkpoint": str(trained.checkpoint),
+            "step": trained.step,
+            "num_frames": results.num_frames,
+            "num_questions": results.num_questions,
+            "seconds_per_frame": results.seconds_per_frame,
+            "seconds_total": results.seconds_total,
+            "scalars": results.scalars(),
+            "results": _json_ready({k: getattr(results, k) for k in (
+                "planning_l2", "collision", "meta_action", "occupancy", "occupancy_model_grid", "qa")}),
+            "pictures": results.pictures,
+        }
+        (tmp / METRICS_FILE).write_text(json.dumps(metrics, indent=1, allow_nan=False))
+        (tmp / REPORT_FILE).write_text(render_eval_report(results, trained, split_dir, title))
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return results

@@ -1,0 +1,202 @@
+"""One-frame inference: a prepared frame, or 6 camera images + an ego-state JSON -> the prediction JSON
+(schema: `predict_schema.json` beside this file) and, when asked, the decoded occupancy as an
+Occ3D-format labels.npz with pictures.
+
+Ego-state JSON (the ego frame of the current key frame: x forward, y left, metres, seconds):
+    {"ego_history": [[x, y] x 4],          # t = -2.0, -1.5, -1.0, -0.5 s, oldest first
+     "velocity": [vx, vy], "acceleration": [ax, ay],
+     "past_meta_action": {"velocity": "maintain speed", "direction": "go straight"}}   # optional
+Without `past_meta_action` the prompt's past action is labelled from the history by the same
+labeller `prepare` uses, so both inputs give the model the same prompt for the same frame.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from occvla.constants import (
+    CAMERA_NAMES,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    KEYFRAME_DT_S,
+    OCC_FREE_CLASS,
+    OCC_GRID_SHAPE,
+)
+from occvla.data.cot import cot_prompt
+from occvla.data.dataset import IMAGE_MEAN, IMAGE_STD, DrivingDataset, DrivingSample, TextTask, collate_driving, load_image
+from occvla.data.errors import DataFormatError
+from occvla.data.labeller import LabellerConfig, label_past_meta_action
+from occvla.data.meta_action import FALLBACK_META_ACTION, DirectionAction, MetaAction, VelocityAction
+from occvla.data.tokenizer import TextLayout
+from occvla.eval.metrics import upsample_to_grid
+from occvla.eval.trained_model import TrainedModel, dataset_config_for
+from occvla.viz.prediction import FramePrediction, render_prediction_bev
+from occvla.viz.voxels3d import render_voxels_3d
+
+PREDICTION_FORMAT = "occvla-prediction-v1"
+SCHEMA_FILE = "predict_schema.json"
+PREDICTION_FILE = "prediction.json"
+OCC_LABELS_FILE = "labels.npz"
+_VELOCITY_BY_TEXT = {v.text: v for v in VelocityAction}
+_DIRECTION_BY_TEXT = {d.text: d for d in DirectionAction}
+
+
+def prediction_schema() -> dict:
+    return json.loads(resources.files("occvla.eval").joinpath(SCHEMA_FILE).read_text())
+
+
+@dataclass(frozen=True)
+class EgoState:
+    history_T2: tuple[tuple[float, float], ...]
+    velocity: tuple[float, float]
+    acceleration: tuple[float, float]
+    past_meta_action: MetaAction
+
+
+def _pair(value, where: str) -> tuple[float, float]:
+    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(v, (int, float)) for v in value)):
+        raise DataFormatError(f"{where}: expected [x, y] numbers, got {value!r}")
+    if not all(np.isfinite(value)):
+        raise DataFormatError(f"{where}: non-finite value in {value!r}")
+    return float(value[0]), float(value[1])
+
+
+def read_ego_state(path: Path) -> EgoState:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError as exc:
+        raise DataFormatError(f"{path}: ego-state JSON is missing") from exc
+    except json.JSONDecodeError as exc:
+        raise DataFormatError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise DataFormatError(f"{path}: expected an object with ego_history, velocity, acceleration")
+    missing = [k for k in ("ego_history", "velocity", "acceleration") if k not in data]
+    if missing:
+        raise DataFormatError(f"{path}: missing field(s) {missing}")
+    history = data["ego_history"]
+    if not isinstance(history, list) or len(history) != HISTORY_STEPS:
+        raise DataFormatError(f"{path}: ego_history must hold {HISTORY_STEPS} [x, y] points, oldest first")
+    history_T2 = tuple(_pair(p, f"{path}: ego_history[{i}]") for i, p in enumerate(history))
+    velocity = _pair(data["velocity"], f"{path}: velocity")
+    acceleration = _pair(data["acceleration"], f"{path}: acceleration")
+    past = data.get("past_meta_action")
+    if past is None:
+        action = label_past_meta_action(np.asarray(history_T2), np.asarray(velocity), LabellerConfig())
+    else:
+        if not isinstance(past, dict) or past.get("velocity") not in _VELOCITY_BY_TEXT \
+                or past.get("direction") not in _DIRECTION_BY_TEXT:
+            raise DataFormatError(f"{path}: past_meta_action must be {{'velocity': one of {list(_VELOCITY_BY_TEXT)}, "
+                                  f"'direction': one of {list(_DIRECTION_BY_TEXT)}}}, got {past!r}")
+        action = MetaAction(_VELOCITY_BY_TEXT[past["velocity"]], _DIRECTION_BY_TEXT[past["direction"]])
+    return EgoState(history_T2, velocity, acceleration, action)
+
+
+def sample_from_images(trained: TrainedModel, images: dict[str, Path], ego: EgoState) -> DrivingSample:
+    """A DrivingSample with no labels (occupancy all free and masked out, no future) for predict()."""
+    if sorted(images) != sorted(CAMERA_NAMES):
+        raise ValueError(f"need one image per camera {CAMERA_NAMES}, got {sorted(images)}")
+    config = trained.config
+    size = config.backbone.image_size
+    views = np.stack([load_image(Path(images[name]), size, f"--images {name}") for name in CAMERA_NAMES])
+    images_VCHW = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
+    layout = TextLayout(trained.tokenizer, config.backbone.num_image_tokens, config.backbone.max_position_embeddings)
+    prompt = cot_prompt(ego.past_meta_action)
+    # The target is only there to satisfy the training layout; predict() reads the prompt ids alone.
+    text = layout.encode(prompt, FALLBACK_META_ACTION.to_text(), where="--ego-state prompt")
+    grid = config.grid_xyz
+    return DrivingSample(
+        images_VCHW=images_VCHW,
+        occ_labels_XYZ=torch.full(grid, OCC_FREE_CLASS, dtype=torch.long),
+        occ_mask_XYZ=torch.zeros(grid, dtype=torch.bool),
+        ego_history_T2=torch.tensor(ego.history_T2, dtype=torch.float32),
+        ego_future_T2=torch.zeros(FUTURE_STEPS, 2),
+        future_valid_T=torch.zeros(FUTURE_STEPS, dtype=torch.bool),
+        velocity_2=torch.tensor(ego.velocity, dtype=torch.float32),
+        acceleration_2=torch.tensor(ego.acceleration, dtype=torch.float32),
+        meta_velocity=int(FALLBACK_META_ACTION.velocity),
+        meta_direction=int(FALLBACK_META_ACTION.direction),
+        input_ids=text.input_ids, token_type_ids=text.token_type_ids, labels=text.labels,
+        prompt_ids=text.prompt_ids, sample_token="images", prompt_text=prompt,
+        target_text="", task=TextTask.COT.value,
+    )
+
+
+def frame_dataset(trained: TrainedModel, split_dir: Path) -> DrivingDataset:
+    return DrivingDataset(split_dir, dataset_config_for(trained.config, (TextTask.COT,)), trained.tokenizer)
+
+
+def write_occ3d_npz(path: Path, semantics_XYZ: np.ndarray) -> Path:
+    """An Occ3D-format label (uint8 semantics + masks, (200, 200, 16)); masks are all 1: a prediction
+    covers every voxel. Written atomically."""
+    if semantics_XYZ.shape != OCC_GRID_SHAPE:
+        raise ValueError(f"semantics must have the Occ3D shape {OCC_GRID_SHAPE}, got {semantics_XYZ.shape}")
+    ones = np.ones(OCC_GRID_SHAPE, dtype=np.uint8)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, semantics=semantics_XYZ.astype(np.uint8), mask_lidar=ones, mask_camera=ones)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    with os.fdopen(fd, "wb") as f:
+        f.write(buffer.getvalue())
+    os.replace(tmp, path)
+    return path
+
+
+def predict_frame(trained: TrainedModel, sample: DrivingSample, with_occupancy: bool, out_dir: Path | None,
+                  source: dict, gt: dict | None = None) -> dict:
+    """Run the model on one sample; returns the prediction JSON (and writes occupancy files to `out_dir`).
+    `gt` (prepared frames only): occupancy label/mask, future and meta action drawn beside the prediction."""
+    device = next(trained.model.parameters()).device
+    batch = collate_driving([sample], trained.tokenizer.pad_token_id).to(device)
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        pred = trained.model.predict(batch, with_occupancy=with_occupancy)
+    predict_s = time.perf_counter() - t0
+    action, waypoints = pred.meta_actions[0], pred.waypoints_BT2[0].cpu().tolist()
+    result = {
+        "format": PREDICTION_FORMAT,
+        "source": source,
+        "checkpoint": str(trained.checkpoint),
+        "step": trained.step,
+        "prompt": sample.prompt_text,
+        "text": pred.texts[0],
+        "meta_action": {"velocity": action.velocity.text, "direction": action.direction.text,
+                        "parsed": bool(pred.meta_action_parsed[0])},
+        "waypoints": waypoints,
+        "waypoint_times_s": [KEYFRAME_DT_S * (i + 1) for i in range(FUTURE_STEPS)],
+        "timing": {"predict_s": predict_s, "with_occupancy": with_occupancy},
+        "occupancy": None,
+    }
+    if with_occupancy:
+        if out_dir is None:
+            raise ValueError("--occupancy needs --out DIR for the labels.npz and its pictures")
+        occ_XYZ = pred.occupancy_BXYZ[0].cpu()
+        full_XYZ = upsample_to_grid(occ_XYZ[None], OCC_GRID_SHAPE)[0].numpy().astype(np.uint8)
+        npz = write_occ3d_npz(Path(out_dir) / OCC_LABELS_FILE, full_XYZ)
+        gt = gt or {}
+        bev = render_prediction_bev(FramePrediction(
+            title=f"prediction ({source.get('sample_token', 'images')})",
+            gt_occ_XYZ=gt.get("occ_XYZ"), gt_mask_XYZ=gt.get("mask_XYZ"), pred_occ_XYZ=occ_XYZ.numpy(),
+            history_T2=np.asarray(sample.ego_history_T2), future_T2=gt.get("future_T2", np.zeros((0, 2))),
+            future_valid_T=gt.get("future_valid_T", np.zeros(0, dtype=bool)), predicted_T2=np.asarray(waypoints),
+            gt_action=gt.get("action"), predicted_action=action, generated_text=pred.texts[0],
+        ), Path(out_dir) / "occupancy_bev.png")
+        voxels = render_voxels_3d(full_XYZ, Path(out_dir) / "occupancy_3d.png")
+        result["occupancy"] = {
+            "labels_npz": str(npz),
+            "grid_xyz": list(OCC_GRID_SHAPE),
+            "model_grid_xyz": list(occ_XYZ.shape),
+            "occupied_voxels": int((full_XYZ != OCC_FREE_CLASS).sum()),
+            "pictures": {"bev": str(bev), "voxels3d": str(voxels)},
+        }
+    return result
+

@@ -1,0 +1,107 @@
+"""`occvla predict`: run a trained model on one frame -> JSON (CoT text, meta action, 6 waypoints, timing).
+
+    occvla predict --checkpoint runs/demo/stage3 --split runs/demo/prepared/val --frame 0
+    occvla predict --checkpoint RUN --images front.jpg front_left.jpg front_right.jpg back.jpg back_left.jpg \\
+        back_right.jpg --ego-state ego.json --tokenizer PREP/tokenizer
+    ... --occupancy --out DIR     # also DIR/labels.npz (Occ3D format) and its pictures
+
+`--images` are given in the order of `occvla.constants.CAMERA_NAMES` (FRONT, FRONT_LEFT,
+FRONT_RIGHT, BACK, BACK_LEFT, BACK_RIGHT); the ego-state JSON is described in occvla.eval.predict.
+The JSON (schema `occvla/eval/predict_schema.json`) goes to stdout and, with --out, to
+DIR/prediction.json. Exit status: 0 done; 2 refused with a message naming the cause.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from occvla.constants import CAMERA_NAMES
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, type=Path, help="a training run directory or checkpoint")
+    parser.add_argument("--split", type=Path, help="a prepared split (with --frame)")
+    parser.add_argument("--frame", help="sample token, or an index into --split")
+    parser.add_argument("--images", nargs=len(CAMERA_NAMES), type=Path, metavar="IMAGE",
+                        help=f"6 camera images in the order {' '.join(CAMERA_NAMES)}")
+    parser.add_argument("--ego-state", type=Path, help="ego-state JSON (with --images)")
+    parser.add_argument("--tokenizer", type=Path, help="tokenizer directory (default: the run's, else the split's)")
+    parser.add_argument("--occupancy", action="store_true", help="decode occupancy: DIR/labels.npz + pictures")
+    parser.add_argument("--out", type=Path, help="folder for prediction.json (and the occupancy files)")
+    parser.add_argument("--device", default="cpu")
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    from_split = args.split is not None or args.frame is not None
+    from_images = args.images is not None or args.ego_state is not None
+    if from_split == from_images:
+        raise ValueError("give either --split PREP --frame ID, or --images (6 files) --ego-state JSON")
+    if from_split and (args.split is None or args.frame is None):
+        raise ValueError("--split and --frame go together")
+    if from_images and (args.images is None or args.ego_state is None):
+        raise ValueError("--images and --ego-state go together")
+    if args.occupancy and args.out is None:
+        raise ValueError("--occupancy needs --out DIR for the labels.npz and its pictures")
+
+
+def predict_from_args(args: argparse.Namespace) -> dict:
+    import numpy as np
+
+    from occvla.data.occ3d import load_occ3d_label
+    from occvla.eval.predict import EgoState, frame_dataset, predict_frame, read_ego_state, sample_from_images
+    from occvla.eval.trained_model import load_trained_model
+    from occvla.viz.viz_cli import resolve_frame
+
+    _check_inputs(args)
+    t0 = time.perf_counter()
+    trained = load_trained_model(args.checkpoint, split_dir=args.split, tokenizer_dir=args.tokenizer,
+                                 device=args.device)
+    load_s = time.perf_counter() - t0
+    gt = None
+    if args.split is not None:
+        dataset = frame_dataset(trained, args.split)
+        token = resolve_frame(dataset.index, args.frame)
+        frame = [e.sample_token for e in dataset.index.entries].index(token)
+        sample = dataset[frame]
+        record = dataset.record(frame)
+        source = {"kind": "split", "split": str(args.split), "sample_token": token}
+        if args.occupancy:
+            label = load_occ3d_label(dataset.occ3d_root / record.occ_path, ("semantics", "mask_camera"))
+            gt = {"occ_XYZ": label.semantics_XYZ, "mask_XYZ": label.mask_camera_XYZ,
+                  "future_T2": np.asarray(record.ego_future), "future_valid_T": np.asarray(record.future_valid),
+                  "action": record.meta_action}
+    else:
+        ego: EgoState = read_ego_state(args.ego_state)
+        images = dict(zip(CAMERA_NAMES, args.images, strict=True))
+        sample = sample_from_images(trained, images, ego)
+        source = {"kind": "images", "images": {k: str(v) for k, v in images.items()}, "ego_state": str(args.ego_state)}
+    result = predict_frame(trained, sample, args.occupancy, args.out, source, gt)
+    result["timing"]["load_s"] = load_s
+    result["timing"]["total_s"] = time.perf_counter() - t0
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    from occvla.data.errors import DataFormatError
+    from occvla.eval.predict import PREDICTION_FILE
+    from occvla.models.backbone import CheckpointKeyError
+    from occvla.train.checkpoint import CheckpointError
+
+    try:
+        result = predict_from_args(args)
+    except (DataFormatError, CheckpointError, CheckpointKeyError, ValueError, FileNotFoundError) as exc:
+        print(f"occvla predict: error: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(result, indent=1, allow_nan=False)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        tmp = args.out / f".{PREDICTION_FILE}.partial"
+        tmp.write_text(text)
+        os.replace(tmp, args.out / PREDICTION_FILE)
+    print(text)
+    return 0

@@ -1,0 +1,148 @@
+"""Loading a trained OccVLA for inference: a training checkpoint (or a run directory) + a tokenizer.
+
+A checkpoint written by `occvla train` holds `model.safetensors` (the OccVLA state dict, HF names
+kept) and `trainer.json` whose `config` names the model preset. The architecture is rebuilt from
+that preset sized for the tokenizer, then every key is loaded strictly (a missing or unexpected key
+is an error naming it, never a silently random weight).
+
+The tokenizer is the one the model was trained with: `<run>/tokenizer` when the run saved one,
+otherwise the prepared split's `tokenizer/` (a val split is prepared with the train split's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from occvla.data.dataset import DatasetConfig, OccMaskMode, TextTask
+from occvla.data.errors import DataFormatError
+from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
+from occvla.models.checkpoint import load_state_strict
+from occvla.models.config import OccVLAConfig
+from occvla.models.occvla import OccVLA
+from occvla.models.presets import preset
+from occvla.train.checkpoint import (
+    CHECKPOINTS_DIR,
+    MODEL_FILE,
+    load_model_weights,
+    load_trainer_state,
+    resolve_checkpoint,
+)
+
+# A run directory is <run>/checkpoints/step_N: the run is two levels above a checkpoint.
+_RUN_LEVELS_ABOVE_CHECKPOINT = 2
+# Model-config fields a training config may override (the ablations: lambda = 0, no ego history).
+_MODEL_OVERRIDE_KEY = "model"
+
+
+@dataclass
+class TrainedModel:
+    model: OccVLA
+    tokenizer: Any
+    checkpoint: Path  # the resolved checkpoint directory
+    step: int
+    train_config: dict  # the resolved TrainConfig the checkpoint was written with (plain dict)
+
+    @property
+    def config(self) -> OccVLAConfig:
+        return self.model.config
+
+
+def run_dir_of(checkpoint: Path) -> Path:
+    checkpoint = Path(checkpoint)
+    if checkpoint.parent.name == CHECKPOINTS_DIR:
+        return checkpoint.parents[_RUN_LEVELS_ABOVE_CHECKPOINT - 1]
+    return checkpoint.parent
+
+
+def find_tokenizer_dir(checkpoint: Path, split_dir: Path | None) -> Path:
+    """`<run>/tokenizer` if present, else `<split>/tokenizer`; error naming both places otherwise."""
+    candidates = [run_dir_of(checkpoint) / TOKENIZER_DIRNAME]
+    if split_dir is not None:
+        candidates.append(Path(split_dir) / TOKENIZER_DIRNAME)
+    for candidate in candidates:
+        if candidate.is_dir():
+            return candidate
+    raise DataFormatError(
+        f"no tokenizer for checkpoint {checkpoint}: looked in {', '.join(str(c) for c in candidates)} "
+        "(pass --split with the prepared split the model was trained on, or --tokenizer DIR)"
+    )
+
+
+def _apply_model_overrides(config: OccVLAConfig, overrides: dict, where: str) -> OccVLAConfig:
+    """`{"occ_loss_weight": 0.0, "planning": {"use_ego_history": false}}`-style nested overrides."""
+    changes = {}
+    for name, value in overrides.items():
+        if not hasattr(config, name):
+            raise ValueError(f"{where}: model override {name!r} is not an OccVLAConfig field")
+        current = getattr(config, name)
+        if isinstance(value, dict) and hasattr(current, "__dataclass_fields__"):
+            unknown = sorted(set(value) - set(current.__dataclass_fields__))
+            if unknown:
+                raise ValueError(f"{where}: model override {name}.{unknown} are not fields of {type(current).__name__}")
+            value = replace(current, **value)
+        changes[name] = value
+    return replace(config, **changes)
+
+
+def model_config_for(train_config: dict, tokenizer, where: str) -> OccVLAConfig:
+    name = train_config.get("model_preset")
+    if not isinstance(name, str):
+        raise DataFormatError(f"{where}: trainer config names no model_preset")
+    config = preset(name).with_tokenizer(tokenizer)
+    overrides = train_config.get(_MODEL_OVERRIDE_KEY) or {}
+    return _apply_model_overrides(config, overrides, where) if overrides else config
+
+
+def load_trained_model(
+    checkpoint: Path,
+    split_dir: Path | None = None,
+    tokenizer_dir: Path | None = None,
+    device: torch.device | str = "cpu",
+) -> TrainedModel:
+    """A run directory, checkpoints root or step directory -> the model in eval mode on `device`."""
+    resolved = resolve_checkpoint(Path(checkpoint))
+    state = load_trainer_state(resolved)
+    tokenizer = load_tokenizer(tokenizer_dir or find_tokenizer_dir(resolved, split_dir))
+    where = str(resolved / MODEL_FILE)
+    model = OccVLA(model_config_for(state.config, tokenizer, where))
+    weights = load_model_weights(resolved)
+    load_state_strict(model, weights, source=where)
+    model.attach_tokenizer(tokenizer)
+    model.to(device).eval()
+    return TrainedModel(model=model, tokenizer=tokenizer, checkpoint=resolved, step=state.step,
+                        train_config=state.config)
+
+
+def dataset_config_for(config: OccVLAConfig, tasks: tuple[TextTask, ...], occ_mask: str = "camera",
+                       max_text_length: int | None = None) -> DatasetConfig:
+    """The data layout the model expects: its image size, image tokens per view and occupancy grid."""
+    bb = config.backbone
+    values = dict(
+        image_size=bb.image_size,
+        image_tokens_per_view=bb.tokens_per_view,
+        occ_grid_xyz=tuple(config.grid_xyz),
+        occ_mask=OccMaskMode(occ_mask),
+        tasks=tasks,
+    )
+    if max_text_length is not None:
+        values["max_text_length"] = max_text_length
+    else:
+        values["max_text_length"] = bb.max_position_embeddings
+    return DatasetConfig(**values)
+
+
+def save_inference_checkpoint(model: OccVLA, run_dir: Path, model_preset: str, step: int = 0,
+                              note: str = "not trained by occvla train") -> Path:
+    """Write `model` as a checkpoint `load_trained_model` (and `occvla eval` / `predict`) reads, in the
+    trainer's format (manifest, SHA-256, atomic rename) with an empty optimizer state: e.g. a stock
+    PaliGemma2 wrapped in fresh heads, to evaluate it before any training."""
+    from occvla.train.checkpoint import TrainerState, save_checkpoint
+
+    optimizer = torch.optim.SGD([p for p in model.parameters()], lr=0.0)  # no state: nothing to resume
+    state = TrainerState(step=step, samples_seen=0, world_size=1, schedule={},
+                         config={"model_preset": model_preset, "note": note})
+    return save_checkpoint(Path(run_dir) / CHECKPOINTS_DIR, model, optimizer, state, keep_last=1)

@@ -1,0 +1,175 @@
+"""`occvla eval` and `occvla predict` end to end on a micro synthetic world with a tiny random-initialised
+OccVLA (real model, real data layer, real metrics): outputs are checked against numbers recomputed
+independently from the written predictions, the predict JSON against its schema, and the occupancy
+file against the data layer's Occ3D loader."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from occvla.cli import main as occvla_main
+from occvla.constants import CAMERA_NAMES, OCC_GRID_SHAPE
+from occvla.data.errors import DataFormatError
+from occvla.data.occ3d import load_occ3d_label
+from occvla.data.records import read_index, read_record
+from occvla.eval.predict import prediction_schema, read_ego_state
+from occvla.eval.report import REPORT_SECTIONS
+
+SCENES, FRAMES_PER_SCENE, IMAGE_PX = 2, 12, 112  # 2 scenes -> 1 train + 1 val scene, 2 frames each
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory) -> dict[str, Path]:
+    from occvla.data.prepare import PrepareSources, prepare_split
+    from occvla.data.tokenizer import load_tokenizer
+    from occvla.eval.trained_model import save_inference_checkpoint
+    from occvla.models.occvla import OccVLA
+    from occvla.models.presets import preset
+
+    root = tmp_path_factory.mktemp("evalpred")
+    assert occvla_main(["synth", "--out", str(root / "world"), "--scenes", str(SCENES), "--frames-per-scene",
+                        str(FRAMES_PER_SCENE), "--image-size", str(IMAGE_PX), "--seed", "3", "--workers", "1",
+                        "--no-progress"]) == 0
+    sources = PrepareSources.synthetic(root / "world")
+    prepare_split(sources, "train", root / "train")
+    prepare_split(sources, "val", root / "val", tokenizer_from=root / "train" / "tokenizer")
+    torch.manual_seed(0)
+    model = OccVLA(preset("tiny").with_tokenizer(load_tokenizer(root / "train" / "tokenizer")))
+    save_inference_checkpoint(model, root / "run", "tiny")
+    return {"root": root, "val": root / "val", "run": root / "run"}
+
+
+@pytest.fixture(scope="module")
+def evaluated(setup) -> Path:
+    out = setup["root"] / "eval"
+    assert occvla_main(["eval", "--split", str(setup["val"]), "--checkpoint", str(setup["run"]), "--out", str(out),
+                        "--max-questions", "3", "--pictures", "1", "--no-progress"]) == 0
+    return out
+
+
+def test_eval_scores_every_frame_and_its_l2_matches_the_written_predictions(setup, evaluated):
+    metrics = json.loads((evaluated / "metrics.json").read_text())
+    index = read_index(setup["val"])
+    assert metrics["num_frames"] == len(index.entries) and metrics["num_questions"] == 3
+    rows = [json.loads(line) for line in (evaluated / "predictions.jsonl").read_text().splitlines()]
+    assert [r["sample_token"] for r in rows] == [e.sample_token for e in index.entries]
+    # Recompute planning L2 in both conventions from the written waypoints and the records.
+    per_frame = []
+    for row in rows:
+        record = read_record(setup["val"], row["sample_token"])
+        assert all(record.future_valid)
+        per_frame.append(np.linalg.norm(np.asarray(row["waypoints"]) - np.asarray(record.ego_future), axis=1))
+    l2_FT = np.stack(per_frame)
+    scalars = metrics["scalars"]
+    for name, waypoint in (("1s", 2), ("2s", 4), ("3s", 6)):
+        assert math.isclose(scalars[f"l2_at_{name}_m"], l2_FT[:, waypoint - 1].mean(), rel_tol=1e-5)
+        assert math.isclose(scalars[f"l2_mean_upto_{name}_m"], l2_FT[:, :waypoint].mean(), rel_tol=1e-5)
+    assert 0.0 <= scalars["occ_miou_pct"] <= 100.0 and "model_grid_occ_miou_pct" in scalars
+    assert "qa_acc_pct" in scalars and "meta_overall_acc_pct" in scalars
+    # The official row is scored at the label resolution: every camera-visible label voxel counts.
+    visible = sum(int(load_occ3d_label(Path(index.occ3d_root) / read_record(setup["val"], e.sample_token).occ_path,
+                                       ("semantics", "mask_camera")).mask_camera_XYZ.sum()) for e in index.entries)
+    assert metrics["results"]["occupancy"]["num_voxels"] == visible
+
+
+def test_eval_report_holds_every_table_and_its_pictures(evaluated):
+    report = (evaluated / "report.md").read_text()
+    for section in REPORT_SECTIONS:
+        assert section in report, section
+    for header in ("L2 1s (m)", "Col. 3s (%)", "exist h0 (%)", "speed (%)", "Ego trajectory", "mIoU (%)"):
+        assert header in report, header
+    pictures = [line.split("](")[1].rstrip(")") for line in report.splitlines() if line.startswith("![")]
+    assert len(pictures) == 3  # one frame: views, BEV, 3D voxels
+    for picture in pictures:
+        with Image.open(evaluated / picture) as image:
+            assert image.format == "PNG" and min(image.size) > 200
+
+
+def test_eval_refuses_an_existing_output_and_a_missing_checkpoint(setup, evaluated, tmp_path, capsys):
+    args = ["eval", "--split", str(setup["val"]), "--no-progress"]
+    assert occvla_main(args + ["--checkpoint", str(setup["run"]), "--out", str(evaluated)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert occvla_main(args + ["--checkpoint", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2
+    assert "no complete checkpoint" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_predict_on_a_split_frame_matches_the_schema_eval_and_writes_a_readable_occ3d_file(
+        setup, evaluated, tmp_path, capsys):
+    out = tmp_path / "pred"
+    capsys.readouterr()
+    assert occvla_main(["predict", "--checkpoint", str(setup["run"]), "--split", str(setup["val"]), "--frame", "1",
+                        "--occupancy", "--out", str(out)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    jsonschema.validate(result, prediction_schema())
+    assert json.loads((out / "prediction.json").read_text()) == result
+    row = [json.loads(line) for line in (evaluated / "predictions.jsonl").read_text().splitlines()][1]
+    assert result["source"]["sample_token"] == row["sample_token"]
+    assert result["text"] == row["text"]
+    np.testing.assert_allclose(result["waypoints"], row["waypoints"], atol=1e-5)
+    label = load_occ3d_label(Path(result["occupancy"]["labels_npz"]))
+    assert label.semantics_XYZ.shape == OCC_GRID_SHAPE and label.mask_camera_XYZ.all()
+    assert int((label.semantics_XYZ != 17).sum()) == result["occupancy"]["occupied_voxels"]
+    for picture in result["occupancy"]["pictures"].values():
+        assert Image.open(picture).format == "PNG"
+
+
+def test_predict_from_six_images_and_an_ego_state_equals_the_prepared_frame(setup, tmp_path, capsys):
+    index = read_index(setup["val"])
+    record = read_record(setup["val"], index.entries[0].sample_token)
+    ego = {"ego_history": [list(p) for p in record.ego_history], "velocity": list(record.velocity),
+           "acceleration": list(record.acceleration),
+           "past_meta_action": {"velocity": record.past_meta_action.velocity.text,
+                                "direction": record.past_meta_action.direction.text}}
+    (tmp_path / "ego.json").write_text(json.dumps(ego))
+    by_name = {c.name: Path(index.nuscenes_dataroot) / c.path for c in record.cameras}
+    images = [str(by_name[name]) for name in CAMERA_NAMES]
+    common = ["predict", "--checkpoint", str(setup["run"])]
+    assert occvla_main(common + ["--images", *images, "--ego-state", str(tmp_path / "ego.json"),
+                                 "--tokenizer", str(setup["val"] / "tokenizer")]) == 0
+    from_images = json.loads(capsys.readouterr().out)
+    jsonschema.validate(from_images, prediction_schema())
+    assert from_images["source"]["kind"] == "images" and from_images["occupancy"] is None
+    assert occvla_main(common + ["--split", str(setup["val"]), "--frame", "0"]) == 0
+    from_split = json.loads(capsys.readouterr().out)
+    assert from_images["prompt"] == from_split["prompt"] == record.cot.prompt
+    assert from_images["text"] == from_split["text"]
+    np.testing.assert_allclose(from_images["waypoints"], from_split["waypoints"], atol=1e-5)
+
+
+def test_prediction_schema_rejects_malformed_outputs():
+    schema = prediction_schema()
+    good = {
+        "format": "occvla-prediction-v1", "source": {"kind": "split", "split": "s", "sample_token": "t"},
+        "checkpoint": "c", "step": 0, "prompt": "p", "text": "", "occupancy": None,
+        "meta_action": {"velocity": "accelerate", "direction": "stop", "parsed": True},
+        "waypoints": [[0.0, 0.0]] * 6, "waypoint_times_s": [0.5, 1.0, 1.5, 2.0, 2.5, 3.0],
+        "timing": {"predict_s": 0.1, "with_occupancy": False},
+    }
+    jsonschema.validate(good, schema)
+    for bad in ({"waypoints": [[0.0, 0.0]] * 5}, {"meta_action": {"velocity": "fast", "direction": "stop", "parsed": True}},
+                {"source": {"kind": "images", "images": {"CAM_FRONT": "a"}, "ego_state": "e"}}, {"extra": 1}):
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate({**good, **bad}, schema)
+
+
+def test_ego_state_errors_name_the_file_and_the_field(tmp_path):
+    path = tmp_path / "ego.json"
+    path.write_text(json.dumps({"ego_history": [[0, 0]] * 3, "velocity": [1, 0], "acceleration": [0, 0]}))
+    with pytest.raises(DataFormatError, match=r"ego\.json: ego_history must hold 4"):
+        read_ego_state(path)
+    path.write_text(json.dumps({"ego_history": [[-8, 0], [-6, 0], [-4, 0], [-2, 0]], "velocity": [4, 0]}))
+    with pytest.raises(DataFormatError, match=r"missing field\(s\) \['acceleration'\]"):
+        read_ego_state(path)
+    path.write_text(json.dumps({"ego_history": [[-8, 0], [-6, 0], [-4, 0], [-2, 0]], "velocity": [4, 0],
+                                "acceleration": [0, 0]}))
+    state = read_ego_state(path)  # no past_meta_action: labelled from the history
+    assert state.past_meta_action.velocity.text == "maintain speed"
+    assert state.past_meta_action.direction.text == "go straight"
