@@ -33,7 +33,7 @@ def test_devkit_loads_synthetic_dataroot(world):
         while token:
             sample = nusc.get("sample", token)
             assert set(sample["data"]) == {*CAMERA_NAMES, "LIDAR_TOP"}
-            for channel, sd_token in sample["data"].items():
+            for _channel, sd_token in sample["data"].items():
                 path = nusc.get_sample_data_path(sd_token)
                 assert (world / "nuscenes" / nusc.get("sample_data", sd_token)["filename"]).is_file(), path
             token, n = sample["next"], n + 1
@@ -57,7 +57,7 @@ def test_annotations_link_per_instance_and_sit_in_the_global_frame(world):
             chain.append(ann)
             token = ann["next"]
         assert len(chain) == inst["nbr_annotations"] and chain[-1]["token"] == inst["last_annotation_token"]
-        for a, b in zip(chain[:-1], chain[1:]):
+        for a, b in zip(chain[:-1], chain[1:], strict=False):
             assert b["prev"] == a["token"]
             assert nusc.get("sample", b["sample_token"])["timestamp"] > nusc.get("sample", a["sample_token"])["timestamp"]
     moving = [a for a in nusc.sample_annotation

@@ -15,8 +15,8 @@ of "lateral offset"). A lane change is an S-curve between parallel lanes, so in 
 its headings have one sign and one end of a 3 s window is aligned with the road (a lane change
 takes less than the window). The labeller therefore tries both end headings as the road direction,
 keeps those under which the headings never change sign, and of those takes the smaller
-displacement (the other is inflated by the tilt). With `lanes`, the nearest lane's direction is
-the road direction instead.
+displacement (the other is inflated by the tilt). With `lanes`, the lateral move is measured
+across the nearest lane's centreline instead (needed on curved roads; the synthetic roads are straight).
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
 
 
 def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float | None,
-           road_heading: float | None, cfg: LabellerConfig, window_steps: int,
+           lane_offset: float | None, cfg: LabellerConfig, window_steps: int,
            outside_heading: float | None = None) -> MetaAction:
     """Core labeller on a path of P points (P - 1 steps of dt). Headings are known exactly at
     the end where the ego frame sits; the other end's heading comes from its last chord.
@@ -126,8 +126,8 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
     def lateral(theta: float) -> float:
         return float(-math.sin(theta) * displacement[0] + math.cos(theta) * displacement[1])
 
-    if road_heading is not None:
-        offset = lateral(road_heading)
+    if lane_offset is not None:
+        offset = lane_offset
     else:
         tol = math.radians(cfg.aligned_tolerance_deg)
         every = np.concatenate([headings, [h_start, h_end]])
@@ -146,18 +146,34 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
     return MetaAction(velocity, DirectionAction.GO_STRAIGHT)
 
 
-def _road_heading(lanes, origin_xy: np.ndarray) -> float | None:
-    """Direction of the lane centreline nearest to `origin_xy` (ego frame), or None."""
-    best, best_d = None, math.inf
+def _signed_offset(polyline: np.ndarray, p: np.ndarray) -> tuple[float, float]:
+    """(distance, signed lateral offset, + left) of point p from a polyline's nearest segment."""
+    best = (math.inf, 0.0)
+    for a, b in zip(polyline[:-1], polyline[1:], strict=False):
+        ab = b - a
+        t = float(np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-9), 0, 1))
+        foot = a + t * ab
+        d = float(np.linalg.norm(p - foot))
+        if d < best[0]:
+            cross = ab[0] * (p - a)[1] - ab[1] * (p - a)[0]
+            best = (d, math.copysign(d, cross) if d > 0 else 0.0)
+    return best
+
+
+def _lane_offset(lanes, start_xy: np.ndarray, end_xy: np.ndarray) -> float | None:
+    """Lateral move between start and end measured across the lane the ego starts in (follows
+    curved roads), or None without lanes."""
+    best = None
     for lane in lanes or ():
         pts = np.asarray(lane["centerline_xy"], dtype=np.float64)
-        for a, b in zip(pts[:-1], pts[1:], strict=False):
-            ab = b - a
-            t = float(np.clip(np.dot(origin_xy - a, ab) / max(np.dot(ab, ab), 1e-9), 0, 1))
-            d = float(np.linalg.norm(origin_xy - (a + t * ab)))
-            if d < best_d:
-                best, best_d = math.atan2(ab[1], ab[0]), d
-    return best
+        if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] != 2:
+            raise ValueError(f"lane {lane.get('lane_id', '?')}: centerline_xy must be (N >= 2, 2), got {pts.shape}")
+        d, off = _signed_offset(pts, start_xy)
+        if best is None or d < best[0]:
+            best = (d, off, pts)
+    if best is None:
+        return None
+    return _signed_offset(best[2], end_xy)[1] - best[1]
 
 
 FUTURE_WINDOW_STEPS = 6
@@ -170,13 +186,14 @@ def label_future_meta_action(future_xy_T2: np.ndarray, velocity_xy: np.ndarray, 
 
     `velocity_xy` (current velocity, ego frame) is checked but the speeds come from the waypoints,
     which cover exactly the window being labelled. `lanes`: optional lane dicts (synth_lanes.json
-    form) with `centerline_xy` in the current ego frame; the lane nearest the ego sets the road
-    direction for lane changes.
+    form) with `centerline_xy` in the current ego frame; the lateral move is then measured across
+    the lane nearest the ego (right on curved roads, where the map-free rule reads a curve of less
+    than `lane_change_max_heading_deg` as a lane change).
     """
     future = _check_path("future_xy_T2", future_xy_T2, 2)
     _check_path("velocity_xy", np.asarray(velocity_xy, dtype=np.float64).reshape(1, 2), 1)
     path = np.vstack([np.zeros((1, 2)), future])
-    road = _road_heading(lanes, np.zeros(2)) if lanes else None
+    road = _lane_offset(lanes, np.zeros(2), future[-1]) if lanes else None
     vel = np.asarray(velocity_xy, dtype=np.float64).reshape(2)
     outside = math.atan2(vel[1], vel[0]) if np.linalg.norm(vel) > MIN_SPEED_FOR_HEADING_MPS else None
     return _label(path, 0.0, None, road, config, FUTURE_WINDOW_STEPS, outside)

@@ -87,6 +87,7 @@ class LaneChange:
 @dataclass
 class StepLog:
     accel: float
+    dv: float  # speed change over the step (differs from accel * dt when the ego comes to rest)
     stopped: bool  # at rest or crawling (<= CRAWL_SPEED_MPS) over the whole step
     lane_cross: DirectionAction | None  # a lane boundary was crossed during this step
     turn_mid: DirectionAction | None  # the turn arc's midpoint was passed during this step ...
@@ -294,6 +295,9 @@ class Ego:
             if self.lc is not None:
                 before = self.lc.elapsed_s
                 self.lc.elapsed_s += KEYFRAME_DT_S
+                # the speed is along the path: the lateral move takes its share of the distance
+                y_next, _ = self.lc.offset(v_new)
+                x_new = self.x + math.sqrt(max(dist * dist - (y_next - self.y) ** 2, 0.0))
                 if before < LC_DURATION_S / 2 <= self.lc.elapsed_s:
                     lane_cross = (DirectionAction.CHANGE_LANE_LEFT if self.lc.y_to > self.lc.y_from
                                   else DirectionAction.CHANGE_LANE_RIGHT)
@@ -336,8 +340,8 @@ class Ego:
                 self.x = cx + radius
                 self.y = self._arc_y0 + side * (radius + self.cross_len)
                 self.yaw = side * math.pi / 2
+        self.log.append(StepLog(a, v_new - self.v, stopped, lane_cross, turn_mid, turn_frac))
         self.v = v_new
-        self.log.append(StepLog(a, stopped, lane_cross, turn_mid, turn_frac))
         self.poses.append((self.x, self.y, self.yaw))
 
 
@@ -357,8 +361,10 @@ def intent_at(log: list[StepLog], frame: int) -> MetaAction:
         direction = crosses[0]
     elif sum(s.stopped for s in window) >= STOP_MIN_STEPS:
         direction = DirectionAction.STOP
-    n_acc = sum(s.accel > 0 for s in window)
-    n_dec = sum(s.accel < 0 for s in window)
+    # a step counts as accelerating / braking when its speed change is at least half a full step's
+    # (the step in which the ego comes to rest is mostly spent standing)
+    n_acc = sum(s.dv >= 0.5 * ACCEL_MPS2 * KEYFRAME_DT_S for s in window)
+    n_dec = sum(s.dv <= -0.5 * DECEL_MPS2 * KEYFRAME_DT_S for s in window)
     n_keep = FUTURE_STEPS - n_acc - n_dec
     # Majority of the window's steps; a tie with "maintain" goes to the manoeuvre in progress.
     if n_acc > n_dec and n_acc >= n_keep:

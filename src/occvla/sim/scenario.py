@@ -43,7 +43,8 @@ V_DES_RANGE_MPS = (8.0, 13.0)
 V0_RANGE_MPS = (5.0, 12.0)
 INTERSECTION_PROB = 0.6
 INTERSECTION_MIN_X_M = 70.0
-BLOCKER_PROB = 0.5
+BLOCKER_PROB = 0.6
+SLOW_LEAD_PROB = 0.5
 CROSSING_PROB = 0.6
 TRAFFIC_SPACING_M = 45.0  # mean spacing of moving vehicles per lane
 FEATURE_CAP_M = 80.0  # distances in the truth features are capped here ("nothing in view")
@@ -168,6 +169,13 @@ def _spawn(rng: np.random.Generator, lay: Layout, ego: Ego, length: float) -> li
                 v_des = float(rng.uniform(3.0, 6.0) if slow else rng.uniform(8.0, 14.0))
                 agents.append(Agent(cls, Motion.LANE, s, y, 0.0 if direction > 0 else math.pi, v=v_des, v_des=v_des,
                                     direction=direction))
+    # a slow vehicle ahead of the ego in its lane: follow it, or overtake when a lane is free
+    if rng.random() < SLOW_LEAD_PROB:
+        s = ego.x + float(rng.uniform(25.0, 70.0))
+        v = float(rng.uniform(2.5, 6.0))
+        lane_y = lay.forward_lane_y(ego.lane)
+        agents[:] = [a for a in agents if not (abs(a.y - lane_y) < 0.1 and abs(a.x - s) < 14.0)]
+        agents.append(Agent(_vehicle_class(rng), Motion.LANE, s, lay.forward_lane_y(ego.lane), 0.0, v=v, v_des=v))
     # bicycles ride on the right shoulder; cars and motorcycles park on the left one
     shoulder_r = -lay.n_forward * LANE_WIDTH_M - SHOULDER_WIDTH_M / 2
     shoulder_l = lay.n_backward * LANE_WIDTH_M + SHOULDER_WIDTH_M / 2

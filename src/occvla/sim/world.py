@@ -234,6 +234,7 @@ BUILDING_GAP_RANGE_M = (2.0, 10.0)
 TREE_SPACING_RANGE_M = (7.0, 16.0)
 TREE_SIZE_M = 2.4
 TREE_HEIGHT_RANGE_M = (3.5, 7.0)
+TWO_FORWARD_LANES_PROB = 0.75  # lane changes need two lanes in the ego's direction
 TURN_ARROW_SETS = {
     1: ((Turn.LEFT,), (Turn.STRAIGHT,), (Turn.RIGHT,)),
     2: ((Turn.LEFT, Turn.STRAIGHT), (Turn.STRAIGHT, Turn.RIGHT), (Turn.LEFT, Turn.RIGHT)),
@@ -242,7 +243,7 @@ TURN_ARROW_SETS = {
 
 def make_layout(rng: np.random.Generator, length_m: float, with_intersection: bool, intersection_x: float) -> Layout:
     """A random layout covering x in [-margin, length_m + margin]."""
-    n_forward = int(rng.integers(1, 3))
+    n_forward = 2 if rng.random() < TWO_FORWARD_LANES_PROB else 1
     n_backward = int(rng.integers(1, 3))
     margin = 60.0
     x_min, x_max = -margin, length_m + margin
