@@ -70,6 +70,22 @@ def _copy_checkpoint(src, dst, edit):
     return dst
 
 
+def test_the_hub_key_layout_of_google_paligemma2_loads_unchanged(saved_backbone, tmp_path):
+    # google/paligemma2-*-224 safetensors name SigLIP's weights `vision_tower.vision_model.*` and the
+    # decoder `language_model.model.*`; transformers 5 maps both onto its module tree.
+    config, stock, directory = saved_backbone
+
+    def to_hub_layout(state):
+        for key in [k for k in state if k.startswith("vision_tower.")]:
+            state["vision_tower.vision_model." + key.removeprefix("vision_tower.")] = state.pop(key)
+        assert any(k.startswith("language_model.model.layers.") for k in state)
+
+    hub = _copy_checkpoint(directory, tmp_path / "hub", to_hub_layout)
+    model = OccVLA.from_backbone_dir(config, hub)
+    for key, value in stock.state_dict().items():
+        assert torch.equal(model.backbone.state_dict()[key], value), key
+
+
 def test_checkpoint_with_an_unexpected_key_is_refused_naming_it(saved_backbone, tmp_path):
     config, _, directory = saved_backbone
     bad_key = "model.language_model.layers.0.self_attn.extra_proj.weight"
