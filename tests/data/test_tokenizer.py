@@ -11,6 +11,7 @@ from occvla.data.tokenizer import (
     TextLayout,
     build_tiny_tokenizer,
     load_tokenizer,
+    train_bpe,
 )
 
 CORPUS = [
@@ -38,11 +39,12 @@ def test_tiny_tokenizer_saves_loads_as_transformers_fast_and_round_trips_text(tm
 
 
 def test_same_corpus_in_another_order_and_another_process_gives_the_identical_tokenizer(tmp_path):
-    first = build_tiny_tokenizer(CORPUS, vocab_size=400).backend_tokenizer.to_str()
-    assert build_tiny_tokenizer(list(reversed(CORPUS)) + CORPUS, vocab_size=400).backend_tokenizer.to_str() == first
+    first = train_bpe(CORPUS, vocab_size=400).to_str()
+    assert train_bpe(list(reversed(CORPUS)) + CORPUS, vocab_size=400).to_str() == first
+    # Rust hash maps are seeded per process: only another process shows the training is deterministic.
     code = (
-        "import sys; from occvla.data.tokenizer import build_tiny_tokenizer; "
-        f"sys.stdout.write(build_tiny_tokenizer({CORPUS!r}, vocab_size=400).backend_tokenizer.to_str())"
+        "import sys; from occvla.data.tokenizer import train_bpe; "
+        f"sys.stdout.write(train_bpe({CORPUS!r}, vocab_size=400).to_str())"
     )
     other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                            env={"PYTHONHASHSEED": "123"}).stdout

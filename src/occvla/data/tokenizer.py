@@ -17,11 +17,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
-from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
 from occvla.data.errors import DataFormatError
+
+if TYPE_CHECKING:
+    from transformers import PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
 PAD_TOKEN, EOS_TOKEN, BOS_TOKEN, UNK_TOKEN, IMAGE_TOKEN = "<pad>", "<eos>", "<bos>", "<unk>", "<image>"
 # Fixed order, so the special ids are 0..4 in every tiny tokenizer.
@@ -33,8 +36,8 @@ DEFAULT_TINY_VOCAB_SIZE = 1024
 TOKENIZER_DIRNAME = "tokenizer"
 
 
-def build_tiny_tokenizer(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_SIZE) -> PreTrainedTokenizerFast:
-    """Train a byte-level BPE on `texts`; the same texts (in any order) give the same tokenizer."""
+def train_bpe(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_SIZE) -> Tokenizer:
+    """The `tokenizers` byte-level BPE behind `build_tiny_tokenizer` (needs no transformers)."""
     if vocab_size < len(SPECIAL_TOKENS) + len(pre_tokenizers.ByteLevel.alphabet()):
         raise ValueError(f"vocab_size must cover the 256 byte tokens and {len(SPECIAL_TOKENS)} specials, got {vocab_size}")
     tokenizer = Tokenizer(models.BPE(unk_token=UNK_TOKEN))
@@ -48,8 +51,16 @@ def build_tiny_tokenizer(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_
     )
     # Sorted and de-duplicated: the corpus order and repeats of one frame's text must not matter.
     tokenizer.train_from_iterator(sorted(set(texts)), trainer=trainer)
+    return tokenizer
+
+
+def build_tiny_tokenizer(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_SIZE) -> PreTrainedTokenizerFast:
+    """Train a byte-level BPE on `texts`; the same texts (in any order) give the same tokenizer."""
+    # transformers is imported where it is used: training the BPE alone starts much faster.
+    from transformers import PreTrainedTokenizerFast
+
     return PreTrainedTokenizerFast(
-        tokenizer_object=tokenizer,
+        tokenizer_object=train_bpe(texts, vocab_size),
         pad_token=PAD_TOKEN,
         eos_token=EOS_TOKEN,
         bos_token=BOS_TOKEN,
@@ -60,6 +71,8 @@ def build_tiny_tokenizer(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_
 
 def load_tokenizer(directory: Path) -> PreTrainedTokenizerBase:
     """A tokenizer saved with a prepared split, or a local PaliGemma2 checkpoint directory."""
+    from transformers import AutoTokenizer
+
     directory = Path(directory)
     if not directory.is_dir():
         raise DataFormatError(f"{directory}: tokenizer directory is missing")
