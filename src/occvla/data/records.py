@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 
 from occvla.constants import CAMERA_NAMES, FUTURE_STEPS, HISTORY_STEPS
@@ -91,11 +91,20 @@ def _action_json(action: MetaAction) -> dict:
     return {"velocity": action.velocity.name, "direction": action.direction.name}
 
 
+def _plain(value):
+    """Dataclasses -> dicts, tuples -> lists; like dataclasses.asdict without its deep copies
+    (which made writing the records the slowest step of prepare)."""
+    if isinstance(value, MetaAction):
+        return _action_json(value)
+    if is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
+
+
 def record_to_json(record: FrameRecord) -> dict:
-    content = asdict(record)
-    content["meta_action"] = _action_json(record.meta_action)
-    content["past_meta_action"] = _action_json(record.past_meta_action)
-    return content
+    return _plain(record)
 
 
 def write_json(path: Path, content) -> None:
@@ -120,7 +129,7 @@ def write_record(split_dir: Path, record: FrameRecord) -> None:
 
 
 def write_index(split_dir: Path, index: SplitIndex) -> None:
-    write_json(Path(split_dir) / INDEX_FILENAME, asdict(index))
+    write_json(Path(split_dir) / INDEX_FILENAME, _plain(index))
 
 
 # --- reading ---------------------------------------------------------------------------------
