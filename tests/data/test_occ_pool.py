@@ -71,7 +71,7 @@ def test_vectorised_pooling_matches_a_per_block_reference_on_random_labels():
     sem[:24, :20, :] = corner
     for grid in [(100, 100, 8), (50, 50, 4), (200, 100, 16)]:
         pooled = pool_semantics(sem, grid)
-        f = [a // b for a, b in zip(OCC_GRID_SHAPE, grid)]
+        f = [a // b for a, b in zip(OCC_GRID_SHAPE, grid, strict=True)]
         for i in range(24 // f[0]):
             for j in range(20 // f[1]):
                 for k in range(grid[2]):

@@ -4,7 +4,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from PIL import Image  # noqa: E402
 
 from occvla.constants import CAMERA_NAMES, OCC_CLASS_NAMES, OCC_FREE_CLASS, OCC_GRID_SHAPE  # noqa: E402
 from occvla.viz.bev import bev_classes, bev_rgb, draw_bev  # noqa: E402

@@ -11,6 +11,7 @@ like a split.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -43,7 +44,12 @@ from occvla.data.records import (
     write_json,
     write_record,
 )
-from occvla.data.tokenizer import DEFAULT_TINY_VOCAB_SIZE, TOKENIZER_DIRNAME, build_tiny_tokenizer, load_tokenizer
+from occvla.data.tokenizer import (
+    DEFAULT_TINY_VOCAB_SIZE,
+    TOKENIZER_DIRNAME,
+    build_tiny_tokenizer,
+    load_tokenizer,
+)
 from occvla.data.trajectory import ego_window, frames_with_window
 
 SPLITS = ("train", "val")
@@ -256,8 +262,6 @@ class _Preparer:
 def _load_lanes(path: Path | None) -> dict[str, list[dict]]:
     if path is None:
         return {}
-    import json
-
     try:
         content = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
