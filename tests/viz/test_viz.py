@@ -6,7 +6,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from occvla.constants import CAMERA_NAMES, OCC_CLASS_NAMES, OCC_FREE_CLASS, OCC_GRID_SHAPE  # noqa: E402
-from occvla.viz.bev import bev_classes, bev_rgb, draw_bev  # noqa: E402
+from occvla.viz.bev import bev_classes, bev_rgb, box_corners_N42, draw_bev  # noqa: E402
 from occvla.viz.palette import OCC_CLASS_COLORS  # noqa: E402
 from occvla.viz.views import tile_views  # noqa: E402
 
@@ -49,3 +49,10 @@ def test_draw_bev_places_x_forward_up_and_y_left_on_the_left():
     future = ax.lines[1].get_xydata()  # plotted as (y, x)
     assert tuple(future[-1]) == (12.0, 6.0)
     plt.close(fig)
+
+
+def test_box_corners_follow_the_yaw():
+    corners = box_corners_N42(np.array([[10.0, 5.0]]), np.array([np.pi / 2]), np.array([[4.0, 2.0]]))[0]
+    # Heading +y: the front-left corner is ahead (+y) and to the left (-x) of the centre.
+    np.testing.assert_allclose(corners[0], [10.0 - 1.0, 5.0 + 2.0], atol=1e-12)
+    np.testing.assert_allclose(corners.mean(axis=0), [10.0, 5.0], atol=1e-12)

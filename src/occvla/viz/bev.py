@@ -95,6 +95,27 @@ def draw_bev(
         ax.legend(loc="lower right", fontsize=7)
 
 
+def box_corners_N42(centers_N2: np.ndarray, yaws_N: np.ndarray, lengths_widths_N2: np.ndarray) -> np.ndarray:
+    """Corners (front-left, front-right, back-right, back-left) of oriented boxes in the x-y plane."""
+    half = np.asarray(lengths_widths_N2, dtype=np.float64)[:, None, :] / 2
+    unit = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=np.float64)[None]
+    local = unit * half  # (N, 4, 2) in each box's frame
+    c, s = np.cos(yaws_N)[:, None], np.sin(yaws_N)[:, None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y], axis=-1) + np.asarray(centers_N2, dtype=np.float64)[:, None, :]
+
+
+def draw_boxes(ax: Axes, centers_N2, yaws_N, lengths_widths_N2, color: str = "yellow", label: str | None = None) -> None:
+    """Outline oriented boxes (e.g. annotated agents, ego frame) on a BEV drawn by `draw_bev`."""
+    if len(centers_N2) == 0:
+        return
+    corners = box_corners_N42(np.asarray(centers_N2), np.asarray(yaws_N), np.asarray(lengths_widths_N2))
+    for i, box in enumerate(corners):
+        closed = np.concatenate([box, box[:1]])
+        ax.plot(closed[:, 1], closed[:, 0], color=color, linewidth=0.8, zorder=3, label=label if i == 0 else None)
+
+
 def class_legend_handles(class_ids) -> list:
     """Legend patches for the classes present in a picture."""
     return [

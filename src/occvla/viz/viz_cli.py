@@ -20,7 +20,7 @@ from occvla.constants import OCC_FREE_CLASS  # noqa: E402
 from occvla.data.errors import DataFormatError  # noqa: E402
 from occvla.data.occ3d import load_occ3d_label  # noqa: E402
 from occvla.data.records import FrameRecord, SplitIndex, read_index, read_record  # noqa: E402
-from occvla.viz.bev import class_legend_handles, draw_bev  # noqa: E402
+from occvla.viz.bev import class_legend_handles, draw_bev, draw_boxes  # noqa: E402
 from occvla.viz.views import tile_views  # noqa: E402
 
 BEV_FIGSIZE_IN = (7.0, 7.0)
@@ -67,6 +67,10 @@ def render_frame(split_dir: Path, record: FrameRecord, index: SplitIndex, out_di
         future_valid_T=np.asarray(record.future_valid), meta_action=record.meta_action,
         title=f"{record.scene_name} frame {record.frame_index} ({record.sample_token[:8]})",
     )
+    # The annotated boxes over the voxels: a by-eye check that annotations and occupancy agree.
+    objects = [o for o in record.objects if o.detection_name is not None]
+    draw_boxes(ax, [o.center_xyz[:2] for o in objects], [o.yaw for o in objects],
+               [o.size_lwh[:2] for o in objects], color="yellow")
     present = [c for c in np.unique(label.semantics_XYZ) if c != OCC_FREE_CLASS]
     fig.legend(handles=class_legend_handles(present), loc="center right", fontsize=7)
     fig.subplots_adjust(right=0.78)
