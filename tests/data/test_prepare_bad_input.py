@@ -137,3 +137,12 @@ def test_dataroot_missing_a_table(world_copy, tmp_path):
         with pytest.raises(DataFormatError, match="v1.0-synth: nuScenes dataroot is missing table.s. sample_annotation.json"):
             _prepare(world_copy, tmp_path / "out", skip_bad=skip_bad)
     assert os.listdir(tmp_path) == ["world"]
+
+
+def test_without_image_decoding_missing_and_empty_images_are_still_caught(world_copy, tmp_path):
+    _, chain = _train_scene_chain(world_copy)
+    path = world_copy / "nuscenes" / _key_data(world_copy, chain[4], "CAM_FRONT")["filename"]
+    path.write_bytes(b"")
+    config = PrepareConfig(verify_images=False)
+    with pytest.raises(DataFormatError, match=r"\(CAM_FRONT\) is empty"):
+        prepare_split(PrepareSources.synthetic(world_copy), "train", tmp_path / "out", config)

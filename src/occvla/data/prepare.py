@@ -81,7 +81,9 @@ class PrepareSources:
 class PrepareConfig:
     min_future_steps: int = FUTURE_STEPS  # frames with fewer future key frames are trimmed
     future_agent_radius_m: float = 60.0  # future agent boxes kept for collision checks (3 s at 20 m/s)
-    verify_images: bool = True  # decode every camera image once (catches truncated files)
+    # Decode every camera image once (catches truncated files; ~60 ms a frame at nuScenes' 1600 x 900).
+    # False: only check that each file exists and is not empty.
+    verify_images: bool = True
     tokenizer_vocab_size: int = DEFAULT_TINY_VOCAB_SIZE
     skip_bad: bool = False
     cot: CoTConfig = field(default_factory=CoTConfig)
@@ -95,10 +97,14 @@ class PrepareConfig:
             raise ValueError(f"PrepareConfig.future_agent_radius_m must be positive, got {self.future_agent_radius_m!r}")
 
 
-def _check_image(dataroot: Path, camera: nus.CameraInfo, sample_token: str) -> None:
+def _check_image(dataroot: Path, camera: nus.CameraInfo, sample_token: str, decode: bool) -> None:
     path = dataroot / camera.path
     if not path.is_file():
         raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) is missing")
+    if not decode:
+        if path.stat().st_size == 0:
+            raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) is empty")
+        return
     try:
         with Image.open(path) as image:
             image.load()  # a full decode: truncated JPEGs only fail here
@@ -156,9 +162,8 @@ class _Preparer:
         tokens = [s["token"] for s in samples]
         window = ego_window(poses, index, tokens)
         cameras = nus.sample_cameras(self.nusc, sample)
-        if self.config.verify_images:
-            for camera in cameras:
-                _check_image(Path(self.sources.nuscenes_dataroot), camera, token)
+        for camera in cameras:
+            _check_image(Path(self.sources.nuscenes_dataroot), camera, token, decode=self.config.verify_images)
         occ_file = label_path(self.sources.occ3d_root, scene["name"], token)
         try:
             load_occ3d_label(occ_file)
