@@ -1,0 +1,77 @@
+"""The CI-sized demo: a micro synthetic world, a few optimizer steps per stage, the whole pipeline
+(synth -> prepare -> VQ-VAE -> stages 1, 2, 3 -> eval -> report) in one process through `occvla demo`."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from occvla.cli import main as occvla_main
+from occvla.demo_cli import PHASES, DemoConfig, MissingPartError, _require
+from occvla.eval.report import REPORT_SECTIONS
+
+MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--steps-per-stage", "2", "--global-batch-size", "2",
+         "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-pictures", "1", "--seed", "0"]
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("demo") / "run"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert occvla_main(["demo", "--out", str(out), *MICRO]) == 0
+    return out, printed.getvalue()
+
+
+@pytest.mark.slow
+def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_run):
+    out, printed = demo_run
+    for number, (name, _) in enumerate(PHASES, start=1):
+        assert f"[{number}/{len(PHASES)}] {name} ..." in printed
+        assert re.search(rf"\[{number}/{len(PHASES)}\] {name} done in [0-9.]+ s", printed), name
+    assert f"report: {out / 'report.md'}" in printed
+    config = json.loads((out / "demo_config.json").read_text())
+    assert config["steps_per_stage"] == 2 and config["scenes"] == 2
+    for stage in ("vqvae", "stage1", "stage2", "stage3"):
+        assert json.loads((out / stage / "config.json").read_text())["max_steps"] == 2
+        assert list((out / stage / "checkpoints").glob("step_00000002/manifest.json"))
+
+
+@pytest.mark.slow
+def test_demo_report_holds_every_table_and_picture(demo_run):
+    out, _ = demo_run
+    report = (out / "report.md").read_text()
+    for section in ("## Phases", "## Training", *(f"#{s}" for s in REPORT_SECTIONS)):
+        assert section in report, section
+    for stage in ("vqvae", "1", "2", "3"):
+        assert re.search(rf"^\| {stage} \| `", report, re.M), stage
+    pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+    assert len(pictures) == 3 and all(p.startswith("eval/pictures/") for p in pictures)
+    kinds = {Path(p).stem.rsplit("_", 1)[1] for p in pictures}
+    assert kinds == {"views", "bev", "voxels3d"}
+    for picture in pictures:
+        with Image.open(out / picture) as image:
+            assert image.format == "PNG"
+    metrics = json.loads((out / "eval" / "metrics.json").read_text())
+    assert {"l2_mean_upto_avg_m", "l2_at_avg_m", "occ_miou_pct", "meta_overall_acc_pct"} <= set(metrics["scalars"])
+
+
+def test_demo_refuses_a_non_empty_run_directory(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("x")
+    assert occvla_main(["demo", "--out", str(tmp_path), *MICRO]) == 2
+    assert "not empty" in capsys.readouterr().err and (tmp_path / "keep.txt").is_file()
+
+
+def test_demo_config_and_missing_parts_fail_with_a_clear_message():
+    with pytest.raises(ValueError, match="DemoConfig.steps_per_stage must be a positive int"):
+        DemoConfig(steps_per_stage=0)
+    with pytest.raises(ValueError, match="global_batch_size \\(3\\) must be a multiple of micro_batch_size \\(2\\)"):
+        DemoConfig(global_batch_size=3, micro_batch_size=2)
+    with pytest.raises(MissingPartError, match="phase stage 9: occvla.no_such_part is not available"):
+        _require("occvla.no_such_part", "stage 9")
