@@ -119,3 +119,17 @@ def test_dataset_config_is_validated():
         DatasetConfig.tiny(tasks=())
     with pytest.raises(ValueError, match="image_size"):
         DatasetConfig(image_size=0)
+
+
+def test_a_worker_process_loads_the_same_batch_as_the_main_process(micro_splits, tokenizer):
+    from torch.utils.data import DataLoader
+
+    ds = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(tasks=ALL_TASKS), tokenizer)
+    rows = list(range(min(4, len(ds))))
+    loader = DataLoader(ds, batch_size=len(rows), sampler=rows, num_workers=1, collate_fn=ds.collate_fn)
+    from_worker = next(iter(loader))
+    local = ds.collate_fn([ds[i] for i in rows])
+    for name in ("images_BVCHW", "occ_labels_BXYZ", "occ_mask_BXYZ", "ego_future_BT2", "input_ids_BL", "labels_BL",
+                 "prompt_ids_BP", "meta_direction_B"):
+        assert torch.equal(getattr(from_worker, name), getattr(local, name)), name
+    assert from_worker.target_texts == local.target_texts
