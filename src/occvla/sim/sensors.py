@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from occvla.constants import NUM_OCC_CLASSES, OCC_GRID_SHAPE, OCC_RANGE_MIN_M, OCC_VOXEL_SIZE_M
@@ -115,6 +116,14 @@ class FrameObservation:
     lidar_hit_voxels: np.ndarray  # int64 voxel of every full-resolution lidar return
 
 
+@numba.njit(cache=True)
+def _mark_visible(mask, voxel, pixel, dist, depth, tol):
+    """mask[voxel[i]] = True where the voxel centre is in front of its pixel's first surface."""
+    for i in range(voxel.shape[0]):
+        if dist[i] < depth[pixel[i]] + tol:
+            mask[voxel[i]] = True
+
+
 def _voxel_of(point: np.ndarray) -> int:
     ijk = np.floor((point - np.asarray(OCC_RANGE_MIN_M)) / OCC_VOXEL_SIZE_M).astype(np.int64)
     return int(np.ravel_multi_index(tuple(ijk), OCC_GRID_SHAPE))
@@ -164,15 +173,14 @@ class SensorModel:
         for c, proj in enumerate(self.cam_proj):
             depth = mhits.depth_R[c * self.mask_pixels_per_cam : (c + 1) * self.mask_pixels_per_cam]
             depth = _block_max(depth.reshape(MASK_IMAGE_SIZE, MASK_IMAGE_SIZE))
-            visible = proj.dist < depth[proj.pixel] + SURFACE_TOLERANCE_M
-            mask_cam[proj.voxel[visible]] = True
+            _mark_visible(mask_cam, proj.voxel, proj.pixel, proj.dist, depth, SURFACE_TOLERANCE_M)
         mask_cam[mhits.voxel_R[mhits.voxel_R >= 0]] = True
         mask_cam[self.cam_origin_voxels] = True
         mask_cam[hits.voxel_R[hits.voxel_R >= 0]] = True
         lid = self.lidar_paths.cast(occ_flat)
-        visible = self.lidar_proj.dist < lid.depth_R[self.lidar_proj.pixel] + SURFACE_TOLERANCE_M
         mask_lidar = mask_cam.copy()
-        mask_lidar[self.lidar_proj.voxel[visible]] = True
+        _mark_visible(mask_lidar, self.lidar_proj.voxel, self.lidar_proj.pixel, self.lidar_proj.dist, lid.depth_R,
+                      SURFACE_TOLERANCE_M)
         mask_lidar[lid.voxel_R[lid.voxel_R >= 0]] = True
         points = self._lidar_points(lid, occ_flat)
         return FrameObservation(
@@ -192,27 +200,52 @@ class SensorModel:
         return np.column_stack([xyz.astype(np.float32), inten, ring]).astype(np.float32)
 
     def _shade(self, hits, occ_flat: np.ndarray, layout: Layout, ego_pose) -> list[np.ndarray]:
-        n = len(hits.voxel_R)
-        cls = np.where(hits.voxel_R >= 0, occ_flat[np.maximum(hits.voxel_R, 0)], -1)
-        colour = np.zeros((n, 3), np.float32)
-        got = cls >= 0
-        colour[got] = PALETTE[cls[got]] * FACE_SHADE[hits.face_R[got]][:, None]
+        cls = np.where(hits.voxel_R >= 0, occ_flat[np.maximum(hits.voxel_R, 0)], -1).astype(np.int64)
         # road paint and the ground beyond the grid, from the analytic layout at the ray's ground point
-        ground_ray = np.isfinite(self.ground_t) & (~got | (cls == DRIVEABLE))
-        gx, gy = ego_to_global_xy(ego_pose, self.ground_xy_ego[ground_ray, 0], self.ground_xy_ego[ground_ray, 1])
-        mark = layout.marking(gx, gy)
+        ground_ray = np.isfinite(self.ground_t) & ((cls < 0) | (cls == DRIVEABLE))
         idx = np.nonzero(ground_ray)[0]
-        beyond = ~got[idx]
+        gx, gy = ego_to_global_xy(ego_pose, self.ground_xy_ego[idx, 0], self.ground_xy_ego[idx, 1])
+        override = np.full(len(idx), -1, dtype=np.int64)  # palette row to paint instead, -1 none
+        beyond = cls[idx] < 0
         if beyond.any():
-            colour[idx[beyond]] = PALETTE[layout.ground_class(gx[beyond], gy[beyond])]
-        for m, rgb in MARK_COLOURS.items():
-            sel = mark == m
-            colour[idx[sel]] = rgb
-        depth = np.where(got, hits.depth_R, np.where(np.isfinite(self.ground_t), self.ground_t, np.inf))
-        sky = ~got & ~np.isfinite(self.ground_t)
-        fog = (1.0 - np.exp(-np.where(np.isfinite(depth), depth, 0.0) / HAZE_DISTANCE_M))[:, None]
-        colour = colour * (1 - fog) + HAZE[None] * fog
-        colour[sky] = self.sky[sky]
-        rgb = np.clip(colour, 0, 255).astype(np.uint8)
+            override[beyond] = layout.ground_class(gx[beyond], gy[beyond])
+        mark = layout.marking(gx, gy)
+        for m, row in _MARK_ROWS.items():
+            override[mark == m] = row
+        rgb = _compose(cls, hits.face_R, hits.depth_R, self.ground_t, self.sky, idx, override, _COLOURS, FACE_SHADE,
+                       HAZE, HAZE_DISTANCE_M)
         size = self.rig[0].width
         return [rgb[c * self.pixels_per_cam : (c + 1) * self.pixels_per_cam].reshape(size, size, 3) for c in range(len(self.rig))]
+
+
+# palette rows: the classes, then the paint colours
+_COLOURS = np.vstack([PALETTE, np.array(list(MARK_COLOURS.values()), np.float32)]).astype(np.float32)
+_MARK_ROWS = {m: len(PALETTE) + k for k, m in enumerate(MARK_COLOURS)}
+
+
+@numba.njit(cache=True)
+def _compose(cls, face, depth, ground_t, sky, override_idx, override_row, colours, face_shade, haze, haze_dist):
+    """Per ray: class colour x face shading (or an override colour), fogged by distance; sky where
+    nothing is hit and the ray never reaches the ground."""
+    n = cls.shape[0]
+    out = np.empty((n, 3), np.uint8)
+    row = np.full(n, -1, np.int64)
+    for k in range(override_idx.shape[0]):
+        row[override_idx[k]] = override_row[k]
+    for i in range(n):
+        if cls[i] < 0 and not np.isfinite(ground_t[i]):
+            for c in range(3):
+                out[i, c] = np.uint8(min(max(sky[i, c], 0.0), 255.0))
+            continue
+        if row[i] >= 0:
+            shade = 1.0
+            src = row[i]
+        else:
+            shade = face_shade[face[i]]
+            src = cls[i]
+        d = depth[i] if cls[i] >= 0 else ground_t[i]
+        fog = 1.0 - np.exp(-d / haze_dist)
+        for c in range(3):
+            v = colours[src, c] * shade * (1.0 - fog) + haze[c] * fog
+            out[i, c] = np.uint8(min(max(v, 0.0), 255.0))
+    return out

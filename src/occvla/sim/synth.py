@@ -38,6 +38,7 @@ META_FILE = "synth_meta.json"
 JPEG_QUALITY = 90
 ANNOTATION_RANGE_M = 50.0  # nuScenes annotates objects around the ego within about this range
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed member timestamps: npz bytes depend only on content
+NPZ_COMPRESS_LEVEL = 6  # zlib default: ~22 KB a frame (level 1: ~52 KB, level 3: ~37 KB)
 MIN_FRAMES_PER_SCENE = 2
 MAP_PNG_SIZE = 64
 
@@ -91,10 +92,11 @@ def val_scene_indices(cfg: SynthConfig) -> set[int]:
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """A compressed .npz whose bytes depend only on the arrays (numpy's writer stamps the time)."""
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_COMPRESS_LEVEL) as zf:
         for key, arr in arrays.items():
             info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_DATE)
             info.compress_type = zipfile.ZIP_DEFLATED
+            info._compresslevel = NPZ_COMPRESS_LEVEL  # ZipFile.writestr(ZipInfo) ignores the archive's level
             member = io.BytesIO()
             np.lib.format.write_array(member, np.ascontiguousarray(arr), allow_pickle=False)
             zf.writestr(info, member.getvalue())
