@@ -14,8 +14,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from occvla.sim.scenario import frame_boxes, simulate_scene
 from occvla.sim.occupancy import voxelise
+from occvla.sim.scenario import frame_boxes, simulate_scene
 from occvla.sim.sensors import SensorModel
 from occvla.sim.synth import SynthConfig, synthesize
 
