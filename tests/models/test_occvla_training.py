@@ -116,3 +116,17 @@ def test_hf_gradient_checkpointing_dropping_the_cache_is_a_clear_error(setup):
             model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
     finally:
         model.backbone.gradient_checkpointing_disable()
+
+
+def test_text_loss_is_the_hugging_face_causal_lm_loss(setup):
+    config, model, batch = setup
+    with torch.no_grad():
+        ours = model.joint_forward(batch, with_occupancy=False).text_loss
+        hf = model.backbone(
+            input_ids=batch.input_ids_BL,
+            pixel_values=batch.images_BVCHW.flatten(0, 1),
+            attention_mask=batch.attention_mask_BL,
+            token_type_ids=batch.token_type_ids_BL,
+            labels=batch.labels_BL,
+        ).loss
+    torch.testing.assert_close(ours, hf)

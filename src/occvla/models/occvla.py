@@ -153,10 +153,12 @@ class OccVLA(nn.Module):
             handle.remove()
         text_loss = None
         if labels_BL is not None:
-            targets = labels_BL[:, n_img + 1 :]  # the logit at position t predicts token t + 1
-            text_loss = F.cross_entropy(
-                out.logits[:, :-1].float().flatten(0, 1), targets.flatten(), ignore_index=IGNORE_INDEX
+            targets = labels_BL[:, n_img + 1 :].flatten()  # the logit at position t predicts token t + 1
+            summed = F.cross_entropy(
+                out.logits[:, :-1].float().flatten(0, 1), targets, ignore_index=IGNORE_INDEX, reduction="sum"
             )
+            # Mean over labelled tokens; a batch without any gives 0, not NaN, and no host sync.
+            text_loss = summed / (targets != IGNORE_INDEX).sum().clamp(min=1)
         result = JointOutput(out.logits, text_loss, capture.value, out.cache)
         if with_occupancy:
             result.query_hidden_BQD = self.occupancy_from_cache(out.cache, input_ids_BL, attention_mask_BL)
