@@ -146,3 +146,9 @@ def test_without_image_decoding_missing_and_empty_images_are_still_caught(world_
     config = PrepareConfig(verify_images=False)
     with pytest.raises(DataFormatError, match=r"\(CAM_FRONT\) is empty"):
         prepare_split(PrepareSources.synthetic(world_copy), "train", tmp_path / "out", config)
+
+
+def test_a_table_that_is_not_json_is_named(world_copy, tmp_path):
+    (world_copy / TABLES / "visibility.json").write_text("[{not json")
+    with pytest.raises(DataFormatError, match=r"visibility.json: nuScenes table is not valid JSON"):
+        _prepare(world_copy, tmp_path / "out")

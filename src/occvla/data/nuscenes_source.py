@@ -56,6 +56,7 @@ class ObjectBox:
 
 
 def check_tables(dataroot: Path, version: str) -> Path:
+    """Every table file is present (cheap: the tables are parsed once, by the devkit)."""
     table_root = Path(dataroot) / version
     if not table_root.is_dir():
         raise DataFormatError(f"{table_root}: nuScenes version folder is missing (dataroot {dataroot})")
@@ -64,23 +65,30 @@ def check_tables(dataroot: Path, version: str) -> Path:
         raise DataFormatError(
             f"{table_root}: nuScenes dataroot is missing table(s) {', '.join(f'{m}.json' for m in missing)}"
         )
+    return table_root
+
+
+def _find_bad_table(table_root: Path) -> str:
+    """Only after the devkit failed: re-read the tables one by one to name the broken one."""
     for name in NUSCENES_TABLES:
         path = table_root / f"{name}.json"
         try:
             content = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataFormatError(f"{path}: nuScenes table is not valid JSON ({exc})") from exc
+            return f"{path}: nuScenes table is not valid JSON ({exc})"
         if not isinstance(content, list):
-            raise DataFormatError(f"{path}: nuScenes table must be a JSON list of records")
-    return table_root
+            return f"{path}: nuScenes table must be a JSON list of records"
+    return f"{table_root}: the nuScenes tables do not load"
 
 
 def open_nuscenes(dataroot: Path, version: str) -> NuScenes:
-    check_tables(dataroot, version)
+    table_root = check_tables(dataroot, version)
     try:
         return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, AttributeError) as exc:
+        raise DataFormatError(_find_bad_table(table_root)) from exc
     except KeyError as exc:
-        raise DataFormatError(f"{Path(dataroot) / version}: a table record lacks field {exc}") from exc
+        raise DataFormatError(f"{table_root}: a table record lacks field {exc}") from exc
 
 
 def scene_by_name(nusc: NuScenes) -> dict[str, dict]:

@@ -118,15 +118,17 @@ def _check_image(dataroot: Path, camera: nus.CameraInfo, sample_token: str, deco
 
 
 def _agents_in_ego(agents: list[nus.GlobalAgent], ego: nus.EgoPose, radius_m: float) -> tuple[AgentBox, ...]:
+    if not agents:
+        return ()
     rotation = quaternion_to_matrix(ego.rotation_wxyz)
     ego_yaw = yaw_of_matrix(rotation)
-    out = []
-    for agent in agents:
-        x, y, _ = global_to_ego(np.asarray(agent.translation)[None], rotation, np.asarray(ego.translation))[0]
-        if math.hypot(x, y) <= radius_m:
-            out.append(AgentBox(agent.instance_token, agent.detection_name, (float(x), float(y)),
-                                wrap_angle(agent.yaw - ego_yaw), agent.length_width))
-    return tuple(out)
+    centers_N3 = global_to_ego(np.asarray([a.translation for a in agents]), rotation, np.asarray(ego.translation))
+    return tuple(
+        AgentBox(agent.instance_token, agent.detection_name, (float(x), float(y)),
+                 wrap_angle(agent.yaw - ego_yaw), agent.length_width)
+        for agent, (x, y, _) in zip(agents, centers_N3, strict=True)
+        if math.hypot(x, y) <= radius_m
+    )
 
 
 class _Preparer:
@@ -147,7 +149,7 @@ class _Preparer:
         if self.sources.qa_root is None:
             return grouped
         path = qa_path(self.sources.qa_root, self.split)
-        known = self.nusc._token2ind["sample"]
+        known = {sample["token"] for sample in self.nusc.sample}
         for i, pair in enumerate(load_qa(path)):
             if pair.sample_token not in known:
                 self.fail_or_skip(BadFrameError(
