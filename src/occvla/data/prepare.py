@@ -29,6 +29,7 @@ from occvla.data.cot import DESCRIPTION_PROMPT, CoTConfig, build_cot, cot_prompt
 from occvla.data.errors import BadFrameError, DataFormatError
 from occvla.data.geometry import global_to_ego, quaternion_to_matrix, wrap_angle, yaw_of_matrix
 from occvla.data.labeller import LabellerConfig, label_future_meta_action, label_past_meta_action
+from occvla.data.meta_action import MetaAction
 from occvla.data.nuscenes_qa import QAPair, load_qa, qa_path
 from occvla.data.occ3d import label_path, load_occ3d_label, load_scene_split
 from occvla.data.records import (
@@ -131,6 +132,30 @@ def _agents_in_ego(agents: list[nus.GlobalAgent], ego: nus.EgoPose, radius_m: fl
     )
 
 
+@dataclass(frozen=True)
+class _Written:
+    """What the index, the summary and the tokenizer need of a written record (the records
+    themselves are not kept: a real split's objects and future boxes would fill memory)."""
+
+    sample_token: str
+    scene_name: str
+    meta_action: MetaAction
+    past_meta_action: MetaAction
+    qa_kinds: tuple[str, ...]  # "<template_type>/h<num_hop>" per question
+    partial_future: bool
+
+    @classmethod
+    def of(cls, record: FrameRecord) -> _Written:
+        return cls(record.sample_token, record.scene_name, record.meta_action, record.past_meta_action,
+                   tuple(f"{q.template_type}/h{q.num_hop}" for q in record.qa), not all(record.future_valid))
+
+
+def record_texts(record: FrameRecord) -> list[str]:
+    """Every text of a record the tokenizer must cover."""
+    texts = [record.cot.prompt, record.cot.target, record.description.prompt, record.description.target]
+    return texts + [t for q in record.qa for t in (q.question, q.answer)]
+
+
 class _Preparer:
     def __init__(self, sources: PrepareSources, split: str, config: PrepareConfig):
         self.sources, self.split, self.config = sources, split, config
@@ -208,12 +233,13 @@ class _Preparer:
             future_agents=tuple(future_agents),
         )
 
-    def run(self, out_tmp: Path, progress: bool) -> tuple[list[FrameRecord], dict]:
+    def run(self, out_tmp: Path, progress: bool) -> tuple[list[_Written], set[str], dict]:
         scene_names = load_scene_split(self.sources.occ3d_root, self.split)
         scenes = nus.scene_by_name(self.nusc)
         qa = self.qa_by_sample()
         needed = HISTORY_STEPS + 1 + self.config.min_future_steps
-        records: list[FrameRecord] = []
+        written: list[_Written] = []
+        texts: set[str] = set()
         for name in tqdm(scene_names, desc=f"prepare {self.split}", disable=not progress, unit="scene"):
             scene = scenes.get(name)
             if scene is None:
@@ -233,17 +259,21 @@ class _Preparer:
             self.counts["frames_trimmed_at_scene_ends"] += len(samples) - len(frames)
             agents_cache: dict = {}
             for index in frames:
+                token = samples[index]["token"]
                 try:
-                    record = self.frame_record(scene, samples, poses, index, qa.pop(samples[index]["token"], []), agents_cache)
+                    record = self.frame_record(scene, samples, poses, index, qa.get(token, []), agents_cache)
                 except BadFrameError as error:
                     self.fail_or_skip(error)
                     continue
+                qa.pop(token, None)
                 write_record(out_tmp, record)
-                records.append(record)
+                written.append(_Written.of(record))
+                texts.update(record_texts(record))
+        # Questions of trimmed or skipped frames, and of samples outside this split's scenes.
         self.counts["qa_dropped_outside_prepared_frames"] = sum(len(v) for v in qa.values())
-        return records, self.summary(records)
+        return written, texts, self.summary(written)
 
-    def summary(self, records: list[FrameRecord]) -> dict:
+    def summary(self, records: list[_Written]) -> dict:
         def dist(values) -> dict:
             return dict(sorted(Counter(values).items()))
 
@@ -252,15 +282,15 @@ class _Preparer:
             "nuscenes_version": self.sources.nuscenes_version,
             "num_scenes": self.counts["scenes"],
             "num_frames": len(records),
-            "num_qa": sum(len(r.qa) for r in records),
+            "num_qa": sum(len(r.qa_kinds) for r in records),
             "frames_trimmed_at_scene_ends": self.counts["frames_trimmed_at_scene_ends"],
             "qa_dropped_outside_prepared_frames": self.counts["qa_dropped_outside_prepared_frames"],
             "meta_velocity": dist(r.meta_action.velocity.name for r in records),
             "meta_direction": dist(r.meta_action.direction.name for r in records),
             "meta_action": dist(r.meta_action.to_text() for r in records),
             "past_meta_action": dist(r.past_meta_action.to_text() for r in records),
-            "qa_template_types": dist(f"{q.template_type}/h{q.num_hop}" for r in records for q in r.qa),
-            "frames_with_partial_future": sum(not all(r.future_valid) for r in records),
+            "qa_template_types": dist(kind for r in records for kind in r.qa_kinds),
+            "frames_with_partial_future": sum(r.partial_future for r in records),
             "num_skipped": len(self.skipped),
             "skipped": self.skipped,
         }
@@ -292,14 +322,6 @@ def _lanes_in_ego(lanes: list[dict] | None, ego: nus.EgoPose) -> list[dict] | No
     return moved
 
 
-def corpus_texts(records: list[FrameRecord]) -> list[str]:
-    texts = []
-    for r in records:
-        texts += [r.cot.prompt, r.cot.target, r.description.prompt, r.description.target]
-        texts += [t for q in r.qa for t in (q.question, q.answer)]
-    return texts
-
-
 def prepare_split(
     sources: PrepareSources,
     split: str,
@@ -322,11 +344,11 @@ def prepare_split(
     (tmp / FRAMES_DIRNAME).mkdir(parents=True)
     try:
         preparer = _Preparer(sources, split, config)
-        records, summary = preparer.run(tmp, progress)
+        records, texts, summary = preparer.run(tmp, progress)
         if not records:
             raise DataFormatError(f"{sources.nuscenes_dataroot}: split {split!r} produced no frames ({summary['skipped'][:3]})")
         tokenizer = (load_tokenizer(tokenizer_from) if tokenizer_from is not None
-                     else build_tiny_tokenizer(corpus_texts(records), config.tokenizer_vocab_size))
+                     else build_tiny_tokenizer(sorted(texts), config.tokenizer_vocab_size))
         tokenizer.save_pretrained(str(tmp / TOKENIZER_DIRNAME))
         index = SplitIndex(
             format_version=SPLIT_FORMAT_VERSION,
@@ -334,7 +356,7 @@ def prepare_split(
             nuscenes_version=sources.nuscenes_version,
             nuscenes_dataroot=str(Path(sources.nuscenes_dataroot).resolve()),
             occ3d_root=str(Path(sources.occ3d_root).resolve()),
-            entries=tuple(IndexEntry(r.sample_token, r.scene_name, len(r.qa)) for r in records),
+            entries=tuple(IndexEntry(r.sample_token, r.scene_name, len(r.qa_kinds)) for r in records),
         )
         write_index(tmp, index)
         write_json(tmp / SUMMARY_FILENAME, summary)  # last: marks the split complete
