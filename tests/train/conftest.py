@@ -53,3 +53,24 @@ def write_occ3d_root(root: Path, train_frames: int, val_frames: int, frames_per_
 @pytest.fixture(scope="session")
 def occ3d_root(tmp_path_factory) -> Path:
     return write_occ3d_root(tmp_path_factory.mktemp("occ3d"), train_frames=8, val_frames=2)
+
+
+# --- A prepared micro world for the OccVLA stages (written by the project's own synth + prepare) ---
+# 2 scenes x 13 key frames: after the 4-frame history and 6-frame future window each scene keeps
+# 3 frames; the synthetic world puts one scene in train and one in val.
+MICRO_SCENES, MICRO_FRAMES, MICRO_IMAGE_PX = 2, 13, 112
+
+
+@pytest.fixture(scope="session")
+def micro_data(tmp_path_factory) -> dict[str, Path]:
+    """{"world": synth output, "prepared": dir with train/ and val/ splits, "occ3d": its Occ3D root}."""
+    from occvla.cli import main
+
+    root = tmp_path_factory.mktemp("micro")
+    world, prepared = root / "world", root / "prepared"
+    assert main(["synth", "--out", str(world), "--scenes", str(MICRO_SCENES), "--frames", str(MICRO_FRAMES),
+                 "--image-size", str(MICRO_IMAGE_PX), "--seed", "0", "--workers", "1"]) == 0
+    assert main(["prepare", "--synthetic", str(world), "--split", "train", "--out", str(prepared / "train")]) == 0
+    assert main(["prepare", "--synthetic", str(world), "--split", "val", "--out", str(prepared / "val"),
+                 "--tokenizer-from", str(prepared / "train" / "tokenizer")]) == 0
+    return {"world": world, "prepared": prepared, "occ3d": world / "occ3d"}

@@ -1,4 +1,5 @@
-"""The training loop on the VQ-VAE stage: one process vs DDP vs FSDP2, SIGKILL + resume, failures.
+"""The training loop on the VQ-VAE stage: one process vs DDP, SIGKILL + resume, failures (FSDP2 is
+tested on the tiny OccVLA, test_occvla_stages.py).
 
 Data: a small Occ3D root built from the real Occ3D-nuScenes sample label (see conftest.py for the
 source and licence). Every compared run uses one CPU thread per process (see runs.py).
@@ -64,15 +65,6 @@ def test_two_process_ddp_gives_the_single_process_losses_and_weights(reference_r
     assert ref.keys() == ddp.keys()
     assert max(abs(ref[s] - ddp[s]) for s in ref) <= 1e-6
     assert max_abs_diff(final_weights(ref_out), final_weights(tmp_path)) <= 1e-6
-
-
-def test_fsdp2_two_processes_match_one_process_and_ddp(reference_run, occ3d_root, tmp_path):
-    ref_out, _ = reference_run
-    overrides = [*COMMON, f"checkpoint_every={STEPS}", "parallel.strategy=fsdp2"]
-    run_cli(cli_args("tiny", "vqvae", occ3d_root, tmp_path, overrides), nproc=2)
-    ref, fsdp = train_losses(ref_out), train_losses(tmp_path)
-    assert max(abs(ref[s] - fsdp[s]) for s in ref) <= 1e-5
-    assert max_abs_diff(final_weights(ref_out), final_weights(tmp_path)) <= 1e-5
 
 
 _KILL_WHILE_SAVING_STEP_4 = textwrap.dedent("""

@@ -117,7 +117,7 @@ class TrainConfig:
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
     log_every: int = 1
     val_every: int = 0  # 0: validate only at the end
-    val_batches: int = 2  # micro-batches per validation pass (per process)
+    val_batches: int = 2  # micro-batches per validation pass (per process); 0 turns validation off
     checkpoint_every: int = 50
     keep_last: int = 3
     num_workers: int = 0  # DataLoader worker processes
@@ -138,10 +138,10 @@ class TrainConfig:
             raise ValueError(f"{owner}.stage must be a Stage, got {self.stage!r}")
         if self.model_preset not in MODEL_PRESETS:
             raise ValueError(f"{owner}.model_preset must be one of {', '.join(MODEL_PRESETS)}, got {self.model_preset!r}")
-        for name in ("global_batch_size", "micro_batch_size", "max_steps", "log_every", "val_batches",
+        for name in ("global_batch_size", "micro_batch_size", "max_steps", "log_every",
                      "checkpoint_every", "keep_last", "plan_cache_batch_size"):
             _positive_int(owner, name, getattr(self, name))
-        for name in ("seed", "val_every", "num_workers"):
+        for name in ("seed", "val_every", "val_batches", "num_workers"):
             _non_negative_int(owner, name, getattr(self, name))
         if self.global_batch_size % self.micro_batch_size:
             raise ValueError(

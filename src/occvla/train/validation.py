@@ -34,7 +34,7 @@ def run_validation(
     batches: int,
     autocast: torch.autocast | None,
 ) -> dict[str, float]:
-    if task.val_dataset is None or len(task.val_dataset) == 0:
+    if task.val_dataset is None or len(task.val_dataset) == 0 or batches == 0:
         return {}
     loader = DataLoader(
         task.val_dataset,

@@ -1,0 +1,157 @@
+"""Stages 1-3 of the tiny OccVLA on a prepared synthetic micro world (made by `occvla synth` and
+`occvla prepare` in the fixture): losses fall, the stage-2 decoder stays put while the projector and
+queries learn through it, stage 3 plans from cached predicted meta actions, FSDP2 matches one process.
+
+Every stage overfits one fixed global batch (the whole CoT split: global batch = number of frames),
+so "the loss falls" is a property of the optimisation, not of which frames a step drew.
+"""
+
+import functools
+import json
+
+import pytest
+import torch
+
+from occvla.data.dataset import DrivingDataset
+from occvla.models.stage import Stage
+from occvla.train import plan_cache
+from occvla.train.checkpoint import load_model_weights
+from occvla.train.loop import train
+from occvla.train.occvla_task import build_model, build_occvla_task, locate_splits
+from occvla.train.stages import build_task, resolve_config
+
+from .runs import cli_args, max_abs_diff, one_thread, run_cli, train_losses
+
+# Frames in the micro train split (3) -> global batch 3, one sample per forward.
+OVERFIT = ["global_batch_size=3", "micro_batch_size=1", "optim.warmup_steps=1", "val_batches=1",
+           "text_tasks=[cot]", "checkpoint_every=100"]
+
+
+def _run(stage: str, data, out, overrides: list[str]):
+    config = resolve_config("tiny", Stage.parse(stage), [*OVERFIT, *overrides])
+    with one_thread():
+        return train(config, functools.partial(build_task, data=data), out, progress=False), config
+
+
+@pytest.fixture(scope="module")
+def staged_runs(micro_data, tmp_path_factory):
+    """vqvae (1 step, for a decoder checkpoint) -> stage 1 -> stage 2 -> stage 3, each a real run."""
+    root = tmp_path_factory.mktemp("stages")
+    data = micro_data["prepared"]
+    runs = {}
+    runs["vqvae"], _ = _run("vqvae", micro_data["occ3d"], root / "vqvae",
+                            ["max_steps=1", "global_batch_size=1", "text_tasks=[]", "val_batches=0"])
+    runs["1"], _ = _run("1", data, root / "s1", ["max_steps=4", "optim.lr=2e-3"])
+    runs["2"], _ = _run("2", data, root / "s2", ["max_steps=4", "optim.lr=1e-3",
+                                                   f"init_from={root / 's1'}", f"vqvae_from={root / 'vqvae'}"])
+    runs["3"], _ = _run("3", data, root / "s3", ["max_steps=4", "optim.lr=1e-3", f"init_from={root / 's2'}"])
+    return root, runs
+
+
+def test_split_sizes_are_what_the_overfit_batches_assume(micro_data):
+    train_dir, val_dir = locate_splits(micro_data["prepared"])
+    assert val_dir is not None
+    from occvla.data.records import read_index
+
+    assert len(read_index(train_dir).entries) == 3
+
+
+@pytest.mark.parametrize("stage", ["1", "2", "3"])
+def test_each_stage_loss_falls(staged_runs, stage):
+    root, runs = staged_runs
+    losses = runs[stage].train_losses
+    assert sorted(losses) == [1, 2, 3, 4]
+    # Same batch every step: each step lowers the loss, and by a clear margin overall.
+    assert all(losses[s + 1] < losses[s] for s in (1, 2, 3)), losses
+    assert losses[4] < 0.98 * losses[1], losses
+    assert "meta_velocity_acc_pct" in runs[stage].validation  # predict() ran in the validation pass
+
+
+def test_stage_2_keeps_the_vqvae_decoder_and_trains_the_projector_and_queries_through_it(staged_runs):
+    root, _ = staged_runs
+    vqvae, before, after = (load_model_weights(root / name) for name in ("vqvae", "s1", "s2"))
+    decoder = [k for k in after if k.startswith("occ_head.decoder.")]
+    assert decoder and all(torch.equal(after[k], vqvae[k.removeprefix("occ_head.")]) for k in decoder)
+    # The projector and the queries sit *before* the decoder and get no text gradient: they can only
+    # have moved through gradient that flowed back through the (frozen-in-place) decoder.
+    for prefix in ("occ_head.projector.", "stream.queries_QD", "adapters."):
+        keys = [k for k in after if k.startswith(prefix)]
+        assert keys and any(not torch.equal(after[k], before[k]) for k in keys), prefix
+    # The Gemma2 base weights are frozen in every stage.
+    base = [k for k in after if k.startswith("backbone.model.language_model.layers.")]
+    assert base and all(torch.equal(after[k], before[k]) for k in base)
+    # The validation pass decoded occupancy and scored it with the Occ3D metric.
+    assert "occ_miou_pct" in staged_runs[1]["2"].validation
+
+
+def test_stage_3_trains_on_the_cached_predicted_meta_actions(staged_runs, micro_data, tmp_path):
+    root, runs = staged_runs
+    cache = json.loads((root / "s3" / plan_cache.PLAN_CACHE_FILE).read_text())
+    # 1) The cache holds what the stage-2 model predicts for every training frame.
+    config = resolve_config("tiny", Stage.PLANNING_HEAD, [*OVERFIT, f"init_from={root / 's2'}"])
+    task = build_occvla_task(config, None, micro_data["prepared"])
+    dataset: DrivingDataset = task.train_dataset
+    batch = task.collate([dataset[i] for i in range(len(dataset))])
+    with torch.no_grad(), one_thread():
+        predicted = task.model.eval().predict(batch)
+    for token, action in zip(batch.sample_tokens, predicted.meta_actions, strict=True):
+        assert cache["entries"][token][:2] == [int(action.velocity), int(action.direction)]
+    # 2) What the loss sees is the cache, not the labels: give the run a cache (same source weights)
+    #    whose actions differ from every label, and record the batches the loss receives.
+    labels = {t: (int(v), int(d)) for t, v, d in zip(batch.sample_tokens, batch.meta_velocity_B, batch.meta_direction_B, strict=True)}
+    edited = {t: [(v + 1) % 3, (d + 2) % 6, True] for t, (v, d) in labels.items()}
+    out = tmp_path / "s3"
+    out.mkdir()
+    (out / plan_cache.PLAN_CACHE_FILE).write_text(json.dumps({**cache, "entries": edited}))
+    seen = {}
+
+    def recording_builder(cfg, info):
+        built = build_occvla_task(cfg, info, micro_data["prepared"])
+        real = built.loss_fn
+
+        def loss_fn(model, b):
+            if model.training:
+                for t, v, d in zip(b.sample_tokens, b.meta_velocity_B.tolist(), b.meta_direction_B.tolist(), strict=True):
+                    seen[t] = [v, d]
+            return real(model, b)
+
+        built.loss_fn = loss_fn
+        return built
+
+    with one_thread():
+        train(resolve_config("tiny", Stage.PLANNING_HEAD, [*OVERFIT, "max_steps=1", "val_batches=0",
+                                                             f"init_from={root / 's2'}"]),
+              recording_builder, out, progress=False)
+    assert seen == {t: e[:2] for t, e in edited.items()}
+    assert all(seen[t] != list(labels[t]) for t in labels)
+
+
+def test_fsdp2_two_processes_train_the_tiny_preset_like_one_process(staged_runs, micro_data, tmp_path):
+    """FSDP2 (per-part units, sharded over 2 gloo processes) against one process with the same global
+    batch. One process equals 2-process DDP bit for bit (test_vqvae_training.py), so this is also
+    FSDP2 == DDP (measured: 0.0 between them here too). FSDP2's reduce-scatter is not bit-identical to
+    an all-reduce; Adam turns such rounding-level gradient differences into weight differences of up to
+    ~lr * 1e-2 where a gradient is near zero (the zero-initialised adapter up-projections: measured
+    1.35e-6 at lr 1e-4), hence the small lr and the 1e-5 bound on weights."""
+    root, _ = staged_runs
+    overrides = ["global_batch_size=2", "micro_batch_size=1", "optim.warmup_steps=1", "val_batches=0",
+                 "text_tasks=[cot]", "max_steps=2", "checkpoint_every=2", "optim.lr=1e-4",
+                 f"init_from={root / 's1'}", f"vqvae_from={root / 'vqvae'}"]
+    config = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, overrides)
+    with one_thread():
+        train(config, functools.partial(build_task, data=micro_data["prepared"]), tmp_path / "single", progress=False)
+    run_cli(cli_args("tiny", "2", micro_data["prepared"], tmp_path / "fsdp", [*overrides, "parallel.strategy=fsdp2"]), nproc=2)
+    ref, fsdp = train_losses(tmp_path / "single"), train_losses(tmp_path / "fsdp")
+    assert ref.keys() == fsdp.keys() == {1, 2}
+    assert max(abs(ref[s] - fsdp[s]) for s in ref) <= 1e-6
+    assert max_abs_diff(load_model_weights(tmp_path / "single"), load_model_weights(tmp_path / "fsdp")) <= 1e-5
+
+
+def test_build_model_refuses_a_vqvae_checkpoint_that_is_not_one(staged_runs, micro_data):
+    root, _ = staged_runs
+    config = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, [f"vqvae_from={root / 's1'}"])
+    from occvla.data.tokenizer import load_tokenizer
+
+    tokenizer = load_tokenizer(micro_data["prepared"] / "train" / "tokenizer")
+    with pytest.raises(Exception, match="VQ-VAE decoder|decoder"):
+        build_model(config, tokenizer)
