@@ -1,4 +1,5 @@
 import math
+from pathlib import Path
 
 import pytest
 
@@ -82,3 +83,19 @@ def test_resolve_config_applies_overrides_and_checks_the_stage(tmp_path):
     unknown.write_text("stage: vqvae\noptim: {learning_rate: 1}\n")
     with pytest.raises(ValueError, match="unknown OptimConfig field"):
         resolve_config(str(unknown), None)
+
+
+CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.name for p in CONFIGS])
+def test_every_shipped_yaml_config_loads_and_names_its_stage(path):
+    config = resolve_config(str(path), None)
+    stage_tag = path.stem.rsplit("_", 1)[1]
+    assert stage_tag == ("vqvae" if config.stage is Stage.VQVAE else f"stage{config.stage.value}")
+    assert config.model_preset in path.stem
+
+
+def test_the_shipped_configs_cover_every_stage_for_tiny_and_the_paper_preset():
+    assert {p.name for p in CONFIGS} >= {f"{preset}_{s}.yaml" for preset in ("tiny", "paligemma2-3b-224")
+                                         for s in ("vqvae", "stage1", "stage2", "stage3")}

@@ -1,0 +1,39 @@
+# Stage 3: planning head on cached predicted meta actions; set init_from (stage-2 run).
+# Written from occvla.train.stages.named_config('tiny', Stage.PLANNING_HEAD); every field is a
+# TrainConfig field (occvla/train/config.py). Run: occvla train --config configs/tiny_stage3.yaml --data DIR --out runs/tiny_stage3
+stage: '3'
+model_preset: tiny
+global_batch_size: 8
+micro_batch_size: 2
+max_steps: 200
+seed: 0
+optim:
+  lr: 0.001
+  weight_decay: 0.01
+  betas:
+  - 0.9
+  - 0.999
+  eps: 1.0e-08
+  grad_clip_norm: 1.0
+  warmup_steps: 10
+  min_lr_ratio: 0.1
+  group_lr_scale: []
+parallel:
+  strategy: ddp
+  bf16_autocast: true
+  activation_checkpointing: true
+  find_unused_parameters: false
+log_every: 1
+val_every: 50
+val_batches: 2
+checkpoint_every: 50
+keep_last: 3
+num_workers: 0
+occ_mask: camera
+backbone_dir: null
+init_from: runs/tiny_stage2
+vqvae_from: null
+meta_action_source: predicted
+plan_cache_batch_size: 4
+text_tasks: []
+max_text_length: null
