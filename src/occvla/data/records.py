@@ -23,7 +23,7 @@ from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
 from occvla.data.nuscenes_qa import QAPair
 from occvla.data.nuscenes_source import CameraInfo, ObjectBox
 
-SPLIT_FORMAT_VERSION = 1
+SPLIT_FORMAT_VERSION = 2  # 2: compact future_agents
 INDEX_FILENAME = "index.json"
 SUMMARY_FILENAME = "summary.json"
 FRAMES_DIRNAME = "frames"
@@ -103,8 +103,38 @@ def _plain(value):
     return value
 
 
+def _future_agents_json(steps: tuple[tuple[AgentBox, ...], ...]) -> dict:
+    """Compact form: one row per agent ([instance_token, detection_name, length, width]) and per
+    step [[agent row, x, y, yaw], ...], since an agent's identity and size repeat at every step
+    (the plain form made this field two thirds of a record)."""
+    rows: dict[str, int] = {}
+    agents = []
+    for step in steps:
+        for box in step:
+            if box.instance_token not in rows:
+                rows[box.instance_token] = len(agents)
+                agents.append([box.instance_token, box.detection_name, *box.length_width])
+    return {
+        "agents": agents,
+        "steps": [[[rows[b.instance_token], *b.center_xy, b.yaw] for b in step] for step in steps],
+    }
+
+
+def _future_agents_from_json(content: dict) -> tuple[tuple[AgentBox, ...], ...]:
+    agents = content["agents"]
+    return tuple(
+        tuple(
+            AgentBox(agents[row][0], agents[row][1], (x, y), yaw, (agents[row][2], agents[row][3]))
+            for row, x, y, yaw in step
+        )
+        for step in content["steps"]
+    )
+
+
 def record_to_json(record: FrameRecord) -> dict:
-    return _plain(record)
+    content = _plain(record)
+    content["future_agents"] = _future_agents_json(record.future_agents)
+    return content
 
 
 def write_json(path: Path, content) -> None:
@@ -167,14 +197,7 @@ def record_from_json(content: dict, where: str) -> FrameRecord:
             )
             for o in content["objects"]
         )
-        future_agents = tuple(
-            tuple(
-                AgentBox(a["instance_token"], a["detection_name"], tuple(a["center_xy"]), a["yaw"],
-                         tuple(a["length_width"]))
-                for a in step
-            )
-            for step in content["future_agents"]
-        )
+        future_agents = _future_agents_from_json(content["future_agents"])
         record = FrameRecord(
             sample_token=content["sample_token"],
             scene_name=content["scene_name"],
@@ -197,7 +220,7 @@ def record_from_json(content: dict, where: str) -> FrameRecord:
         )
     except KeyError as exc:
         raise DataFormatError(f"{where}: frame record lacks field {exc}") from exc
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, IndexError) as exc:
         if isinstance(exc, DataFormatError):
             raise
         raise DataFormatError(f"{where}: malformed frame record ({exc})") from exc
