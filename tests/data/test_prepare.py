@@ -14,7 +14,7 @@ from occvla.constants import CAMERA_NAMES, FUTURE_STEPS, HISTORY_STEPS
 from occvla.data import records as records_module
 from occvla.data.cot import parse_cot
 from occvla.data.labeller import LabellerConfig, label_future_meta_action
-from occvla.data.prepare import PrepareSources, prepare_split
+from occvla.data.prepare import PrepareConfig, PrepareSources, prepare_split
 from occvla.data.records import frame_path, read_index, read_record, write_record
 
 
@@ -115,6 +115,17 @@ def test_same_world_prepares_to_byte_identical_splits(micro_world, micro_splits,
             assert (first / name).read_bytes() == (again / name).read_bytes(), name
 
 
+def test_worker_processes_write_the_same_split(micro_world, micro_splits, tmp_path):
+    parallel = tmp_path / "train"
+    prepare_split(PrepareSources.synthetic(micro_world), "train", parallel, PrepareConfig(workers=2))
+    first = micro_splits["train"]
+    names = sorted(p.relative_to(first) for p in first.rglob("*") if p.is_file())
+    assert names == sorted(p.relative_to(parallel) for p in parallel.rglob("*") if p.is_file())
+    for name in names:
+        if name.parts[0] != "index.json":
+            assert (first / name).read_bytes() == (parallel / name).read_bytes(), name
+
+
 def test_failed_or_interrupted_prepare_leaves_nothing_that_looks_complete(micro_world, tmp_path, monkeypatch):
     calls = {"n": 0}
     real_write = records_module.write_record
@@ -125,7 +136,7 @@ def test_failed_or_interrupted_prepare_leaves_nothing_that_looks_complete(micro_
             raise KeyboardInterrupt
         real_write(split_dir, record)
 
-    monkeypatch.setattr("occvla.data.prepare.write_record", interrupt_after_one)
+    monkeypatch.setattr("occvla.data.prepare_scene.write_record", interrupt_after_one)
     out = tmp_path / "prep"
     with pytest.raises(KeyboardInterrupt):
         prepare_split(PrepareSources.synthetic(micro_world), "train", out)

@@ -42,8 +42,8 @@ def _key_data(world, sample_token, channel):
                 and channel_of[d["calibrated_sensor_token"]] == channel)
 
 
-def _prepare(world, out, skip_bad=False):
-    return prepare_split(PrepareSources.synthetic(world), "train", out, PrepareConfig(skip_bad=skip_bad))
+def _prepare(world, out, skip_bad=False, workers=1):
+    return prepare_split(PrepareSources.synthetic(world), "train", out, PrepareConfig(skip_bad=skip_bad, workers=workers))
 
 
 def _expect_error_then_skip(world, tmp_path, message, key):
@@ -127,6 +127,10 @@ def test_scene_too_short_for_the_window(world_copy, tmp_path):
     _write_table(world_copy, "sample", samples)
     with pytest.raises(DataFormatError, match=f"scene:{scene}: scene has 8 key frames, .* needs 11"):
         _prepare(world_copy, tmp_path / "strict")
+    # The same error crosses back from a worker process intact.
+    with pytest.raises(DataFormatError, match=f"scene:{scene}: scene has 8 key frames, .* needs 11"):
+        _prepare(world_copy, tmp_path / "strict", workers=2)
+    assert not (tmp_path / "strict").exists()
     summary = _prepare(world_copy, tmp_path / "lenient", skip_bad=True)
     assert [s["key"] for s in summary["skipped"]] == [f"scene:{scene}"]
 

@@ -18,3 +18,7 @@ class BadFrameError(DataFormatError):
         super().__init__(f"{key}: {reason}")
         self.key = key
         self.reason = reason
+
+    def __reduce__(self):
+        # Rebuilt from (key, reason) when it crosses a process boundary (prepare's worker pool).
+        return (type(self), (self.key, self.reason))

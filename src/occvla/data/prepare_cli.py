@@ -29,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-bad", action="store_true", help="skip bad frames and list them in summary.json")
     parser.add_argument("--no-verify-images", action="store_true", help="do not decode every image once")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    parser.add_argument("--workers", type=int, default=1, help="processes preparing scenes; the output does not depend on it")
 
 
 def _sources(args: argparse.Namespace) -> PrepareSources:
@@ -45,7 +46,7 @@ def _sources(args: argparse.Namespace) -> PrepareSources:
 def run(args: argparse.Namespace) -> int:
     try:
         sources = _sources(args)
-        config = PrepareConfig(skip_bad=args.skip_bad, verify_images=not args.no_verify_images)
+        config = PrepareConfig(skip_bad=args.skip_bad, verify_images=not args.no_verify_images, workers=args.workers)
         summary = prepare_split(sources, args.split, args.out, config, tokenizer_from=args.tokenizer_from,
                                 overwrite=args.overwrite, progress=True)
     except (DataFormatError, ValueError, FileExistsError) as exc:

@@ -1,0 +1,61 @@
+"""What `prepare` reads (PrepareSources) and how (PrepareConfig)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from occvla.constants import FUTURE_STEPS
+from occvla.data.cot import CoTConfig
+from occvla.data.errors import DataFormatError
+from occvla.data.labeller import LabellerConfig
+from occvla.data.tokenizer import DEFAULT_TINY_VOCAB_SIZE
+
+SPLITS = ("train", "val")
+
+
+@dataclass(frozen=True)
+class PrepareSources:
+    nuscenes_dataroot: Path
+    nuscenes_version: str
+    occ3d_root: Path
+    qa_root: Path | None = None  # None: no QA pairs
+    lanes_path: Path | None = None  # synthetic lane "map" (synth_lanes.json), used by the labeller
+
+    @classmethod
+    def synthetic(cls, root: Path) -> PrepareSources:
+        """The layout `occvla synth --out ROOT` writes."""
+        root = Path(root)
+        if not (root / "synth_meta.json").is_file():
+            raise DataFormatError(f"{root}: not a complete synthetic world (no synth_meta.json)")
+        versions = sorted(p.name for p in (root / "nuscenes").glob("v1.0-*") if p.is_dir())
+        if len(versions) != 1:
+            raise DataFormatError(f"{root / 'nuscenes'}: expected one v1.0-* table folder, found {versions}")
+        lanes = root / "synth_lanes.json"
+        return cls(root / "nuscenes", versions[0], root / "occ3d", root / "nuscenes_qa",
+                   lanes if lanes.is_file() else None)
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    min_future_steps: int = FUTURE_STEPS  # frames with fewer future key frames are trimmed
+    future_agent_radius_m: float = 60.0  # future agent boxes kept for collision checks (3 s at 20 m/s)
+    # Decode every camera image once (catches truncated files; ~60 ms a frame at nuScenes' 1600 x 900).
+    # False: only check that each file exists and is not empty.
+    verify_images: bool = True
+    tokenizer_vocab_size: int = DEFAULT_TINY_VOCAB_SIZE
+    skip_bad: bool = False
+    # Processes preparing scenes in parallel (fork); the output does not depend on it.
+    workers: int = 1
+    cot: CoTConfig = field(default_factory=CoTConfig)
+    labeller: LabellerConfig = field(default_factory=LabellerConfig)
+
+    def __post_init__(self):
+        if not (isinstance(self.min_future_steps, int) and 1 <= self.min_future_steps <= FUTURE_STEPS):
+            raise ValueError(f"PrepareConfig.min_future_steps must be an int in [1, {FUTURE_STEPS}], "
+                             f"got {self.min_future_steps!r}")
+        if not (math.isfinite(self.future_agent_radius_m) and self.future_agent_radius_m > 0):
+            raise ValueError(f"PrepareConfig.future_agent_radius_m must be positive, got {self.future_agent_radius_m!r}")
+        if not (isinstance(self.workers, int) and self.workers >= 1):
+            raise ValueError(f"PrepareConfig.workers must be an int >= 1, got {self.workers!r}")

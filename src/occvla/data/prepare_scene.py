@@ -1,0 +1,238 @@
+"""One scene of `prepare`: its key frames checked and turned into records (see prepare.py).
+
+Shape legend: T time steps, N agents.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from occvla.constants import FUTURE_STEPS, HISTORY_STEPS
+from occvla.data import nuscenes_source as nus
+from occvla.data.cot import DESCRIPTION_PROMPT, build_cot, cot_prompt, format_cot, format_scene
+from occvla.data.errors import BadFrameError, DataFormatError
+from occvla.data.geometry import global_to_ego, quaternion_to_matrix, wrap_angle, yaw_of_matrix
+from occvla.data.labeller import label_future_meta_action, label_past_meta_action
+from occvla.data.meta_action import MetaAction
+from occvla.data.nuscenes_qa import QAPair, load_qa, qa_path
+from occvla.data.occ3d import label_path, load_occ3d_label
+from occvla.data.prepare_config import PrepareConfig, PrepareSources
+from occvla.data.records import AgentBox, FrameRecord, TextPair, write_record
+from occvla.data.trajectory import ego_window, frames_with_window
+
+
+def _check_image(dataroot: Path, camera: nus.CameraInfo, sample_token: str, decode: bool) -> None:
+    path = dataroot / camera.path
+    if not path.is_file():
+        raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) is missing")
+    if not decode:
+        if path.stat().st_size == 0:
+            raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) is empty")
+        return
+    try:
+        with Image.open(path) as image:
+            image.load()  # a full decode: truncated JPEGs only fail here
+            size = image.size
+    except OSError as exc:
+        raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) is unreadable: {exc}") from exc
+    if size != (camera.width, camera.height):
+        raise BadFrameError(
+            sample_token, f"camera image {path} is {size[0]}x{size[1]}, sample_data says {camera.width}x{camera.height}"
+        )
+
+
+def _agents_in_ego(agents: list[nus.GlobalAgent], ego: nus.EgoPose, radius_m: float) -> tuple[AgentBox, ...]:
+    if not agents:
+        return ()
+    rotation = quaternion_to_matrix(ego.rotation_wxyz)
+    ego_yaw = yaw_of_matrix(rotation)
+    centers_N3 = global_to_ego(np.asarray([a.translation for a in agents]), rotation, np.asarray(ego.translation))
+    return tuple(
+        AgentBox(agent.instance_token, agent.detection_name, (float(x), float(y)),
+                 wrap_angle(agent.yaw - ego_yaw), agent.length_width)
+        for agent, (x, y, _) in zip(agents, centers_N3, strict=True)
+        if math.hypot(x, y) <= radius_m
+    )
+
+
+@dataclass(frozen=True)
+class Written:
+    """What the index, the summary and the tokenizer need of a written record (the records
+    themselves are not kept: a real split's objects and future boxes would fill memory)."""
+
+    sample_token: str
+    scene_name: str
+    meta_action: MetaAction
+    past_meta_action: MetaAction
+    qa_kinds: tuple[str, ...]  # "<template_type>/h<num_hop>" per question
+    partial_future: bool
+
+    @classmethod
+    def of(cls, record: FrameRecord) -> Written:
+        return cls(record.sample_token, record.scene_name, record.meta_action, record.past_meta_action,
+                   tuple(f"{q.template_type}/h{q.num_hop}" for q in record.qa), not all(record.future_valid))
+
+
+def record_texts(record: FrameRecord) -> list[str]:
+    """Every text of a record the tokenizer must cover."""
+    texts = [record.cot.prompt, record.cot.target, record.description.prompt, record.description.target]
+    return texts + [t for q in record.qa for t in (q.question, q.answer)]
+
+
+@dataclass
+class SceneResult:
+    written: list[Written] = field(default_factory=list)
+    texts: set[str] = field(default_factory=set)
+    skipped: list[dict] = field(default_factory=list)
+    qa_used: set[str] = field(default_factory=set)  # sample tokens whose questions went into records
+    counts: Counter = field(default_factory=Counter)
+
+
+def fail_or_skip(error: BadFrameError, config: PrepareConfig, skipped: list[dict]) -> None:
+    if not config.skip_bad:
+        raise error
+    skipped.append({"key": error.key, "reason": error.reason})
+
+
+class ScenePreparer:
+    """Everything one scene needs, read once: the devkit tables, the lane map, the split's QA."""
+
+    def __init__(self, sources: PrepareSources, split: str, config: PrepareConfig):
+        self.sources, self.split, self.config = sources, split, config
+        self.nusc = nus.open_nuscenes(sources.nuscenes_dataroot, sources.nuscenes_version)
+        self.scenes = nus.scene_by_name(self.nusc)
+        self.lanes = _load_lanes(sources.lanes_path)
+        self.qa_skipped: list[dict] = []
+        self.qa = self._qa_by_sample()
+
+    def _qa_by_sample(self) -> dict[str, list[QAPair]]:
+        grouped: dict[str, list[QAPair]] = {}
+        if self.sources.qa_root is None:
+            return grouped
+        path = qa_path(self.sources.qa_root, self.split)
+        known = {sample["token"] for sample in self.nusc.sample}
+        for i, pair in enumerate(load_qa(path)):
+            if pair.sample_token not in known:
+                fail_or_skip(BadFrameError(
+                    f"qa:{path.name}:questions[{i}]", f"sample_token {pair.sample_token!r} is not a nuScenes sample"
+                ), self.config, self.qa_skipped)
+                continue
+            grouped.setdefault(pair.sample_token, []).append(pair)
+        return grouped
+
+    def prepare_scene(self, name: str, out_tmp: Path) -> SceneResult:
+        """Write the records of one scene into `out_tmp`; what was written and skipped comes back."""
+        result = SceneResult()
+        scene = self.scenes.get(name)
+        if scene is None:
+            fail_or_skip(BadFrameError(f"scene:{name}", "listed in the Occ3D split but not in the nuScenes scene table"),
+                         self.config, result.skipped)
+            return result
+        samples = nus.scene_samples(self.nusc, scene)
+        needed = HISTORY_STEPS + 1 + self.config.min_future_steps
+        if len(samples) < needed:
+            fail_or_skip(BadFrameError(
+                f"scene:{name}",
+                f"scene has {len(samples)} key frames, the {HISTORY_STEPS}-frame history + current + "
+                f"{self.config.min_future_steps}-frame future window needs {needed}",
+            ), self.config, result.skipped)
+            return result
+        result.counts["scenes"] += 1
+        poses = [nus.sample_ego_pose(self.nusc, s) for s in samples]
+        frames = frames_with_window(len(samples), self.config.min_future_steps)
+        result.counts["frames_trimmed_at_scene_ends"] += len(samples) - len(frames)
+        agents_cache: dict = {}
+        for index in frames:
+            token = samples[index]["token"]
+            try:
+                record = self.frame_record(scene, samples, poses, index, self.qa.get(token, []), agents_cache)
+            except BadFrameError as error:
+                fail_or_skip(error, self.config, result.skipped)
+                continue
+            write_record(out_tmp, record)
+            result.qa_used.add(token)
+            result.written.append(Written.of(record))
+            result.texts.update(record_texts(record))
+        return result
+
+    def frame_record(self, scene: dict, samples, poses, index: int, qa: list[QAPair], agents_cache) -> FrameRecord:
+        """The record of key frame `index` of a scene; BadFrameError names what is wrong."""
+        sample, token = samples[index], samples[index]["token"]
+        tokens = [s["token"] for s in samples]
+        window = ego_window(poses, index, tokens)
+        cameras = nus.sample_cameras(self.nusc, sample)
+        for camera in cameras:
+            _check_image(Path(self.sources.nuscenes_dataroot), camera, token, decode=self.config.verify_images)
+        occ_file = label_path(self.sources.occ3d_root, scene["name"], token)
+        try:
+            load_occ3d_label(occ_file)
+        except DataFormatError as exc:
+            raise BadFrameError(token, str(exc)) from exc
+        lanes = self.lanes.get(scene["name"])
+        future_xy = window.future_T2[window.future_valid_T]
+        action = label_future_meta_action(future_xy, window.velocity_2, self.config.labeller,
+                                          lanes=_lanes_in_ego(lanes, poses[index]))
+        past = label_past_meta_action(window.history_T2, window.velocity_2, self.config.labeller)
+        boxes = [b for b in nus.sample_boxes(self.nusc, sample, poses[index]) if nus.box_is_finite(b)]
+        cot = build_cot(boxes, past, action, self.config.cot)
+        future_agents = []
+        for step in range(FUTURE_STEPS):
+            frame = index + 1 + step
+            if not window.future_valid_T[step]:
+                future_agents.append(())
+                continue
+            if frame not in agents_cache:
+                agents_cache[frame] = nus.sample_agents_global(self.nusc, samples[frame])
+            future_agents.append(_agents_in_ego(agents_cache[frame], poses[index], self.config.future_agent_radius_m))
+        return FrameRecord(
+            sample_token=token,
+            scene_name=scene["name"],
+            frame_index=index,
+            timestamp_us=int(sample["timestamp"]),
+            cameras=tuple(cameras),
+            occ_path=str(occ_file.relative_to(self.sources.occ3d_root)),
+            ego_history=tuple(tuple(float(v) for v in p) for p in window.history_T2),
+            ego_future=tuple(tuple(float(v) for v in p) for p in window.future_T2),
+            future_valid=tuple(bool(v) for v in window.future_valid_T),
+            velocity=tuple(float(v) for v in window.velocity_2),
+            acceleration=tuple(float(v) for v in window.acceleration_2),
+            meta_action=action,
+            past_meta_action=past,
+            cot=TextPair(cot_prompt(past), format_cot(cot)),
+            description=TextPair(DESCRIPTION_PROMPT, format_scene(cot.scene)),
+            qa=tuple(qa),
+            objects=tuple(boxes),
+            future_agents=tuple(future_agents),
+        )
+
+def _load_lanes(path: Path | None) -> dict[str, list[dict]]:
+    if path is None:
+        return {}
+    try:
+        content = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataFormatError(f"{path}: lane map is not readable JSON ({exc})") from exc
+    if not isinstance(content, dict):
+        raise DataFormatError(f"{path}: lane map must map scene names to lane lists")
+    return content
+
+
+def _lanes_in_ego(lanes: list[dict] | None, ego: nus.EgoPose) -> list[dict] | None:
+    """Lane centrelines moved from the global frame into the current ego frame."""
+    if lanes is None:
+        return None
+    rotation = quaternion_to_matrix(ego.rotation_wxyz)
+    translation = np.asarray(ego.translation)
+    moved = []
+    for lane in lanes:
+        xy = np.asarray(lane["centerline_xy"], dtype=np.float64)
+        xyz = np.concatenate([xy, np.full((len(xy), 1), translation[2])], axis=1)
+        moved.append({**lane, "centerline_xy": global_to_ego(xyz, rotation, translation)[:, :2]})
+    return moved
