@@ -48,6 +48,7 @@ SLOW_LEAD_PROB = 0.5
 CROSSING_PROB = 0.6
 TRAFFIC_SPACING_M = 45.0  # mean spacing of moving vehicles per lane
 FEATURE_CAP_M = 80.0  # distances in the truth features are capped here ("nothing in view")
+ARROW_VISIBLE_M = 50.0  # the nearer arrow is painted ~18 m before the stop line
 
 
 @dataclass
@@ -107,7 +108,9 @@ def _features(ego: Ego, agents: list[Agent]) -> dict[str, float]:
     if lay.intersection_x is not None and ego.phase == "main":
         to_inter = min(FEATURE_CAP_M, max(-FEATURE_CAP_M, lay.intersection_entry_x() - ego.x))
     to_cw = lay.crosswalk_x - ego.x if ego.phase == "main" else FEATURE_CAP_M
-    arrow = lay.lane_turns[ego.lane] if ego.phase == "main" else Turn.NONE
+    # painted arrows can only be read once the ego is near the intersection
+    near = lay.intersection_x is not None and 0.0 <= to_inter <= ARROW_VISIBLE_M
+    arrow = lay.lane_turns[ego.lane] if ego.phase == "main" and near else Turn.NONE
     left_ok = ego.lane > 0 and ego.phase == "main" and ego._lane_free(ego.lane - 1, agents)
     right_ok = ego.lane + 1 < lay.n_forward and ego.phase == "main" and ego._lane_free(ego.lane + 1, agents)
     stop = ego._stop_distance(agents)
