@@ -11,7 +11,8 @@
   5. peak memory of one training step (tiny and small), measured in a fresh process as the growth of
      the resident-set high-water mark (VmHWM, reset through /proc/self/clear_refs) over the step.
 
-Timings are medians of interleaved repeats (A, B, A, B, ...) so a noisy shared CPU hits both sides.
+Timings are medians of interleaved repeats (A, B, A, B, ...) so a noisy shared CPU hits both sides;
+[1] also gives the ratio of the fastest runs.
 Usage: .venv/bin/python benchmarks/bench_model.py [--repeats 5] [--threads 1] [--scales 4 2] [--only ...]
 """
 
@@ -57,6 +58,13 @@ def print_parameter_counts() -> None:
 
 
 def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    return interleaved_times(fns, repeats)[0]
+
+
+def interleaved_times(
+    fns: dict[str, Callable[[], object]], repeats: int
+) -> tuple[dict[str, float], dict[str, float]]:
+    """(medians, minimums) per function; the minimum is the least disturbed run on a shared CPU."""
     for fn in fns.values():  # warm-up (allocator, first-call paths)
         fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
@@ -65,7 +73,10 @@ def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int) -> d
             start = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(t) for name, t in times.items()}
+    return (
+        {name: statistics.median(t) for name, t in times.items()},
+        {name: min(t) for name, t in times.items()},
+    )
 
 
 def _tokenizer():
@@ -88,15 +99,16 @@ def _predict_vs_generate(kind: AdapterKind, tokenizer, repeats: int) -> None:
     inputs = model.generate_inputs(batch, GENERATE_TOKENS)
     with torch.no_grad():
         n_new = stock.generate(**inputs).shape[1] - batch.prompt_ids_BP.shape[1]
-        t = interleaved_medians(
+        t, fastest = interleaved_times(
             {
                 "stock": lambda: stock.generate(**inputs),
                 "predict": lambda: model.predict(batch, max_new_tokens=GENERATE_TOKENS),
             },
-            repeats,
+            2 * repeats,  # cheap calls, small differences: twice the repeats
         )
     print(
-        f"[1] predict (no occupancy, adapters={kind.value}) / stock generate: {t['predict'] / t['stock']:.3f}"
+        f"[1] predict (no occupancy, adapters={kind.value}) / stock generate: {t['predict'] / t['stock']:.3f} median, "
+        f"{fastest['predict'] / fastest['stock']:.3f} fastest"
         f"   ({t['predict'] * 1e3:.1f} ms vs {t['stock'] * 1e3:.1f} ms, batch {BATCH}, {n_new} new tokens)"
     )
 
