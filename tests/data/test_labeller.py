@@ -91,6 +91,13 @@ def test_bad_input_and_config_are_clear_errors():
         LabellerConfig(turn_heading_deg=-5)
     with pytest.raises(ValueError, match="stop_distance_m"):
         LabellerConfig(stop_distance_m=float("nan"))
+    with pytest.raises(ValueError, match="centerline_xy"):
+        label_future_meta_action(_straight(10, 0), [10, 0], CFG, lanes=[{"lane_id": "x", "centerline_xy": [[0, 0]]}])
+
+
+def test_short_future_at_the_end_of_a_scene():
+    assert label_future_meta_action(_straight(10, 0)[:1], [10, 0], CFG).velocity == V.MAINTAIN_SPEED
+    assert label_future_meta_action(_straight(10, 0)[:3], [10, 0], CFG).direction == D.GO_STRAIGHT
 
 
 # --- agreement with the world's true intent ----------------------------------------------------
@@ -106,14 +113,27 @@ def _ego_xy(poses, t):
     return np.stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]], axis=1)
 
 
-def test_labeller_agrees_with_the_worlds_true_intent():
+def _lanes_in_ego(lanes, pose):
+    x0, y0, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = []
+    for lane in lanes:
+        p = np.asarray(lane["centerline_xy"]) - [x0, y0]
+        out.append({**lane, "centerline_xy": np.stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]], 1).tolist()})
+    return out
+
+
+@pytest.mark.parametrize("with_map", [False, True], ids=["map-free", "map-aware"])
+def test_labeller_agrees_with_the_worlds_true_intent(with_map):
     hits = {"velocity": Counter(), "direction": Counter()}
     totals = {"velocity": Counter(), "direction": Counter()}
     for scene in range(AGREEMENT_SCENES):
         sim = simulate_scene(AGREEMENT_SEED, scene, AGREEMENT_FRAMES)
+        lanes = sim.layout.lanes()
         for t in range(1, AGREEMENT_FRAMES - FUTURE_STEPS):
             xy = _ego_xy(sim.ego_poses, t)
-            label = label_future_meta_action(xy[t + 1 : t + 1 + FUTURE_STEPS], (xy[t] - xy[t - 1]) / KEYFRAME_DT_S, CFG)
+            label = label_future_meta_action(xy[t + 1 : t + 1 + FUTURE_STEPS], (xy[t] - xy[t - 1]) / KEYFRAME_DT_S, CFG,
+                                             lanes=_lanes_in_ego(lanes, sim.ego_poses[t]) if with_map else None)
             truth = sim.intents[t]
             for key, got, want in (("velocity", label.velocity, truth.velocity), ("direction", label.direction, truth.direction)):
                 totals[key][want.text] += 1
@@ -130,4 +150,5 @@ def test_labeller_agrees_with_the_worlds_true_intent():
     seen = set(totals["direction"])
     assert len(seen) >= 5 and D.STOP.text in seen, seen
     assert seen & {D.TURN_LEFT.text, D.TURN_RIGHT.text} and seen & {D.CHANGE_LANE_LEFT.text, D.CHANGE_LANE_RIGHT.text}
-    print("\nlabeller vs true intent over", n, "frames:\n  " + "\n  ".join(report))
+    print(f"\nlabeller ({'map-aware' if with_map else 'map-free'}) vs true intent over", n, "frames:\n  "
+          + "\n  ".join(report))

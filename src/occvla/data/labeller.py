@@ -90,7 +90,8 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
 
     # velocity
     speed_first, speed_last = seg_len[0] / cfg.dt_s, seg_len[-1] / cfg.dt_s
-    accel = (speed_last - speed_first) / (cfg.dt_s * (len(seg) - 1))
+    # one step cannot show a change of speed (the first step's speed is the only one)
+    accel = (speed_last - speed_first) / (cfg.dt_s * (len(seg) - 1)) if len(seg) > 1 else 0.0
     if accel >= cfg.accelerate_mps2:
         velocity = VelocityAction.ACCELERATE
     elif accel <= -cfg.decelerate_mps2:
@@ -190,7 +191,7 @@ def label_future_meta_action(future_xy_T2: np.ndarray, velocity_xy: np.ndarray, 
     the lane nearest the ego (right on curved roads, where the map-free rule reads a curve of less
     than `lane_change_max_heading_deg` as a lane change).
     """
-    future = _check_path("future_xy_T2", future_xy_T2, 2)
+    future = _check_path("future_xy_T2", future_xy_T2, 1)
     _check_path("velocity_xy", np.asarray(velocity_xy, dtype=np.float64).reshape(1, 2), 1)
     path = np.vstack([np.zeros((1, 2)), future])
     road = _lane_offset(lanes, np.zeros(2), future[-1]) if lanes else None
