@@ -3,9 +3,11 @@ from the prefill cache, equal to the joint training forward's; text and waypoint
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from transformers import PaliGemmaForConditionalGeneration
 
-from occvla.data.meta_action import FALLBACK_META_ACTION
+from occvla.data.meta_action import FALLBACK_META_ACTION, MetaAction
 from occvla.data.tokenizer import build_tiny_tokenizer
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import tiny
@@ -76,3 +78,15 @@ def test_predict_without_a_tokenizer_is_a_clear_error(setup):
     config, _, batch = setup
     with pytest.raises(ValueError, match="attach_tokenizer"):
         OccVLA(config).eval().predict(batch)
+
+
+@settings(max_examples=200, deadline=None)
+@given(texts=st.lists(st.text(), min_size=1, max_size=4), index=st.integers(0, 17))
+def test_reading_meta_actions_from_any_generated_text_never_raises(texts, index):
+    action = MetaAction.from_joint_id(index)
+    texts = [*texts, "The light is red.\n" + action.to_text()]
+    velocity_B, direction_B, actions, parsed = OccVLA._parse(texts)
+    assert velocity_B.shape == direction_B.shape == (len(texts),)
+    assert actions[-1] == action and parsed[-1]
+    for a, ok in zip(actions, parsed, strict=True):
+        assert ok or a == FALLBACK_META_ACTION
