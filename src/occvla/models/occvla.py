@@ -22,7 +22,7 @@ from transformers import PaliGemmaForConditionalGeneration
 from transformers.cache_utils import Cache
 
 from occvla.data.batch import DrivingBatch
-from occvla.data.meta_action import parse_meta_action
+from occvla.data.meta_action import MetaAction, parse_meta_action
 from occvla.models.adapters import ResidualAdapters, inject_lora
 from occvla.models.backbone import build_backbone, count_parameters, load_backbone
 from occvla.models.config import AdapterKind, OccVLAConfig, PlanningMetaSource
@@ -246,7 +246,14 @@ class OccVLA(nn.Module):
         loss = self.planning_head.loss(waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT)
         return LossOutput(total=loss, terms={"plan": loss.detach()})
 
-    def _plan(self, batch, velocity_B, direction_B, pooled_BD) -> torch.Tensor:
+    def _plan(
+        self,
+        batch: DrivingBatch,
+        velocity_B: torch.Tensor,
+        direction_B: torch.Tensor,
+        pooled_BD: torch.Tensor,
+    ) -> torch.Tensor:
+        """(B, T, 2) waypoints from the meta action, current velocity, pooled visual tokens, ego history."""
         dtype = next(self.planning_head.parameters()).dtype
         return self.planning_head(
             velocity_B,
@@ -321,7 +328,9 @@ class OccVLA(nn.Module):
         )
 
     @staticmethod
-    def _parse(texts: list[str]):
+    def _parse(texts: list[str]) -> tuple[torch.Tensor, torch.Tensor, list[MetaAction], list[bool]]:
+        """Meta actions read from generated texts: (velocity ids (B,), direction ids (B,), actions,
+        parsed flags); unreadable text gives the flagged fallback, never an exception."""
         results = [parse_meta_action(t) for t in texts]
         actions = [r.action for r in results]
         velocity_B = torch.tensor([int(a.velocity) for a in actions], dtype=torch.long)
