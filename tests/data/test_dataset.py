@@ -133,3 +133,16 @@ def test_a_worker_process_loads_the_same_batch_as_the_main_process(micro_splits,
                  "prompt_ids_BP", "meta_direction_B"):
         assert torch.equal(getattr(from_worker, name), getattr(local, name)), name
     assert from_worker.target_texts == local.target_texts
+
+
+def test_sample_images_are_contiguous_and_normalised_like_siglip(micro_splits, tokenizer):
+    from PIL import Image
+
+    ds = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(), tokenizer)
+    sample = ds[0]
+    assert sample.images_VCHW.is_contiguous()
+    camera = ds.record(0).cameras[3]
+    raw = np.asarray(Image.open(ds.nuscenes_dataroot / camera.path).convert("RGB"), dtype=np.float32)
+    assert raw.shape == (112, 112, 3)  # the micro world renders at the tiny size: no resize
+    expected = torch.from_numpy((raw / 255.0 - 0.5) / 0.5).permute(2, 0, 1)
+    torch.testing.assert_close(sample.images_VCHW[3], expected, rtol=0, atol=1e-6)

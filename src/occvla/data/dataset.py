@@ -257,8 +257,8 @@ class DrivingDataset(Dataset):
         record = self.record(item.frame)
         where = f"{self.split_dir} frame {record.sample_token}"
         arrays = self.frame_arrays(item.frame)
-        # astype copies, so the cached (read-only) uint8 views are never touched.
-        images_VCHW = torch.from_numpy(arrays.images_VHWC.astype(np.float32)).permute(0, 3, 1, 2)
+        # One copy to contiguous float VCHW; the cached (read-only) uint8 views are never touched.
+        images_VCHW = torch.from_numpy(arrays.images_VHWC.transpose(0, 3, 1, 2).astype(np.float32, order="C"))
         images_VCHW = images_VCHW.div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
         prompt, target = self._text(record, item)
         text = self.layout.encode(prompt, target, where=f"{where} task {item.task.value}")
