@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 import torch
 
-from occvla.models.config import PlanningMetaSource
+from occvla.models.config import AdapterConfig, AdapterKind, PlanningMetaSource
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import tiny
 from occvla.models.random_batch import random_driving_batch
@@ -130,3 +130,12 @@ def test_text_loss_is_the_hugging_face_causal_lm_loss(setup):
             labels=batch.labels_BL,
         ).loss
     torch.testing.assert_close(ours, hf)
+
+
+def test_a_stage_with_nothing_to_train_is_refused():
+    config = tiny()
+    config = dataclasses.replace(
+        config, adapters=AdapterConfig(kind=AdapterKind.NONE), train_vision_tower=False
+    )
+    with pytest.raises(ValueError, match="nothing trains in stage 1"):
+        configure_stage(OccVLA(config), Stage.DRIVING_FINETUNE)

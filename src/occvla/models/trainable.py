@@ -124,6 +124,11 @@ def configure_stage(model: nn.Module, stage: Stage) -> StagePlan:
             continue
         names.append(name)
         (zero_lr if scale == DECODER_LR_SCALE else main).append(param)
+    if not main:
+        raise ValueError(
+            f"nothing trains in stage {stage.value}: adapters.kind={model.config.adapters.kind.value}, "
+            f"train_vision_tower={model.config.train_vision_tower} (enable adapters/LoRA or the vision tower)"
+        )
     groups = [ParamGroup("main", main, 1.0)]
     if zero_lr:
         groups.append(ParamGroup("vqvae_decoder", zero_lr, DECODER_LR_SCALE))
