@@ -62,14 +62,14 @@ class DataError(RuntimeError):
 
 @dataclass
 class StepTimes:
-    """Seconds spent per phase, summed over the run (the benchmark reads these)."""
+    """Seconds per phase of every step of this run (the benchmark reads these; with
+    `time_phases=True` CUDA work is synchronised at each phase boundary so the split is honest)."""
 
-    data_wait: float = 0.0
-    forward: float = 0.0
-    backward: float = 0.0
-    optimizer: float = 0.0
-    steps: int = 0
-    samples: int = 0
+    data_wait: list[float] = field(default_factory=list)
+    forward: list[float] = field(default_factory=list)
+    backward: list[float] = field(default_factory=list)
+    optimizer: list[float] = field(default_factory=list)  # + loss reduction, clipping, zero_grad
+    samples: list[int] = field(default_factory=list)  # global samples of each step
 
 
 @dataclass
@@ -269,6 +269,7 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
             sums: torch.Tensor | None = None
             names: list[str] = []
             step_samples = 0
+            phase = [0.0, 0.0, 0.0]  # data wait, forward, backward
             for micro in range(accum):
                 t0 = time.perf_counter()
                 batch = next(batches).to(info.device, non_blocking=True)
@@ -285,9 +286,9 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
                     (out.total / accum).backward()
                     sync()
                 t3 = time.perf_counter()
-                times.data_wait += t1 - t0
-                times.forward += t2 - t1
-                times.backward += t3 - t2
+                phase[0] += t1 - t0
+                phase[1] += t2 - t1
+                phase[2] += t3 - t2
                 names = ["loss", *sorted(out.terms)]
                 values = torch.stack([out.total.detach().float()] + [out.terms[k].detach().float() for k in names[1:]])
                 sums = values if sums is None else sums + values
@@ -312,10 +313,12 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
             optimizer.zero_grad(set_to_none=True)
             sync()
             t5 = time.perf_counter()
-            times.optimizer += t5 - t4
-            times.steps += 1
             global_samples = step_samples * info.world_size
-            times.samples += global_samples
+            times.data_wait.append(phase[0])
+            times.forward.append(phase[1])
+            times.backward.append(phase[2])
+            times.optimizer.append(t5 - t4)
+            times.samples.append(global_samples)
             done = step + 1
             result.final_step = done
             result.train_losses[done] = scalars["loss"]
