@@ -146,3 +146,16 @@ def test_sample_images_are_contiguous_and_normalised_like_siglip(micro_splits, t
     assert raw.shape == (112, 112, 3)  # the micro world renders at the tiny size: no resize
     expected = torch.from_numpy((raw / 255.0 - 0.5) / 0.5).permute(2, 0, 1)
     torch.testing.assert_close(sample.images_VCHW[3], expected, rtol=0, atol=1e-6)
+
+
+def test_views_larger_than_the_backbone_size_are_resized(micro_splits, tokenizer):
+    from PIL import Image
+
+    ds = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(image_size=56, image_tokens_per_view=16), tokenizer)
+    sample = ds[0]
+    assert sample.images_VCHW.shape == (NUM_VIEWS, 3, 56, 56)
+    with Image.open(ds.nuscenes_dataroot / ds.record(0).cameras[0].path) as image:
+        small = np.asarray(image.convert("RGB").resize((56, 56), Image.BILINEAR), dtype=np.float32)
+    # JPEG draft decoding at half scale differs from a full decode + resize by a few levels at most.
+    ours = (sample.images_VCHW[0].permute(1, 2, 0).numpy() * 0.5 + 0.5) * 255.0
+    assert np.abs(ours - small).mean() < 6.0
