@@ -87,17 +87,18 @@ class Agent:
     def lateral(self) -> float:
         return self.y if self.axis == 0 else self.x
 
-    def attribute(self) -> str:
-        """The nuScenes attribute name for the current state."""
+    def attribute(self, speed: float | None = None) -> str:
+        """The nuScenes attribute name at `speed` (default: the current speed)."""
+        v = self.v if speed is None else speed
         cat = self.cls.category
         if cat.startswith("human.pedestrian"):
-            return "pedestrian.moving" if self.v > PED_MOVING_SPEED_MPS else "pedestrian.standing"
+            return "pedestrian.moving" if v > PED_MOVING_SPEED_MPS else "pedestrian.standing"
         if cat in (BICYCLE.category, MOTORCYCLE.category):
             return "cycle.with_rider" if self.ridden else "cycle.without_rider"
         if cat.startswith("vehicle"):
             if self.parked:
                 return "vehicle.parked"
-            return "vehicle.moving" if self.v > MOVING_SPEED_MPS else "vehicle.stopped"
+            return "vehicle.moving" if v > MOVING_SPEED_MPS else "vehicle.stopped"
         return ""  # movable objects carry no attribute in nuScenes
 
     def record(self) -> None:

@@ -137,7 +137,7 @@ class Ego:
         return (self.x, self.y, EGO_LENGTH_M, self.v)
 
     # --- perception ------------------------------------------------------------------------------
-    def _lead(self, lane_y: float, agents: list[Agent]) -> tuple[float | None, float, bool]:
+    def lead(self, lane_y: float, agents: list[Agent]) -> tuple[float | None, float, bool]:
         """(gap, speed, static) of the nearest object ahead in the lane at y = lane_y."""
         best = (None, 0.0, False)
         for a in agents:
@@ -153,7 +153,7 @@ class Ego:
                 best = (gap, a.v, a.motion == Motion.PARKED)
         return best
 
-    def _lane_free(self, lane: int, agents: list[Agent]) -> bool:
+    def lane_free(self, lane: int, agents: list[Agent]) -> bool:
         lane_y = self.layout.forward_lane_y(lane)
         for a in agents:
             if a.motion == Motion.SIDEWALK or abs(a.y - lane_y) > LANE_HALF_CORRIDOR_M:
@@ -164,7 +164,7 @@ class Ego:
                 return False
         return True
 
-    def _crosswalk_blocked(self, agents: list[Agent]) -> bool:
+    def crosswalk_blocked(self, agents: list[Agent]) -> bool:
         lay = self.layout
         if self.x + EGO_LENGTH_M / 2 > lay.crosswalk_x - CROSSWALK_HALF_WIDTH_M:
             return False  # already on or past it
@@ -192,7 +192,7 @@ class Ego:
         if to_entry is not None and to_entry > 0 and self.route != Turn.NONE:
             matches = [i for i, t in enumerate(lay.lane_turns) if t == self.route]
             route_lane = min(matches, key=lambda i: abs(i - self.lane)) if matches else None
-        gap, v_lead, static = self._lead(lay.forward_lane_y(self.lane), agents)
+        gap, v_lead, static = self.lead(lay.forward_lane_y(self.lane), agents)
         blocked = gap is not None and static and gap < BLOCKER_REACT_M
         slow = gap is not None and not static and gap < SLOW_LEAD_REACT_M and v_lead < self.v_des - SLOW_LEAD_MARGIN_MPS
         if route_lane is not None and route_lane != self.lane and not blocked:
@@ -202,15 +202,15 @@ class Ego:
             committed = route_lane is not None and to_entry is not None and to_entry < ROUTE_COMMIT_M
             for cand in (self.lane - 1, self.lane + 1):  # prefer passing on the left
                 if 0 <= cand < lay.n_forward and not (committed and not blocked and cand != route_lane):
-                    if self._lane_free(cand, agents):
+                    if self.lane_free(cand, agents):
                         target = cand
                         break
-        if target is None or not self._lane_free(target, agents):
+        if target is None or not self.lane_free(target, agents):
             return
         self.lc = LaneChange(lay.forward_lane_y(self.lane), lay.forward_lane_y(target))
         self._lc_target = target
 
-    def _stop_distance(self, agents: list[Agent]) -> float | None:
+    def stop_distance(self, agents: list[Agent]) -> float | None:
         """Distance to the nearest point the ego must stop before, if any."""
         lay = self.layout
         stops = []
@@ -218,10 +218,10 @@ class Ego:
             # mid lane change only the target lane matters: the ego is leaving the other one
             lanes_y = [self.y] if self.lc is None else [self.lc.y_to]
             for lane_y in lanes_y:
-                gap, v_lead, static = self._lead(lane_y, agents)
+                gap, v_lead, static = self.lead(lane_y, agents)
                 if gap is not None and (static or v_lead < CRAWL_SPEED_MPS):
                     stops.append(gap - STOP_MARGIN_M)
-            if self._crosswalk_blocked(agents):
+            if self.crosswalk_blocked(agents):
                 stops.append(lay.crosswalk_x - CROSSWALK_HALF_WIDTH_M - EGO_LENGTH_M / 2 - self.x - STOP_MARGIN_M / 2)
         return min(stops) if stops else None
 
@@ -234,7 +234,7 @@ class Ego:
                 v_target = TURN_SPEED_MPS
         wanted = 0
         safety = False
-        stop = self._stop_distance(agents)
+        stop = self.stop_distance(agents)
         if stop is not None:
             if stop <= 0.5 and self.v < 0.1:
                 return self._set_mode(0, safety=True, accel=0.0)
@@ -247,7 +247,7 @@ class Ego:
             v_target = min(v_target, self.v)  # hold speed until braking is due
         if self.phase == "main":
             lane_y = self.y if self.lc is None else self.lc.y_to
-            gap, v_lead, _ = self._lead(lane_y, agents)
+            gap, v_lead, _ = self.lead(lane_y, agents)
             if gap is not None:
                 desired = FOLLOW_GAP_BASE_M + FOLLOW_HEADWAY_S * self.v
                 if gap < desired and self.v > v_lead - 0.3:

@@ -103,7 +103,7 @@ def simulate_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
 
 def _features(ego: Ego, agents: list[Agent]) -> dict[str, float]:
     lay = ego.layout
-    gap, v_lead, static = ego._lead(ego.y, agents) if ego.phase == "main" else (None, 0.0, False)
+    gap, v_lead, static = ego.lead(ego.y, agents) if ego.phase == "main" else (None, 0.0, False)
     to_inter = FEATURE_CAP_M
     if lay.intersection_x is not None and ego.phase == "main":
         to_inter = min(FEATURE_CAP_M, max(-FEATURE_CAP_M, lay.intersection_entry_x() - ego.x))
@@ -111,9 +111,9 @@ def _features(ego: Ego, agents: list[Agent]) -> dict[str, float]:
     # painted arrows can only be read once the ego is near the intersection
     near = lay.intersection_x is not None and 0.0 <= to_inter <= ARROW_VISIBLE_M
     arrow = lay.lane_turns[ego.lane] if ego.phase == "main" and near else Turn.NONE
-    left_ok = ego.lane > 0 and ego.phase == "main" and ego._lane_free(ego.lane - 1, agents)
-    right_ok = ego.lane + 1 < lay.n_forward and ego.phase == "main" and ego._lane_free(ego.lane + 1, agents)
-    stop = ego._stop_distance(agents)
+    left_ok = ego.lane > 0 and ego.phase == "main" and ego.lane_free(ego.lane - 1, agents)
+    right_ok = ego.lane + 1 < lay.n_forward and ego.phase == "main" and ego.lane_free(ego.lane + 1, agents)
+    stop = ego.stop_distance(agents)
     return {
         "ego_speed": ego.v,
         "lead_gap": FEATURE_CAP_M if gap is None else min(gap, FEATURE_CAP_M),
@@ -123,7 +123,7 @@ def _features(ego: Ego, agents: list[Agent]) -> dict[str, float]:
         "right_lane_free": float(right_ok),
         "lanes_left": float(ego.lane),
         "lanes_right": float(lay.n_forward - 1 - ego.lane),
-        "crosswalk_blocked": float(ego._crosswalk_blocked(agents)),
+        "crosswalk_blocked": float(ego.crosswalk_blocked(agents)),
         "to_crosswalk": float(np.clip(to_cw, -FEATURE_CAP_M, FEATURE_CAP_M)),
         "to_intersection": float(to_inter),
         "arrow_left": float(arrow == Turn.LEFT),

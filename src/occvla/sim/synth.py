@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import multiprocessing
 import os
 import shutil
@@ -245,8 +244,7 @@ def _annotate(seed, tok, sim: SceneSim, f, sample_token, instance, obs, rec, ann
         lx, ly = global_to_ego_xy(pose, x, y)
         if abs(float(lx)) > ANNOTATION_RANGE_M or abs(float(ly)) > ANNOTATION_RANGE_M:
             continue
-        vx, vy = _velocity(a, f)
-        attr = _attribute(a, f, vx, vy)
+        attr = a.attribute(speed=a.history[f][3])
         w, length, h = a.cls.size_wlh
         token = tok("sample_annotation", i, f)
         n_pts = int(lidar_counts[i + 1])
@@ -262,21 +260,6 @@ def _annotate(seed, tok, sim: SceneSim, f, sample_token, instance, obs, rec, ann
         if n_pts > 0:
             objects.append(QAObject(a.cls.qa_name, STATUS_BY_ATTRIBUTE.get(attr), float(lx), float(ly)))
     return objects
-
-
-def _velocity(a, f) -> tuple[float, float]:
-    x, y, yaw, v = a.history[f]
-    return v * math.cos(yaw), v * math.sin(yaw)
-
-
-def _attribute(a, f, vx, vy) -> str:
-    # The attribute is a function of the agent's state at this frame (speed), evaluated like Agent.attribute.
-    saved = a.v
-    a.v = a.history[f][3]
-    try:
-        return a.attribute()
-    finally:
-        a.v = saved
 
 
 def _link_annotations(rec: dict, chains: dict[int, list[str]]) -> None:
@@ -341,6 +324,7 @@ def _write_all(cfg: SynthConfig, tmp: Path, progress: bool) -> dict:
     val = val_scene_indices(cfg)
     tasks = [(cfg, i, str(tmp), "val" if i in val else "train") for i in range(cfg.scenes)]
     results: list[dict] = []
+    _sensors(cfg.image_size)  # built once here, inherited by the forked workers (copy-on-write)
     bar = tqdm(total=cfg.scenes, desc="synth scenes", unit="scene", disable=not progress)
     if cfg.workers == 1 or cfg.scenes == 1:
         for t in tasks:
