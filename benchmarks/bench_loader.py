@@ -1,7 +1,8 @@
 """Loader throughput from a prepared split: samples/s through a DataLoader with 2 workers at the
 tiny config (112 px, (100, 100, 8) occupancy grid, CoT text), and bytes per frame on disk.
 
-    python benchmarks/bench_loader.py --split PREP [--workers 2] [--batch-size 8] [--batches 60]
+    python benchmarks/bench_loader.py --split PREP [--workers 2] [--batch-size 8] [--batches 100]
+    python benchmarks/bench_loader.py            # synthesises and prepares a 4 x 40-frame world first
 
 Target (issue 2): >= 300 samples/s with 2 workers at 112 px on the project's 2-core machine.
 """
@@ -9,6 +10,7 @@ Target (issue 2): >= 300 samples/s with 2 workers at 112 px on the project's 2-c
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,6 +22,7 @@ from occvla.data.records import read_index, read_record
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 
 WARMUP_BATCHES = 5
+BENCH_SCENES, BENCH_FRAMES = 4, 40  # the synthetic split made when no --split is given
 
 
 def _dir_bytes(path: Path) -> int:
@@ -58,12 +61,29 @@ def throughput(dataset: DrivingDataset, workers: int, batch_size: int, batches: 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--split", type=Path, required=True)
+    parser.add_argument("--split", type=Path, help="a prepared split (default: synthesise one in a temp dir)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--batches", type=int, default=100)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.split is None:
+            args.split = _synthetic_split(Path(tmp))
+        _run(args)
+
+
+def _synthetic_split(root: Path) -> Path:
+    from occvla.data.prepare import PrepareSources, prepare_split
+    from occvla.sim.synth import SynthConfig, synthesize
+
+    synthesize(SynthConfig(out=root / "world", scenes=BENCH_SCENES, frames_per_scene=BENCH_FRAMES, image_size=112,
+                           seed=0, workers=2), progress=False)
+    prepare_split(PrepareSources.synthetic(root / "world"), "train", root / "train")
+    return root / "train"
+
+
+def _run(args: argparse.Namespace) -> None:
     tokenizer = load_tokenizer(args.split / TOKENIZER_DIRNAME)
     print(f"split {args.split}; tiny config: 112 px, grid 100x100x8, CoT text, batch {args.batch_size}")
     for cache_mib, label in ((0, "cold (frame cache off)"), (DatasetConfig().frame_cache_mib, "frame cache on")):
