@@ -17,7 +17,8 @@ from occvla.models.stage import Stage
 from occvla.train import plan_cache
 from occvla.train.checkpoint import load_model_weights
 from occvla.train.loop import train
-from occvla.train.occvla_task import build_model, build_occvla_task, locate_splits
+from occvla.train.occvla_task import build_model, build_occvla_task
+from occvla.train.splits import locate_splits
 from occvla.train.stages import build_task, resolve_config
 
 from .runs import cli_args, max_abs_diff, one_thread, run_cli, train_losses
@@ -39,7 +40,8 @@ def staged_runs(micro_data, tmp_path_factory):
     root = tmp_path_factory.mktemp("stages")
     data = micro_data["prepared"]
     runs = {}
-    runs["vqvae"], _ = _run("vqvae", micro_data["occ3d"], root / "vqvae",
+    # The VQ-VAE reads the prepared splits' occupancy labels here (an Occ3D root in test_vqvae_training).
+    runs["vqvae"], _ = _run("vqvae", data, root / "vqvae",
                             ["max_steps=1", "global_batch_size=1", "text_tasks=[]", "val_batches=0"])
     runs["1"], _ = _run("1", data, root / "s1", ["max_steps=4", "optim.lr=2e-3"])
     runs["2"], _ = _run("2", data, root / "s2", ["max_steps=4", "optim.lr=1e-3",

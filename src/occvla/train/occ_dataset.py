@@ -3,7 +3,7 @@
 Shape legend: B batch, X/Y/Z the model's occupancy grid (pooled from Occ3D's 200 x 200 x 16).
 
 The source is an Occ3D-nuScenes root (`gts/<scene>/<token>/labels.npz` + `annotations.json` with
-the train/val scene lists) — exactly what stage 0 needs — or a plain list of label files. Loading
+the train/val scene lists) — exactly what stage 0 needs — or the frames of a prepared split. Loading
 is deterministic: no augmentation, so an index always gives the same tensors.
 """
 
@@ -18,6 +18,7 @@ from torch.utils.data import Dataset
 from occvla.data.errors import DataFormatError
 from occvla.data.occ3d import LABEL_FILENAME, load_occ3d_label, load_scene_split
 from occvla.data.occ_pool import pool_mask, pool_semantics
+from occvla.data.records import read_index, read_record
 
 MASK_MODES = ("camera", "lidar", "none")
 
@@ -66,6 +67,16 @@ def frames_in_occ3d(occ3d_root: Path, split: str) -> list[OccupancyFrame]:
             frames.append(OccupancyFrame(scene, sample_dir.name, sample_dir / LABEL_FILENAME))
     if not frames:
         raise DataFormatError(f"{occ3d_root}: split {split!r} holds no labels under {gts}")
+    return frames
+
+
+def frames_in_prepared_split(split_dir: Path) -> list[OccupancyFrame]:
+    """The occupancy label of every frame of a prepared split (its index names the Occ3D root)."""
+    index = read_index(Path(split_dir))
+    frames = []
+    for entry in index.entries:
+        record = read_record(Path(split_dir), entry.sample_token)
+        frames.append(OccupancyFrame(entry.scene_name, entry.sample_token, Path(index.occ3d_root) / record.occ_path))
     return frames
 
 

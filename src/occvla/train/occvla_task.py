@@ -21,8 +21,6 @@ from torch import nn
 
 from occvla.data.batch import DrivingBatch
 from occvla.data.dataset import DatasetConfig, DrivingDataset, OccMaskMode, TextTask
-from occvla.data.errors import DataFormatError
-from occvla.data.records import INDEX_FILENAME
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.eval.metrics.meta_action import MetaActionAccuracyMetric
 from occvla.eval.metrics.occupancy import OccupancyMetric
@@ -38,6 +36,7 @@ from occvla.train import checkpoint as ckpt
 from occvla.train import plan_cache
 from occvla.train.config import MetaActionSource, TrainConfig
 from occvla.train.distributed import DistInfo
+from occvla.train.splits import locate_splits
 from occvla.train.task import ParamGroup, StageTask
 
 # Stage 3 trains on one item per frame (its CoT row carries the meta action being planned from).
@@ -47,18 +46,6 @@ _DEFAULT_TASKS = {
     Stage.PLANNING_HEAD: ("cot",),
 }
 _RANDOM_INIT = "random-init"
-
-
-def locate_splits(data: Path) -> tuple[Path, Path | None]:
-    """`data` holds `train/` (and optionally `val/`) prepared splits, or is itself one split."""
-    data = Path(data)
-    if (data / INDEX_FILENAME).is_file():
-        return data, None
-    train = data / "train"
-    if not (train / INDEX_FILENAME).is_file():
-        raise DataFormatError(f"{data}: neither a prepared split nor a directory with a prepared train/ split")
-    val = data / "val"
-    return train, (val if (val / INDEX_FILENAME).is_file() else None)
 
 
 def _weights_fingerprint(path: Path | None) -> str:

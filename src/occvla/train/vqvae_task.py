@@ -1,6 +1,6 @@
 """Stage "vqvae": the scene VQ-VAE learns to reconstruct Occ3D occupancy (OccWorld's recipe).
 
-Loss: CE x 10 + Lovasz x 1 + VQ x 1 (`SceneVQVAE.compute_loss`), masked per `TrainConfig.occ_mask`.
+Data: an Occ3D root or prepared splits (`occ_dataset.py`). Loss: CE x 10 + Lovasz x 1 + VQ x 1 (`SceneVQVAE.compute_loss`), masked per `TrainConfig.occ_mask`.
 Validation adds the reconstruction's Occ3D mIoU and geometric IoU on a few batches.
 """
 
@@ -19,7 +19,14 @@ from occvla.models.vqvae import SceneVQVAE
 from occvla.models.vqvae_blocks import Level
 from occvla.train.config import TrainConfig
 from occvla.train.distributed import DistInfo
-from occvla.train.occ_dataset import OccupancyBatch, OccupancyDataset, collate_occupancy, frames_in_occ3d
+from occvla.train.occ_dataset import (
+    OccupancyBatch,
+    OccupancyDataset,
+    collate_occupancy,
+    frames_in_occ3d,
+    frames_in_prepared_split,
+)
+from occvla.train.splits import is_prepared, locate_splits
 from occvla.train.task import ParamGroup, StageTask
 
 
@@ -44,11 +51,17 @@ def _all_parameters(model: nn.Module) -> list[ParamGroup]:
     return [ParamGroup(name="vqvae", params=list(model.parameters()))]
 
 
-def build_vqvae_task(config: TrainConfig, info: DistInfo, occ3d_root: Path) -> StageTask:
+def build_vqvae_task(config: TrainConfig, info: DistInfo, data: Path) -> StageTask:
+    """`data`: an Occ3D root (gts/ + annotations.json) or a prepared data directory / split."""
     vq_config = preset(config.model_preset).vqvae
-    train_frames = frames_in_occ3d(occ3d_root, "train")
-    # An Occ3D root may list no validation scenes; validation then reports nothing.
-    val_frames = frames_in_occ3d(occ3d_root, "val") if load_scene_split(occ3d_root, "val") else []
+    if is_prepared(data):
+        train_dir, val_dir = locate_splits(data)
+        train_frames = frames_in_prepared_split(train_dir)
+        val_frames = frames_in_prepared_split(val_dir) if val_dir is not None else []
+    else:
+        train_frames = frames_in_occ3d(data, "train")
+        # An Occ3D root may list no validation scenes; validation then reports nothing.
+        val_frames = frames_in_occ3d(data, "val") if load_scene_split(data, "val") else []
     train_set = OccupancyDataset(train_frames, vq_config.grid_xyz, config.occ_mask)
     val_set = OccupancyDataset(val_frames, vq_config.grid_xyz, config.occ_mask) if val_frames else None
     return StageTask(
