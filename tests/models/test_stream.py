@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from occvla.models.attention_mask import joint_attention_mask
+from occvla.models.config import AttentionImpl
 from occvla.models.joint_reference import dense_joint_forward
 from occvla.models.occupancy_stream import bev_positional_encoding, image_kv_from_cache
 from occvla.models.occvla import OccVLA, position_ids_from_mask
@@ -116,3 +117,24 @@ def test_bev_encoding_is_distinct_per_query_cell_and_row_major():
     # q = ix * qy + iy: the y half (second 32 channels) repeats every qy queries along x.
     torch.testing.assert_close(pe[0, 32:], pe[4, 32:])
     torch.testing.assert_close(pe[0, :32], pe[1, :32])
+
+
+@pytest.mark.slow  # flex attention's first call on a CPU builds its kernel: ~10 s
+def test_flex_attention_backbone_matches_eager_for_text_and_occupancy():
+    # Flex attention is the other kernel that honours Gemma2's logit soft-capping (SDPA would not).
+    config = tiny()
+    flex_config = dataclasses.replace(
+        config, backbone=dataclasses.replace(config.backbone, attn_implementation=AttentionImpl.FLEX)
+    )
+    torch.manual_seed(3)
+    eager = OccVLA(config).eval()
+    flex = OccVLA(flex_config).eval()
+    flex.load_state_dict(eager.state_dict())
+    assert flex.language_model.config._attn_implementation == "flex_attention"
+    batch = random_driving_batch(config, batch_size=2, seed=3)
+    with torch.no_grad():
+        a = eager.joint_forward(batch, with_occupancy=True)
+        b = flex.joint_forward(batch, with_occupancy=True)
+    real = batch.attention_mask_BL[:, config.backbone.num_image_tokens :].bool()
+    torch.testing.assert_close(b.text_logits_BKV[real], a.text_logits_BKV[real], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(b.query_hidden_BQD, a.query_hidden_BQD, rtol=1e-4, atol=1e-4)
