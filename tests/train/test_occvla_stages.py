@@ -67,6 +67,9 @@ def test_each_stage_loss_falls(staged_runs, stage):
     assert all(losses[s + 1] < losses[s] for s in (1, 2, 3)), losses
     assert losses[4] < 0.98 * losses[1], losses
     assert "meta_velocity_acc_pct" in runs[stage].validation  # predict() ran in the validation pass
+    # The run holds what inference needs: the tokenizer and the resolved config beside the checkpoints.
+    assert (root / f"s{stage}" / "tokenizer" / "tokenizer.json").is_file()
+    assert json.loads((root / f"s{stage}" / "config.json").read_text())["stage"] == stage
 
 
 def test_stage_2_keeps_the_vqvae_decoder_and_trains_the_projector_and_queries_through_it(staged_runs):

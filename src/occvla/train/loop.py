@@ -235,6 +235,8 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
         tmp = run_dir / (RESOLVED_CONFIG_FILE + ".tmp")
         tmp.write_text(json.dumps(config_to_dict(config), indent=1))
         os.replace(tmp, run_dir / RESOLVED_CONFIG_FILE)
+        if task.save_run_files is not None:
+            task.save_run_files(run_dir)
     if task.prepare is not None:
         with gathered_for_inference(train_module):
             task.prepare(model, info.device, run_dir)

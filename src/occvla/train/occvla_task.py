@@ -13,6 +13,8 @@ checkpoint or run) and `vqvae_from` (the stage-0 VQ-VAE, whose decoder goes into
 from __future__ import annotations
 
 import hashlib
+import os
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -141,6 +143,16 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
         plan = configure_stage(m, stage)
         return [ParamGroup(g.name, g.params, g.lr_scale) for g in plan.groups]
 
+    def save_tokenizer(run_dir: Path) -> None:
+        # Beside the checkpoints, so `occvla eval` / `predict` find it from the run alone.
+        final = run_dir / TOKENIZER_DIRNAME
+        if final.is_dir():
+            return
+        tmp = run_dir / f".{TOKENIZER_DIRNAME}.tmp-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tokenizer.save_pretrained(str(tmp))
+        os.replace(tmp, final)
+
     task = StageTask(
         name=stage.value,
         model=model,
@@ -153,6 +165,7 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
         checkpoint_unit_types=checkpoint_unit_types(),
         make_val_metrics=lambda: [PredictionMetrics(stage)],
         describe_item=describe,
+        save_run_files=save_tokenizer,
     )
     if stage is Stage.PLANNING_HEAD and config.meta_action_source is MetaActionSource.PREDICTED:
         source = _weights_fingerprint(Path(config.init_from) if config.init_from else None)

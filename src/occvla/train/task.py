@@ -72,6 +72,9 @@ class StageTask:
     # Called once after the model is on its device and wrapped, before the first step (stage 3's
     # cache of predicted meta actions is filled here, with the whole process group available).
     prepare: Callable[[nn.Module, torch.device, Path], None] | None = None
+    # Written once into the run directory by the main process (e.g. the tokenizer, which inference
+    # loads from `<run>/tokenizer`).
+    save_run_files: Callable[[Path], None] | None = None
     # Applied to every collated training batch before the loss (stage 3 swaps in cached meta actions).
     transform_batch: Callable[[Any], Any] | None = None
     samples_in: Callable[[Any], int] = field(default=lambda batch: batch.batch_size)
