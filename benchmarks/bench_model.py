@@ -11,8 +11,10 @@
   5. peak memory of one training step (tiny and small), measured in a fresh process as the growth of
      the resident-set high-water mark (VmHWM, reset through /proc/self/clear_refs) over the step.
 
-Timings are medians of interleaved repeats (A, B, A, B, ...) so a noisy shared CPU hits both sides;
-[1] also gives the ratio of the fastest runs.
+Timings are the process's CPU time (time.process_time; torch runs one intra-op thread by default here,
+so this is compute time, not time spent waiting for a core another job holds on a shared machine),
+medians of interleaved repeats (A, B, A, B, ...); [1] also gives the ratio of the fastest runs.
+Use --wall for wall-clock time (with --threads > 1 CPU time would add the threads up).
 Usage: .venv/bin/python benchmarks/bench_model.py [--repeats 5] [--threads 1] [--scales 4 2] [--only ...]
 """
 
@@ -45,6 +47,7 @@ from occvla.models.trainable import configure_stage
 PAPER_VIEWS, PAPER_TOKENS_PER_VIEW, PAPER_QUERIES, PAPER_TEXT = 6, 256, 625, 200
 BATCH = 2
 GENERATE_TOKENS = 32
+CLOCK = time.process_time  # --wall switches to time.perf_counter
 
 
 def print_parameter_counts() -> None:
@@ -70,9 +73,9 @@ def interleaved_times(
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            start = time.perf_counter()
+            start = CLOCK()
             fn()
-            times[name].append(time.perf_counter() - start)
+            times[name].append(CLOCK() - start)
     return (
         {name: statistics.median(t) for name, t in times.items()},
         {name: min(t) for name, t in times.items()},
@@ -275,15 +278,20 @@ def main() -> None:
         "--scales", type=int, nargs="+", default=[4, 2], help="divide the paper's token counts by these"
     )
     parser.add_argument("--only", choices=["predict", "steps", "stream", "memory"], default=None)
+    parser.add_argument("--wall", action="store_true", help="time wall-clock instead of process CPU time")
     parser.add_argument("--memory-child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    global CLOCK
+    CLOCK = time.perf_counter if args.wall else time.process_time
     if args.memory_child:
         name, stage = args.memory_child.split(":")
         _memory_child(name, Stage.parse(stage))
         return
+    clock = "wall-clock" if args.wall else "process CPU"
     print(
-        f"torch {torch.__version__}, {args.threads} thread(s), CPU, medians of {args.repeats} interleaved repeats"
+        f"torch {torch.__version__}, {args.threads} thread(s), CPU, {clock} time, "
+        f"medians of {args.repeats} interleaved repeats"
     )
     print_parameter_counts()
     if args.only in (None, "predict"):
