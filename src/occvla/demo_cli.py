@@ -50,7 +50,7 @@ class DemoConfig:
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     seed: int = 0
-    steps_per_stage: int = 20
+    steps_per_stage: int = 16
     vqvae_steps: int = 0  # 0: steps_per_stage
     model_preset: str = "tiny"
     global_batch_size: int = 4
@@ -78,7 +78,8 @@ class DemoConfig:
 @dataclass
 class PhaseRecord:
     name: str
-    seconds: float
+    seconds: float  # wall clock
+    cpu_seconds: float  # this process's CPU time, all threads: the wall time one free core would need
     summary: str
 
 
@@ -224,22 +225,42 @@ PHASES: tuple[tuple[str, Callable[[DemoState], str]], ...] = (
 
 # ---- report -----------------------------------------------------------------------------------------
 
+_PHASE_OF_STAGE = {"vqvae": "vqvae", "1": "stage 1", "2": "stage 2", "3": "stage 3"}
+
+
+def _step_split(result, phase_seconds: float) -> tuple[float, float]:
+    """(mean wall seconds per optimizer step, the phase's other seconds) from the loop's step timings."""
+    t = result.times
+    steps = len(t.forward)
+    in_steps = sum(t.data_wait) + sum(t.forward) + sum(t.backward) + sum(t.optimizer)
+    return (in_steps / steps if steps else 0.0), phase_seconds - in_steps
+
+
 def render_demo_report(state: DemoState, render_eval_report) -> str:
     c = state.config
     lines = ["# OccVLA demo run", "",
              f"Synthetic world: {c.scenes} scenes x {c.frames_per_scene} key frames, {c.image_size}-px views, "
              f"seed {c.seed}; model preset `{c.model_preset}`; {c.steps_per_stage} optimizer steps per stage "
              f"(global batch {c.global_batch_size}). Resolved config: `{DEMO_CONFIG_FILE}`.", "",
-             "## Phases", "", "| phase | seconds | result |", "| --- | ---: | --- |"]
-    lines += [f"| {p.name} | {p.seconds:.1f} | {p.summary} |" for p in state.phases]
-    lines += [f"| total | {sum(p.seconds for p in state.phases):.1f} | |", "", "## Training", "",
-              "| stage | run | steps | first loss | last loss | validation |", "| --- | --- | ---: | ---: | ---: | --- |"]
+             "## Phases", "", "Wall seconds, and CPU seconds of this process (all threads; what one free core needs).",
+             "", "| phase | wall (s) | CPU (s) | result |", "| --- | ---: | ---: | --- |"]
+    lines += [f"| {p.name} | {p.seconds:.1f} | {p.cpu_seconds:.1f} | {p.summary} |" for p in state.phases]
+    lines += [f"| total | {sum(p.seconds for p in state.phases):.1f} | {sum(p.cpu_seconds for p in state.phases):.1f} | |",
+              "", "## Training", "",
+              "Wall seconds per optimizer step (data + forward + backward + update), and the rest of the phase "
+              "(model build, stage-3 meta-action cache, validation, checkpoint): phase time at K steps is about "
+              "rest + K x per step.", "",
+              "| stage | run | steps | first loss | last loss | s / step | rest (s) | validation |",
+              "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    phase_seconds = {p.name: p.seconds for p in state.phases}
     for key, result in state.stage_results.items():
         losses = result.train_losses
         first = f"{losses[min(losses)]:.4g}" if losses else "-"
         last = f"{losses[max(losses)]:.4g}" if losses else "-"
         val = _validation_summary(result.validation) or "-"
-        lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {val} |")
+        per_step, rest = _step_split(result, phase_seconds[_PHASE_OF_STAGE[key]])
+        lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {per_step:.2f} | "
+                     f"{rest:.1f} | {val} |")
     lines += ["", "A few steps per stage on a tiny random-initialised model: the numbers below show the "
               "pipeline working end to end, not a trained driver.", ""]
     lines.append(render_eval_report(state.eval_results, state.trained, state.out / PREPARED_DIR / "val",
@@ -265,10 +286,10 @@ def run_demo(out: Path, config: DemoConfig, overwrite: bool = False, echo: Calla
     out.mkdir(parents=True, exist_ok=True)
     _write_json_atomic(out / DEMO_CONFIG_FILE, asdict(config))
     state = DemoState(out=out, config=config)
-    t_all = time.perf_counter()
+    t_all, c_all = time.perf_counter(), time.process_time()
     for number, (name, phase) in enumerate(PHASES, start=1):
         echo(f"[{number}/{len(PHASES)}] {name} ...")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             summary = phase(state)
         except MissingPartError:
@@ -276,10 +297,11 @@ def run_demo(out: Path, config: DemoConfig, overwrite: bool = False, echo: Calla
         except Exception as exc:
             raise PhaseError(f"phase {name} failed ({type(exc).__name__}: {exc}); the unfinished run is in {out} "
                              f"(no {REPORT_FILE})") from exc
-        seconds = time.perf_counter() - t0
-        state.phases.append(PhaseRecord(name, seconds, summary))
-        echo(f"[{number}/{len(PHASES)}] {name} done in {seconds:.1f} s: {summary}")
-    echo(f"demo finished in {time.perf_counter() - t_all:.1f} s; report: {out / REPORT_FILE}")
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+        state.phases.append(PhaseRecord(name, seconds, cpu, summary))
+        echo(f"[{number}/{len(PHASES)}] {name} done in {seconds:.1f} s (CPU {cpu:.1f} s): {summary}")
+    echo(f"demo finished in {time.perf_counter() - t_all:.1f} s (CPU {time.process_time() - c_all:.1f} s); "
+         f"report: {out / REPORT_FILE}")
     return state
 
 

@@ -16,7 +16,7 @@ from occvla.cli import main as occvla_main
 from occvla.demo_cli import PHASES, DemoConfig, MissingPartError, _require
 from occvla.eval.report import REPORT_SECTIONS
 
-MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--steps-per-stage", "2", "--global-batch-size", "2",
+MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--steps-per-stage", "2", "--global-batch-size", "1",
          "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-pictures", "1", "--seed", "0"]
 
 
@@ -34,7 +34,7 @@ def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_
     out, printed = demo_run
     for number, (name, _) in enumerate(PHASES, start=1):
         assert f"[{number}/{len(PHASES)}] {name} ..." in printed
-        assert re.search(rf"\[{number}/{len(PHASES)}\] {name} done in [0-9.]+ s", printed), name
+        assert re.search(rf"\[{number}/{len(PHASES)}\] {name} done in [0-9.]+ s \(CPU [0-9.]+ s\)", printed), name
     assert f"report: {out / 'report.md'}" in printed
     config = json.loads((out / "demo_config.json").read_text())
     assert config["steps_per_stage"] == 2 and config["scenes"] == 2

@@ -33,7 +33,15 @@ from occvla.constants import (
     OCC_GRID_SHAPE,
 )
 from occvla.data.cot import cot_prompt
-from occvla.data.dataset import IMAGE_MEAN, IMAGE_STD, DrivingDataset, DrivingSample, TextTask, collate_driving, load_image
+from occvla.data.dataset import (
+    IMAGE_MEAN,
+    IMAGE_STD,
+    DrivingDataset,
+    DrivingSample,
+    TextTask,
+    collate_driving,
+    load_image,
+)
 from occvla.data.errors import DataFormatError
 from occvla.data.labeller import LabellerConfig, label_past_meta_action
 from occvla.data.meta_action import FALLBACK_META_ACTION, DirectionAction, MetaAction, VelocityAction
@@ -186,8 +194,8 @@ def predict_frame(trained: TrainedModel, sample: DrivingSample, with_occupancy: 
         bev = render_prediction_bev(FramePrediction(
             title=f"prediction ({source.get('sample_token', 'images')})",
             gt_occ_XYZ=gt.get("occ_XYZ"), gt_mask_XYZ=gt.get("mask_XYZ"), pred_occ_XYZ=occ_XYZ.numpy(),
-            history_T2=np.asarray(sample.ego_history_T2), future_T2=gt.get("future_T2", np.zeros((0, 2))),
-            future_valid_T=gt.get("future_valid_T", np.zeros(0, dtype=bool)), predicted_T2=np.asarray(waypoints),
+            history_T2=np.asarray(sample.ego_history_T2), future_T2=gt.get("future_T2"),
+            future_valid_T=gt.get("future_valid_T"), predicted_T2=np.asarray(waypoints),
             gt_action=gt.get("action"), predicted_action=action, generated_text=pred.texts[0],
         ), Path(out_dir) / "occupancy_bev.png")
         voxels = render_voxels_3d(full_XYZ, Path(out_dir) / "occupancy_3d.png")

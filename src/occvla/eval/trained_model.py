@@ -11,7 +11,7 @@ otherwise the prepared split's `tokenizer/` (a val split is prepared with the tr
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +34,6 @@ from occvla.train.checkpoint import (
 
 # A run directory is <run>/checkpoints/step_N: the run is two levels above a checkpoint.
 _RUN_LEVELS_ABOVE_CHECKPOINT = 2
-# Model-config fields a training config may override (the ablations: lambda = 0, no ego history).
-_MODEL_OVERRIDE_KEY = "model"
 
 
 @dataclass
@@ -72,29 +70,13 @@ def find_tokenizer_dir(checkpoint: Path, split_dir: Path | None) -> Path:
     )
 
 
-def _apply_model_overrides(config: OccVLAConfig, overrides: dict, where: str) -> OccVLAConfig:
-    """`{"occ_loss_weight": 0.0, "planning": {"use_ego_history": false}}`-style nested overrides."""
-    changes = {}
-    for name, value in overrides.items():
-        if not hasattr(config, name):
-            raise ValueError(f"{where}: model override {name!r} is not an OccVLAConfig field")
-        current = getattr(config, name)
-        if isinstance(value, dict) and hasattr(current, "__dataclass_fields__"):
-            unknown = sorted(set(value) - set(current.__dataclass_fields__))
-            if unknown:
-                raise ValueError(f"{where}: model override {name}.{unknown} are not fields of {type(current).__name__}")
-            value = replace(current, **value)
-        changes[name] = value
-    return replace(config, **changes)
-
-
 def model_config_for(train_config: dict, tokenizer, where: str) -> OccVLAConfig:
     name = train_config.get("model_preset")
     if not isinstance(name, str):
         raise DataFormatError(f"{where}: trainer config names no model_preset")
-    config = preset(name).with_tokenizer(tokenizer)
-    overrides = train_config.get(_MODEL_OVERRIDE_KEY) or {}
-    return _apply_model_overrides(config, overrides, where) if overrides else config
+    # The trainer builds every stage's model from the preset alone (occvla.train.occvla_task.build_model);
+    # stage 3's planning meta source only changes how training feeds the head, not any weight.
+    return preset(name).with_tokenizer(tokenizer)
 
 
 def load_trained_model(

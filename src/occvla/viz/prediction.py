@@ -20,6 +20,7 @@ from occvla.viz.bev import class_legend_handles, draw_bev  # noqa: E402
 
 PANEL_SIZE_IN = 5.0
 LEGEND_WIDTH_IN = 1.6
+LEFT_MARGIN_IN = 0.8  # room for the y-axis label
 DPI = 110
 TEXT_WRAP_CHARS = 110  # the generated CoT under the panels, wrapped to the figure width
 MAX_TEXT_LINES = 4
@@ -34,8 +35,8 @@ class FramePrediction:
     gt_mask_XYZ: np.ndarray | None  # camera mask of the label (dimmed outside)
     pred_occ_XYZ: np.ndarray | None  # model-grid class ids; None when occupancy was not decoded
     history_T2: np.ndarray
-    future_T2: np.ndarray
-    future_valid_T: np.ndarray
+    future_T2: np.ndarray | None  # None when there is no label (raw images)
+    future_valid_T: np.ndarray | None
     predicted_T2: np.ndarray
     gt_action: MetaAction | None  # None when there is no label (raw images)
     predicted_action: MetaAction
@@ -53,6 +54,8 @@ def save_figure_atomic(fig, path: Path) -> Path:
 
 
 def _wrapped(text: str) -> str:
+    # An undertrained model generates arbitrary bytes: draw control characters as a visible "?".
+    text = "".join(c if c.isprintable() or c.isspace() else "?" for c in text)
     words, lines, line = text.split(), [], ""
     for word in words:
         if line and len(line) + 1 + len(word) > TEXT_WRAP_CHARS:
@@ -90,7 +93,7 @@ def render_prediction_bev(frame: FramePrediction, path: Path) -> Path:
     if frame.generated_text:
         fig.text(0.01, 0.01, _wrapped("generated: " + frame.generated_text), fontsize=7, va="bottom",
                  family="monospace")
-    fig.subplots_adjust(left=0.06, right=1 - LEGEND_WIDTH_IN / fig.get_figwidth(), bottom=0.2, top=0.9,
+    fig.subplots_adjust(left=LEFT_MARGIN_IN / fig.get_figwidth(), right=1 - LEGEND_WIDTH_IN / fig.get_figwidth(), bottom=0.2, top=0.9,
                         wspace=0.25)
     try:
         return save_figure_atomic(fig, path)
