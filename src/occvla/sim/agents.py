@@ -54,6 +54,7 @@ IDM_HEADWAY_S = 1.4
 IDM_MAX_DECEL = 6.0
 MOVING_SPEED_MPS = 0.3  # below this a vehicle is "stopped" (nuScenes attribute)
 PED_MOVING_SPEED_MPS = 0.2
+PED_YIELD_DISTANCE_M = 25.0  # a pedestrian does not step out in front of a car this close
 
 
 @dataclass
@@ -75,6 +76,7 @@ class Agent:
     trigger_m: float = 0.0
     cross_to_y: float = 0.0
     started: bool = False
+    walk_block: tuple[float, float] | None = None  # SIDEWALK: x range a walker never enters
     history: list[tuple[float, float, float, float]] = field(default_factory=list)  # (x, y, yaw, v) per frame
 
     @property
@@ -178,11 +180,15 @@ def step_agent(agent: Agent, agents: list[Agent], extra, dt: float, ego_to_cross
             agent.y += dist * agent.direction
         return
     if agent.motion == Motion.SIDEWALK:
-        agent.x += agent.v * math.cos(agent.yaw) * dt
+        x_new = agent.x + agent.v * math.cos(agent.yaw) * dt
+        if agent.walk_block is not None and agent.walk_block[0] - 1.0 <= x_new <= agent.walk_block[1] + 1.0:
+            agent.yaw = math.pi - agent.yaw  # walkers turn back at the crossing road instead of walking onto it
+            return
+        agent.x = x_new
         agent.y += agent.v * math.sin(agent.yaw) * dt
         return
     # crossing pedestrian
-    if not agent.started and 0.0 < ego_to_crosswalk_m <= agent.trigger_m:
+    if not agent.started and PED_YIELD_DISTANCE_M < ego_to_crosswalk_m <= agent.trigger_m:
         agent.started = True
         agent.v = agent.v_des
     if agent.started:

@@ -37,6 +37,10 @@ FOLLOW_HEADWAY_S = 1.5
 FOLLOW_GAP_SLACK_M = 8.0
 CLOSE_GAP_FRACTION = 0.7  # closer than this fraction of the following gap: brake at once
 STOP_MARGIN_M = 4.0
+LEAD_BRAKE_ASSUMED_MPS2 = 3.0  # how hard a lead vehicle may brake, for the ego's following distance
+TURN_CONFLICT_LOOKAHEAD_M = 30.0
+TURN_WAIT_BEFORE_ARC_M = 1.0
+ONCOMING_CLEAR_S = 5.0  # a left turn waits while oncoming traffic is this close in time
 CREEP_SPEED_MPS = 1.0
 CREEP_STOP_RANGE_M = 10.0  # stop this far before an obstacle / crosswalk edge
 # Lane changes
@@ -51,7 +55,8 @@ BLOCKER_REACT_M = 45.0
 SLOW_LEAD_MARGIN_MPS = 3.0
 SLOW_LEAD_REACT_M = 30.0
 ROUTE_LC_DEADLINE_M = 25.0  # lane changes must end this far before the intersection
-ROUTE_COMMIT_M = 150.0  # within this distance of the intersection the ego keeps its route lane
+ROUTE_COMMIT_M = 150.0
+TURN_ARC_LEAD_M = 15.0  # turn arcs start up to this far before the stop line (left turns, wide radius)  # within this distance of the intersection the ego keeps its route lane
 # Turn arcs
 RIGHT_TURN_RADIUS_M = 7.0
 LEFT_TURN_MIN_RADIUS_M = 9.0
@@ -185,8 +190,8 @@ class Ego:
             return
         length = max(self.v * LC_DURATION_S, LC_MIN_LENGTH_M)
         to_entry = None if lay.intersection_x is None else lay.intersection_entry_x() - self.x
-        if to_entry is not None and to_entry >= 0 and to_entry < length + ROUTE_LC_DEADLINE_M:
-            return
+        if to_entry is not None and to_entry >= -TURN_ARC_LEAD_M and to_entry < length + ROUTE_LC_DEADLINE_M + TURN_ARC_LEAD_M:
+            return  # a lane change must end before any turn arc can start
         target = None
         route_lane = None
         if to_entry is not None and to_entry > 0 and self.route != Turn.NONE:
@@ -221,9 +226,36 @@ class Ego:
                 gap, v_lead, static = self.lead(lane_y, agents)
                 if gap is not None and (static or v_lead < CRAWL_SPEED_MPS):
                     stops.append(gap - STOP_MARGIN_M)
+                elif gap is not None:
+                    # the lead may brake: keep room to stop behind wherever it could stop, once
+                    # that point is within the ego's own braking distance (else following handles it)
+                    room = gap + v_lead**2 / (2 * LEAD_BRAKE_ASSUMED_MPS2) - STOP_MARGIN_M
+                    if room < self.v**2 / (2 * DECEL_MPS2) + self.v * 2 * KEYFRAME_DT_S:
+                        stops.append(room)
             if self.crosswalk_blocked(agents):
                 stops.append(lay.crosswalk_x - CROSSWALK_HALF_WIDTH_M - EGO_LENGTH_M / 2 - self.x - STOP_MARGIN_M / 2)
+            arc = self._arc()
+            if arc is not None and self.turn_conflict(agents, arc):
+                stops.append(arc[0] - self.x - TURN_WAIT_BEFORE_ARC_M)
         return min(stops) if stops else None
+
+    def turn_conflict(self, agents: list[Agent], arc: tuple[float, float, float]) -> bool:
+        """Must the ego wait before its turn? Left: oncoming traffic reaches the intersection soon;
+        right: something moving on the right shoulder / lane beside the arc."""
+        lay = self.layout
+        cx, _, side = arc
+        if cx - self.x > TURN_CONFLICT_LOOKAHEAD_M:
+            return False
+        assert lay.intersection_x is not None
+        for a in agents:
+            if a.motion != Motion.LANE or a.axis != 0:
+                continue
+            if side > 0 and a.direction < 0 and a.x > lay.intersection_x - lay.cross_half_width:
+                if (a.x - lay.intersection_x) / max(a.v, 0.1) < ONCOMING_CLEAR_S:
+                    return True  # not yet through the intersection and arriving soon
+            if side < 0 and a.direction > 0 and a.y < self.y - 1.0 and cx - EGO_LENGTH_M < a.x < lay.intersection_x + 2.0:
+                return True
+        return False
 
     def _choose_accel(self, agents: list[Agent]) -> float:
         v_target = self.v_des
@@ -256,7 +288,7 @@ class Ego:
                     v_target = min(v_target, max(v_lead, 0.0))
         if wanted == 0:
             if self.v + ACCEL_MPS2 * KEYFRAME_DT_S <= v_target + SPEED_TOLERANCE_MPS / 2:
-                wanted = 1
+                wanted = 0 if self._acceleration_would_bind(agents, stop) else 1
             elif self.v - DECEL_MPS2 * KEYFRAME_DT_S >= v_target - SPEED_TOLERANCE_MPS:
                 wanted = -1
         accel = {1: ACCEL_MPS2, 0: 0.0, -1: -DECEL_MPS2}
@@ -264,6 +296,23 @@ class Ego:
         if mode == 1 and self.v + ACCEL_MPS2 * KEYFRAME_DT_S > v_target + SPEED_TOLERANCE_MPS:
             mode = self._set_mode(0, safety=True, accel=None)  # never overshoot the target a lot
         return accel[mode]
+
+    def _acceleration_would_bind(self, agents: list[Agent], stop: float | None) -> bool:
+        """Would accelerating for the minimum hold time force braking right after? (Do not
+        accelerate towards a slower lead or a stop just to brake again.)"""
+        horizon = MIN_MODE_HOLD_STEPS * KEYFRAME_DT_S
+        v_end = self.v + ACCEL_MPS2 * horizon
+        travelled = (self.v + v_end) / 2 * horizon
+        braking = v_end**2 / (2 * DECEL_MPS2) + v_end * 2 * KEYFRAME_DT_S
+        if stop is not None and stop - travelled < braking:
+            return True
+        if self.phase != "main":
+            return False
+        gap, v_lead, _ = self.lead(self.y if self.lc is None else self.lc.y_to, agents)
+        if gap is None:
+            return False
+        room = gap - travelled + v_lead * horizon + v_lead**2 / (2 * LEAD_BRAKE_ASSUMED_MPS2) - STOP_MARGIN_M
+        return room < braking
 
     def _set_mode(self, wanted: int, safety: bool, accel: float | None):
         """Apply hysteresis; returns the acceleration when `accel` is given, else the mode."""
@@ -301,7 +350,7 @@ class Ego:
                 if before < LC_DURATION_S / 2 <= self.lc.elapsed_s:
                     lane_cross = (DirectionAction.CHANGE_LANE_LEFT if self.lc.y_to > self.lc.y_from
                                   else DirectionAction.CHANGE_LANE_RIGHT)
-            if arc is not None and x_new >= arc[0]:
+            if arc is not None and self.x <= arc[0] <= x_new:  # past the arc start already: the turn is missed
                 self.phase = "arc"
                 self._arc_params = arc
                 self._arc_y0 = self.y

@@ -43,8 +43,10 @@ V_DES_RANGE_MPS = (8.0, 13.0)
 V0_RANGE_MPS = (5.0, 12.0)
 INTERSECTION_PROB = 0.6
 INTERSECTION_MIN_X_M = 70.0
+EXPECTED_SPEED_FRACTION = 0.75
 BLOCKER_PROB = 0.6
 SLOW_LEAD_PROB = 0.5
+PARK_CLEARANCE_M = 8.0
 CROSSING_PROB = 0.6
 TRAFFIC_SPACING_M = 45.0  # mean spacing of moving vehicles per lane
 FEATURE_CAP_M = 80.0  # distances in the truth features are capped here ("nothing in view")
@@ -73,7 +75,8 @@ def simulate_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
     v_des = float(rng.uniform(*V_DES_RANGE_MPS))
     length = (V_DES_RANGE_MPS[1] + 1) * (duration + FUTURE_STEPS * KEYFRAME_DT_S) + 80.0
     with_inter = bool(rng.random() < INTERSECTION_PROB)
-    inter_x = max(INTERSECTION_MIN_X_M, v_des * duration * float(rng.uniform(0.35, 0.65)))
+    # reached around a third of the way through the scene (the ego averages below its desired speed)
+    inter_x = max(INTERSECTION_MIN_X_M, EXPECTED_SPEED_FRACTION * v_des * duration * float(rng.uniform(0.3, 0.55)))
     layout = make_layout(rng, length, with_inter, inter_x)
     lane = int(rng.integers(layout.n_forward))
     route = Turn.NONE
@@ -87,7 +90,7 @@ def simulate_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
     speeds = [ego.v]
     # FUTURE_STEPS extra steps so every written frame has a complete 3 s truth window.
     for _ in range(frames - 1 + FUTURE_STEPS):
-        extra = [ego.as_obstacle()] if ego.phase == "main" else []
+        extra = [ego.as_obstacle()]  # followers see the ego in its lane, also while it turns away
         to_cw = layout.crosswalk_x - ego.x if ego.phase == "main" else -1.0
         ego.step(agents)
         for a in agents:
@@ -133,6 +136,18 @@ def _features(ego: Ego, agents: list[Agent]) -> dict[str, float]:
         "lane_change_progress": 0.0 if ego.lc is None else float(min(ego.lc.elapsed_s / LC_DURATION_S, 1.0)),
         "stop_distance": FEATURE_CAP_M if stop is None else float(np.clip(stop, -FEATURE_CAP_M, FEATURE_CAP_M)),
     }
+
+
+def _cross_corridor(lay: Layout) -> tuple[float, float] | None:
+    """x range of the crossing road (with its sidewalks' kerbs), or None without an intersection."""
+    if lay.intersection_x is None:
+        return None
+    return (lay.intersection_x - lay.cross_half_width, lay.intersection_x + lay.cross_half_width)
+
+
+def _in_cross_corridor(lay: Layout, x: float, margin: float) -> bool:
+    corridor = _cross_corridor(lay)
+    return corridor is not None and corridor[0] - margin <= x <= corridor[1] + margin
 
 
 def _vehicle_class(rng: np.random.Generator):
@@ -186,6 +201,8 @@ def _spawn(rng: np.random.Generator, lay: Layout, ego: Ego, length: float) -> li
         v = float(rng.uniform(3.5, 6.0))
         agents.append(Agent(BICYCLE, Motion.LANE, s, shoulder_r, 0.0, v=v, v_des=v))
     for s in spawn_positions(rng, -40.0, length, int(rng.poisson(length / 30)), 7.0):
+        if _in_cross_corridor(lay, s, PARK_CLEARANCE_M):
+            continue  # nobody parks in the intersection
         cls = MOTORCYCLE if rng.random() < 0.12 else CAR
         yaw = math.pi if rng.random() < 0.8 else 0.0
         agents.append(Agent(cls, Motion.PARKED, s, shoulder_l, yaw, parked=True, ridden=False))
@@ -197,11 +214,18 @@ def _spawn(rng: np.random.Generator, lay: Layout, ego: Ego, length: float) -> li
             moving = rng.random() < 0.7
             v = float(rng.uniform(1.0, 1.6)) if moving else 0.0
             yaw = 0.0 if rng.random() < 0.5 else math.pi
-            agents.append(Agent(PEDESTRIAN, Motion.SIDEWALK, s, walk_y + float(rng.uniform(-0.8, 0.8)), yaw, v=v, v_des=v))
+            if _in_cross_corridor(lay, s, 1.0):
+                continue
+            agents.append(Agent(PEDESTRIAN, Motion.SIDEWALK, s, walk_y + float(rng.uniform(-0.8, 0.8)), yaw, v=v, v_des=v,
+                                walk_block=_cross_corridor(lay)))
         for s in spawn_positions(rng, -40.0, length, int(rng.poisson(length / 90)), 5.0):
+            if _in_cross_corridor(lay, s, 1.0):
+                continue
             agents.append(Agent(BICYCLE, Motion.PARKED, s, edge + side * (SIDEWALK_WIDTH_M - 0.5), math.pi / 2,
                                 ridden=False))
         for s in spawn_positions(rng, -40.0, length, int(rng.poisson(length / 150)), 5.0):
+            if _in_cross_corridor(lay, s, 1.0):
+                continue
             agents.append(Agent(BARRIER if rng.random() < 0.5 else CONE, Motion.PARKED, s, edge + side * 0.6, 0.0))
     # pedestrians crossing at the zebra, triggered by the ego approaching
     if rng.random() < CROSSING_PROB:

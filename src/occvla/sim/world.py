@@ -234,7 +234,8 @@ BUILDING_GAP_RANGE_M = (2.0, 10.0)
 TREE_SPACING_RANGE_M = (7.0, 16.0)
 TREE_SIZE_M = 2.4
 TREE_HEIGHT_RANGE_M = (3.5, 7.0)
-TWO_FORWARD_LANES_PROB = 0.75  # lane changes need two lanes in the ego's direction
+TWO_FORWARD_LANES_PROB = 0.75
+CROSSWALK_MIN_X_M = 60.0  # the ego starts at x = 0 and must have room to stop  # lane changes need two lanes in the ego's direction
 TURN_ARROW_SETS = {
     1: ((Turn.LEFT,), (Turn.STRAIGHT,), (Turn.RIGHT,)),
     2: ((Turn.LEFT, Turn.STRAIGHT), (Turn.STRAIGHT, Turn.RIGHT), (Turn.LEFT, Turn.RIGHT)),
@@ -252,9 +253,11 @@ def make_layout(rng: np.random.Generator, length_m: float, with_intersection: bo
         turns_options = TURN_ARROW_SETS[n_forward]
         lane_turns = turns_options[int(rng.integers(len(turns_options)))]
         crosswalk_x = inter - LANE_WIDTH_M * CROSS_LANES_PER_SIDE - SIDEWALK_WIDTH_M - 40.0 - float(rng.uniform(0, 30))
+        if crosswalk_x < CROSSWALK_MIN_X_M:  # too close to the start to stop for: put it past the intersection
+            crosswalk_x = inter + LANE_WIDTH_M * CROSS_LANES_PER_SIDE + SIDEWALK_WIDTH_M + 30.0 + float(rng.uniform(0, 30))
     else:
         lane_turns = (Turn.NONE,) * n_forward
-        crosswalk_x = float(rng.uniform(0.3, 0.7) * length_m)
+        crosswalk_x = max(CROSSWALK_MIN_X_M, float(rng.uniform(0.3, 0.7) * length_m))
     gravel = []
     x = x_min
     while x < x_max:
