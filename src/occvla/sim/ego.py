@@ -8,10 +8,8 @@ magnitudes, held for a minimum time) and a lateral manoeuvre (keep lane, change 
 The path is a lane centreline, a cosine lane-change curve laid out in space, or a circular turn
 arc; speed is integrated with constant acceleration inside each step.
 
-The world's ground-truth intent for key frame t is read from what the ego then executes over
-[t, t + 3 s] (`intent_at`), never from the trajectory's shape: a turn if the window contains the
-turn arc's midpoint, a lane change if it contains the lane-boundary crossing, stop if the ego
-stands still for most of the window; velocity is the majority longitudinal mode.
+Each step is logged (`StepLog`) so that `occvla.sim.intent` can read the ground-truth intent
+from what the ego executed.
 """
 
 from __future__ import annotations
@@ -19,8 +17,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from occvla.constants import EGO_LENGTH_M, FUTURE_STEPS, KEYFRAME_DT_S
-from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.constants import EGO_LENGTH_M, KEYFRAME_DT_S
+from occvla.data.meta_action import DirectionAction
 from occvla.sim.agents import LANE_HALF_CORRIDOR_M, Agent, Motion, advance
 from occvla.sim.world import CROSSWALK_HALF_WIDTH_M, LANE_WIDTH_M, Layout, Turn
 
@@ -60,10 +58,7 @@ TURN_ARC_LEAD_M = 15.0  # turn arcs start up to this far before the stop line (l
 # Turn arcs
 RIGHT_TURN_RADIUS_M = 7.0
 LEFT_TURN_MIN_RADIUS_M = 9.0
-# Ground-truth intent
-STOP_MIN_STEPS = 4
-CRAWL_SPEED_MPS = 0.5  # "barely moves": a crawl in a queue is a stop
-TURN_JUDGED_BEFORE_END_STEPS = 0.5  # "stop": at rest for at least 2 s of the 3 s window
+CRAWL_SPEED_MPS = 0.5  # "barely moves": a crawl in a queue counts as standing (StepLog.stopped)
 # Pedestrians on the crosswalk block the ego's half of the road until they have passed this y.
 PED_CLEAR_Y_M = 1.0
 
@@ -392,37 +387,3 @@ class Ego:
         self.log.append(StepLog(a, v_new - self.v, stopped, lane_cross, turn_mid, turn_frac))
         self.v = v_new
         self.poses.append((self.x, self.y, self.yaw))
-
-
-def intent_at(log: list[StepLog], frame: int) -> MetaAction:
-    """Ground-truth meta action of key frame `frame`: what the ego executes over the next 3 s."""
-    window = log[frame : frame + FUTURE_STEPS]
-    assert len(window) == FUTURE_STEPS, "simulate FUTURE_STEPS extra steps past the last frame"
-    direction = DirectionAction.GO_STRAIGHT
-    # A turn counts when the ego passes the arc's midpoint (half the 90 deg) before the middle of the
-    # window's last interval — where the last waypoint pair's direction measures the heading.
-    turns = [s.turn_mid for k, s in enumerate(window)
-             if s.turn_mid is not None and k + s.turn_mid_frac <= FUTURE_STEPS - TURN_JUDGED_BEFORE_END_STEPS]
-    crosses = [s.lane_cross for s in window if s.lane_cross is not None]
-    if turns:
-        direction = turns[0]
-    elif crosses:
-        direction = crosses[0]
-    elif sum(s.stopped for s in window) >= STOP_MIN_STEPS:
-        direction = DirectionAction.STOP
-    # a step counts as accelerating / braking when its speed change is at least half a full step's
-    # (the step in which the ego comes to rest is mostly spent standing)
-    n_acc = sum(s.dv >= 0.5 * ACCEL_MPS2 * KEYFRAME_DT_S for s in window)
-    n_dec = sum(s.dv <= -0.5 * DECEL_MPS2 * KEYFRAME_DT_S for s in window)
-    n_keep = FUTURE_STEPS - n_acc - n_dec
-    # Majority of the window's steps; a tie with "maintain" goes to the manoeuvre in progress.
-    if n_acc > n_dec and n_acc >= n_keep:
-        velocity = VelocityAction.ACCELERATE
-    elif n_dec > n_acc and n_dec >= n_keep:
-        velocity = VelocityAction.DECELERATE
-    elif n_acc == n_dec and n_acc >= n_keep:
-        net = sum(s.accel for s in window)
-        velocity = VelocityAction.ACCELERATE if net > 0 else VelocityAction.DECELERATE
-    else:
-        velocity = VelocityAction.MAINTAIN_SPEED
-    return MetaAction(velocity, direction)

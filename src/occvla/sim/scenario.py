@@ -27,7 +27,8 @@ from occvla.sim.agents import (
     spawn_positions,
     step_agent,
 )
-from occvla.sim.ego import LC_DURATION_S, Ego, intent_at
+from occvla.sim.ego import LC_DURATION_S, Ego
+from occvla.sim.intent import intent_at
 from occvla.sim.occupancy import Box
 from occvla.sim.world import (
     GROUND_TOP_Z,
