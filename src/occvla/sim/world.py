@@ -232,7 +232,8 @@ BUILDING_DEPTH_RANGE_M = (8.0, 16.0)
 BUILDING_HEIGHT_RANGE_M = (4.0, 14.0)
 BUILDING_GAP_RANGE_M = (2.0, 10.0)
 TREE_SPACING_RANGE_M = (7.0, 16.0)
-TREE_SIZE_M = 2.4
+TREE_TRUNK_M = 0.4
+TREE_CROWN_RANGE_M = (2.0, 3.2)
 TREE_HEIGHT_RANGE_M = (3.5, 7.0)
 TWO_FORWARD_LANES_PROB = 0.75
 CROSSWALK_MIN_X_M = 60.0  # the ego starts at x = 0 and must have room to stop  # lane changes need two lanes in the ego's direction
@@ -297,10 +298,12 @@ def _structures(rng: np.random.Generator, lay: Layout) -> list[StaticBox]:
         x = lay.x_min + float(rng.uniform(0, 8))
         while x < lay.x_max:
             if not any(a <= x <= b for a, b in keep_out):
-                boxes.append(
-                    StaticBox(x, tree_y, TREE_SIZE_M, TREE_SIZE_M, GROUND_TOP_Z,
-                              GROUND_TOP_Z + float(rng.uniform(*TREE_HEIGHT_RANGE_M)), VEGETATION)
-                )
+                height = float(rng.uniform(*TREE_HEIGHT_RANGE_M))
+                crown = float(rng.uniform(*TREE_CROWN_RANGE_M))
+                top = GROUND_TOP_Z + height
+                # trunk, then crown (Occ3D labels both as vegetation)
+                boxes.append(StaticBox(x, tree_y, TREE_TRUNK_M, TREE_TRUNK_M, GROUND_TOP_Z, top - crown, VEGETATION))
+                boxes.append(StaticBox(x, tree_y, crown, crown, top - crown, top, VEGETATION))
             x += float(rng.uniform(*TREE_SPACING_RANGE_M))
     if lay.intersection_x is not None:
         # buildings along the crossing road, behind its sidewalks
