@@ -123,12 +123,19 @@ def test_stage_3_trains_on_the_cached_predicted_meta_actions(staged_runs, micro_
         built.loss_fn = loss_fn
         return built
 
+    def stage3(steps: int):
+        return resolve_config("tiny", Stage.PLANNING_HEAD, [*OVERFIT, f"max_steps={steps}", "val_batches=0",
+                                                            "checkpoint_every=1", f"init_from={root / 's2'}"])
+
     with one_thread():
-        train(resolve_config("tiny", Stage.PLANNING_HEAD, [*OVERFIT, "max_steps=1", "val_batches=0",
-                                                             f"init_from={root / 's2'}"]),
-              recording_builder, out, progress=False)
+        train(stage3(1), recording_builder, out, progress=False)
+        assert seen == {t: e[:2] for t, e in edited.items()}
+        assert all(seen[t] != list(labels[t]) for t in labels)
+        # 3) A resumed run reuses the cache made from the same weights instead of predicting again.
+        seen.clear()
+        result = train(stage3(2), recording_builder, out, resume="latest", progress=False)
+    assert result.final_step == 2 and sorted(train_losses(out)) == [1, 2]
     assert seen == {t: e[:2] for t, e in edited.items()}
-    assert all(seen[t] != list(labels[t]) for t in labels)
 
 
 def test_fsdp2_two_processes_train_the_tiny_preset_like_one_process(staged_runs, micro_data, tmp_path):
