@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 from sklearn.ensemble import HistGradientBoostingClassifier
+from sklearn.metrics import balanced_accuracy_score
 
 from occvla.constants import HISTORY_STEPS, KEYFRAME_DT_S
 from occvla.data.labeller import LabellerConfig, label_past_meta_action
@@ -70,7 +71,9 @@ def main() -> None:
             def x(split, idx=idx):
                 return np.array([(r[0] + r[1]) if idx is None else r[1] for r in rows[split]])
             clf = HistGradientBoostingClassifier(max_iter=100, random_state=0).fit(x("train"), y_tr)
-            out.append(f"{label} {np.mean(clf.predict(x('val')) == y_va):.1%}")
+            pred = clf.predict(x("val"))
+            # balanced accuracy (mean per-class recall): "straight" dominates plain accuracy
+            out.append(f"{label} {np.mean(pred == y_va):.1%} (balanced {balanced_accuracy_score(y_va, pred):.1%})")
         print(" | ".join(out))
 
 
