@@ -93,6 +93,19 @@ def test_eval_report_holds_every_table_and_its_pictures(evaluated):
             assert image.format == "PNG" and min(image.size) > 200
 
 
+def test_eval_without_occupancy_scores_driving_and_leaves_the_occupancy_tables_empty(setup, tmp_path):
+    out = tmp_path / "noocc"
+    assert occvla_main(["eval", "--split", str(setup["val"]), "--checkpoint", str(setup["run"]), "--out", str(out),
+                        "--no-occupancy", "--max-frames", "1", "--max-questions", "1", "--pictures", "1",
+                        "--no-progress"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["num_frames"] == 1 and metrics["results"]["occupancy"] is None
+    assert "l2_at_3s_m" in metrics["scalars"] and not any(k.startswith("occ_") for k in metrics["scalars"])
+    report = (out / "report.md").read_text()
+    assert "Occupancy was not decoded" in report
+    assert len(metrics["pictures"]) == 1 and set(metrics["pictures"][0]) == {"views", "bev"}
+
+
 def test_eval_refuses_an_existing_output_and_a_missing_checkpoint(setup, evaluated, tmp_path, capsys):
     args = ["eval", "--split", str(setup["val"]), "--no-progress"]
     assert occvla_main(args + ["--checkpoint", str(setup["run"]), "--out", str(evaluated)]) == 2

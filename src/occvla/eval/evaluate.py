@@ -176,7 +176,10 @@ def _evaluate_driving(trained, split_dir, config, out_dir, predictions_file):
                          boxes_BTN5.to(device), valid_BTN.to(device))
         meta.update_from_actions(pred.meta_actions, batch.meta_velocity_B, batch.meta_direction_B,
                                  pred.meta_action_parsed)
-        labels = [load_occ3d_label(dataset.occ3d_root / r.occ_path, ("semantics", "mask_camera")) for r in records]
+        # Full-resolution labels: for the official score and the pictures only.
+        need_labels = pred.occupancy_BXYZ is not None or any(i in pictured for i in chunk)
+        labels = [load_occ3d_label(dataset.occ3d_root / r.occ_path, ("semantics", "mask_camera"))
+                  for r in records] if need_labels else []
         if pred.occupancy_BXYZ is not None:
             occ_grid.update(pred.occupancy_BXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
             full_BXYZ = upsample_to_grid(pred.occupancy_BXYZ, OCC_GRID_SHAPE)
