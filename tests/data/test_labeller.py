@@ -74,8 +74,12 @@ def test_past_labeller_reads_only_the_history():
     hist = np.vstack([np.array([[c * -7 * math.sin(theta) - s * -7 * (1 - math.cos(theta)),
                                  s * -7 * math.sin(theta) + c * -7 * (1 - math.cos(theta))]]), hist[:-1]])
     assert label_past_meta_action(hist, [5, 0], CFG).direction == D.TURN_LEFT
-    assert label_past_meta_action(_straight(8, 0)[:HISTORY_STEPS] - 8 * 2.5, [8, 0], CFG) == \
-        label_past_meta_action(_straight(8, 0)[:HISTORY_STEPS] - 8 * 2.5, [8, 0], CFG)
+    past_t = -np.arange(HISTORY_STEPS, 0, -1) * KEYFRAME_DT_S  # -2.0 ... -0.5 s
+    cruising = np.stack([8 * past_t, np.zeros(HISTORY_STEPS)], axis=1)
+    assert label_past_meta_action(cruising, [8, 0], CFG) == label_future_meta_action(_straight(8, 0), [8, 0], CFG)
+    braking = np.stack([6 * past_t + 0.5 * -1.5 * past_t**2, np.zeros(HISTORY_STEPS)], axis=1)  # v(0) = 6, a = -1.5
+    assert label_past_meta_action(braking, [6, 0], CFG).velocity == V.DECELERATE
+    assert label_past_meta_action(np.zeros((HISTORY_STEPS, 2)), [0, 0], CFG).direction == D.STOP
 
 
 def test_bad_input_and_config_are_clear_errors():
