@@ -1,7 +1,6 @@
 """NuScenes-QA files: format, closed vocabulary, coverage, and answers true of the frame."""
 
 import json
-import math
 
 import pytest
 from nuscenes.nuscenes import NuScenes
@@ -78,7 +77,9 @@ def test_relations_follow_ego_frame_bearings():
     assert answer(spec, [ref, ahead, left_behind]) == "1"
     spec = parse_question("Are there any moving pedestrians to the back left of the parked car?")
     assert answer(spec, [ref, ahead, left_behind]) == "yes"
-    assert math.isclose(math.degrees(math.atan2(5, -5)), 135.0)
+    # a reference that is not unique makes a hop-1 question unanswerable (never generated)
+    spec = parse_question("How many pedestrians are to the front of the parked car?")
+    assert answer(spec, [ref, QAObject("car", "parked", 30.0, 0.0), ahead]) is None
 
 
 def test_unreadable_question_is_a_clear_error():
