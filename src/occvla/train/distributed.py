@@ -42,10 +42,6 @@ class DistInfo:
     def is_main(self) -> bool:
         return self.rank == 0
 
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1 or dist.is_initialized()
-
 
 def init_distributed() -> DistInfo:
     """Join the torchrun process group if there is one; pick this process's device."""
@@ -69,12 +65,20 @@ def teardown_distributed() -> None:
         dist.destroy_process_group()
 
 
+def comm_device() -> torch.device:
+    """Where collective buffers must live: NCCL reduces CUDA tensors only, gloo CPU tensors."""
+    if dist.is_initialized() and dist.get_backend() == "nccl":
+        return torch.device("cuda", torch.cuda.current_device())
+    return torch.device("cpu")
+
+
 def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
-    """Mean over ranks (gloo has no AVG op, so SUM then divide)."""
+    """Mean over ranks (gloo has no AVG op, so SUM then divide), on the input's device."""
     if dist.is_initialized() and dist.get_world_size() > 1:
-        values = values.clone()
-        dist.all_reduce(values, op=dist.ReduceOp.SUM)
-        values /= dist.get_world_size()
+        buffer = values.to(comm_device(), copy=True)
+        dist.all_reduce(buffer, op=dist.ReduceOp.SUM)
+        buffer /= dist.get_world_size()
+        return buffer.to(values.device)
     return values
 
 

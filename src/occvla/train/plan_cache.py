@@ -24,6 +24,7 @@ from torch import nn
 
 from occvla.data.batch import DrivingBatch
 from occvla.data.errors import DataFormatError
+from occvla.train.distributed import comm_device
 
 PLAN_CACHE_FILE = "plan_cache.json"
 FORMAT = "occvla-plan-cache-v1"
@@ -46,9 +47,10 @@ def _gather_rows(rows_N4: torch.Tensor, total: int) -> torch.Tensor:
     per_rank = -(-total // world)
     padded = torch.full((per_rank, _FIELDS), _MISSING, dtype=torch.long)
     padded[: rows_N4.shape[0]] = rows_N4
+    padded = padded.to(comm_device())
     gathered = [torch.empty_like(padded) for _ in range(world)]
     dist.all_gather(gathered, padded)
-    stacked = torch.cat(gathered)
+    stacked = torch.cat(gathered).cpu()
     return stacked[stacked[:, 0] != _MISSING]
 
 
