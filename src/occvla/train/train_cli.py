@@ -22,9 +22,11 @@ from occvla.models.stage import Stage
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="model preset (tiny, small, paligemma2-3b-224) or a YAML file")
-    parser.add_argument("--stage", type=Stage.parse, default=None, help="vqvae, 1, 2 or 3")
+    parser.add_argument("--stage", choices=[s.value for s in Stage], default=None,
+                        help="vqvae, 1, 2 or 3 (may be left out when the YAML config names it)")
     parser.add_argument("--data", required=True, type=Path,
-                        help="vqvae: an Occ3D root (gts/ + annotations.json); stages 1-3: a prepared data directory")
+                        help="a prepared data directory (train/ and optionally val/ splits); "
+                             "for vqvae also an Occ3D root (gts/ + annotations.json)")
     parser.add_argument("--out", required=True, type=Path, help="run directory (checkpoints, logs, resolved config)")
     parser.add_argument("--resume", nargs="?", const="latest", default=None,
                         help="continue the run in --out from its newest complete checkpoint, or from the one given")
@@ -39,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     from occvla.train.stages import build_task, resolve_config
 
     try:
-        config = resolve_config(args.config, args.stage, args.overrides)
+        stage = Stage.parse(args.stage) if args.stage is not None else None
+        config = resolve_config(args.config, stage, args.overrides)
         builder = functools.partial(build_task, data=args.data)
         result = train(config, builder, args.out, resume=args.resume, progress=not args.no_progress)
     except (CheckpointError, DataError, NonFiniteLossError, ValueError, FileNotFoundError) as exc:
