@@ -6,7 +6,6 @@ Tokens are deterministic 32-hex strings: md5 of the seed and the record's names.
 from __future__ import annotations
 
 import hashlib
-import math
 
 from occvla.constants import CAMERA_NAMES
 from occvla.sim.agents import ALL_CLASSES, PEDESTRIAN
@@ -105,8 +104,3 @@ def attribute_token(seed: int, name: str) -> str:
 
 
 CHANNELS = (*CAMERA_NAMES, LIDAR_NAME)
-
-
-def yaw_from_quaternion(q: list[float]) -> float:
-    w, x, y, z = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

@@ -222,7 +222,7 @@ def _spawn(rng: np.random.Generator, lay: Layout, ego: Ego, length: float) -> li
         for s in spawn_positions(rng, -40.0, length, int(rng.poisson(length / 90)), 5.0):
             if _in_cross_corridor(lay, s, 1.0):
                 continue
-            agents.append(Agent(BICYCLE, Motion.PARKED, s, edge + side * (SIDEWALK_WIDTH_M - 0.5), math.pi / 2,
+            agents.append(Agent(BICYCLE, Motion.PARKED, s, edge + side * (SIDEWALK_WIDTH_M + 0.9), math.pi / 2,
                                 ridden=False))
         for s in spawn_positions(rng, -40.0, length, int(rng.poisson(length / 150)), 5.0):
             if _in_cross_corridor(lay, s, 1.0):
