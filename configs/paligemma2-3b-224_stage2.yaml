@@ -29,7 +29,7 @@ val_every: 500
 val_batches: 2
 checkpoint_every: 500
 keep_last: 3
-num_workers: 0
+num_workers: 4
 occ_mask: camera
 backbone_dir: null
 init_from: runs/paligemma2-3b-224_stage1

@@ -94,6 +94,10 @@ def test_every_shipped_yaml_config_loads_and_names_its_stage(path):
     stage_tag = path.stem.rsplit("_", 1)[1]
     assert stage_tag == ("vqvae" if config.stage is Stage.VQVAE else f"stage{config.stage.value}")
     assert config.model_preset in path.stem
+    # The YAML spells out the named recipe; only the paths to earlier stages' runs are added.
+    named = named_config(config.model_preset, config.stage)
+    differing = {f for f in named.__dataclass_fields__ if getattr(named, f) != getattr(config, f)}
+    assert differing <= {"init_from", "vqvae_from"}, differing
 
 
 def test_the_shipped_configs_cover_every_stage_for_tiny_and_the_paper_preset():

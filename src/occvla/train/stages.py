@@ -36,6 +36,7 @@ _STAGE_STEPS = {Stage.VQVAE: 300, Stage.DRIVING_FINETUNE: 200, Stage.JOINT_OCC_L
 _PAPER_PRESET = "paligemma2-3b-224"
 _PAPER_GLOBAL_BATCH = 16
 _PAPER_STEPS = 5000
+_PAPER_WORKERS = 4
 
 
 def named_config(model_preset: str, stage: Stage) -> TrainConfig:
@@ -51,6 +52,8 @@ def named_config(model_preset: str, stage: Stage) -> TrainConfig:
             parallel=ParallelConfig(strategy=ParallelStrategy.FSDP2),
             val_every=500,
             checkpoint_every=500,
+            # A GPU step is short next to decoding 6 JPEGs per frame: load in worker processes.
+            num_workers=_PAPER_WORKERS,
         )
     return TrainConfig(
         stage=stage,
