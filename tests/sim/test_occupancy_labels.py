@@ -71,6 +71,17 @@ def test_camera_mask_is_dense_along_every_line_of_sight(world, micro):
     assert checked > 50_000
     # pixel-footprint edges (a voxel centre projecting next to a foreground edge) are the only misses
     assert missed / checked < 0.01, (missed, checked)
+    # ... and the mask is not "everything": a voxel buried inside a solid (all six neighbours solid)
+    # cannot be seen from any camera (silhouette-edge tolerance admits a handful at most).
+    s = solid != OCC_FREE_CLASS
+    buried = np.zeros_like(s)
+    core = (slice(1, -1),) * 3
+    buried[core] = s[core]
+    for axis in range(3):
+        for shift in (-1, 1):
+            buried[core] &= np.roll(s, shift, axis=axis)[core]
+    assert buried.sum() > 10_000
+    assert (mask.reshape(OCC_GRID_SHAPE) & buried).sum() < 0.01 * buried.sum()
 
 
 def test_dense_mask_covers_more_than_the_training_rays_cross():
