@@ -44,12 +44,25 @@ def test_joint_attention_mask_matches_the_hand_written_case():
     )
 
 
-@pytest.mark.parametrize("self_attention", [False, True])
-def test_stream_from_cache_equals_the_dense_joint_sequence(self_attention):
+# Gemma2's attention-logit cap of 50 never binds on a random tiny model (its logits are ~1), so a stream
+# that dropped the soft-capping would still match; a cap of 1 binds, and then it would not.
+BINDING_SOFTCAP = 1.0
+
+
+@pytest.mark.parametrize(
+    "self_attention, attn_softcap",
+    [(False, None), (True, None), (False, BINDING_SOFTCAP)],
+    ids=["cross-only", "with-self-attention", "binding-softcap"],
+)
+def test_stream_from_cache_equals_the_dense_joint_sequence(self_attention, attn_softcap):
     config = tiny()
     config = dataclasses.replace(
         config, stream=dataclasses.replace(config.stream, self_attention=self_attention)
     )
+    if attn_softcap is not None:
+        config = dataclasses.replace(
+            config, backbone=dataclasses.replace(config.backbone, attn_logit_softcapping=attn_softcap)
+        )
     torch.manual_seed(1)
     model = OccVLA(config).eval()
     with torch.no_grad():  # live adapters and queries, so nothing passes by being zero
