@@ -45,14 +45,16 @@ def test_joint_attention_mask_matches_the_hand_written_case():
 
 
 # Gemma2's attention-logit cap of 50 never binds on a random tiny model (its logits are ~1), so a stream
-# that dropped the soft-capping would still match; a cap of 1 binds, and then it would not.
+# that dropped the soft-capping would still match; a cap of 1 binds, and then it would not. Likewise the
+# presets' query_pre_attn_scalar equals head_dim, which would hide a head_dim ** -0.5 query scale.
 BINDING_SOFTCAP = 1.0
+QUERY_SCALAR_UNLIKE_HEAD_DIM = 16
 
 
 @pytest.mark.parametrize(
     "self_attention, attn_softcap",
     [(False, None), (True, None), (False, BINDING_SOFTCAP)],
-    ids=["cross-only", "with-self-attention", "binding-softcap"],
+    ids=["cross-only", "with-self-attention", "gemma2-softcap-and-query-scale"],
 )
 def test_stream_from_cache_equals_the_dense_joint_sequence(self_attention, attn_softcap):
     config = tiny()
@@ -61,7 +63,12 @@ def test_stream_from_cache_equals_the_dense_joint_sequence(self_attention, attn_
     )
     if attn_softcap is not None:
         config = dataclasses.replace(
-            config, backbone=dataclasses.replace(config.backbone, attn_logit_softcapping=attn_softcap)
+            config,
+            backbone=dataclasses.replace(
+                config.backbone,
+                attn_logit_softcapping=attn_softcap,
+                query_pre_attn_scalar=QUERY_SCALAR_UNLIKE_HEAD_DIM,
+            ),
         )
     torch.manual_seed(1)
     model = OccVLA(config).eval()
