@@ -44,13 +44,16 @@ def _validation_summary(validation: dict[str, float]) -> str:
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Defaults sized to finish in < 10 minutes on a 2-core CPU (see the README's measured numbers)."""
+    """Defaults sized to finish in < 10 minutes on a 2-core CPU. Measured (benchmarks/bench_demo.py, shared
+    2-core machine at load ~4.5, 16 steps): 484 s wall / 403 s CPU, of which per optimizer step (global
+    batch 4) VQ-VAE 9.5 s, stage 1 4.7 s, stage 2 9.8 s, stage 3 2.6 s; the rest of the pipeline ~70 s.
+    12 steps per stage is then ~380 s at that load, leaving room for a busier machine."""
 
     scenes: int = 4
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     seed: int = 0
-    steps_per_stage: int = 16
+    steps_per_stage: int = 12
     vqvae_steps: int = 0  # 0: steps_per_stage
     model_preset: str = "tiny"
     global_batch_size: int = 4
