@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from occvla.demo_cli import _PHASE_OF_STAGE, DemoConfig, _step_split, run_demo
+from occvla.demo_cli import PHASE_OF_STAGE, DemoConfig, run_demo, step_split
 
 
 def main() -> int:
@@ -38,7 +38,7 @@ def main() -> int:
     total_wall = sum(p.seconds for p in state.phases)
     print(f"{'total':<10} {total_wall:8.1f} {sum(p.cpu_seconds for p in state.phases):8.1f}")
     phase_wall = {p.name: p.seconds for p in state.phases}
-    splits = {key: _step_split(result, phase_wall[_PHASE_OF_STAGE[key]]) for key, result in state.stage_results.items()}
+    splits = {key: step_split(result, phase_wall[PHASE_OF_STAGE[key]]) for key, result in state.stage_results.items()}
     print(f"{'stage':<10} {'s/step':>8} {'rest s':>8}")
     for key, (per_step, rest) in splits.items():
         print(f"{key:<10} {per_step:8.2f} {rest:8.1f}")

@@ -228,10 +228,10 @@ PHASES: tuple[tuple[str, Callable[[DemoState], str]], ...] = (
 
 # ---- report -----------------------------------------------------------------------------------------
 
-_PHASE_OF_STAGE = {"vqvae": "vqvae", "1": "stage 1", "2": "stage 2", "3": "stage 3"}
+PHASE_OF_STAGE = {"vqvae": "vqvae", "1": "stage 1", "2": "stage 2", "3": "stage 3"}
 
 
-def _step_split(result, phase_seconds: float) -> tuple[float, float]:
+def step_split(result, phase_seconds: float) -> tuple[float, float]:
     """(mean wall seconds per optimizer step, the phase's other seconds) from the loop's step timings."""
     t = result.times
     steps = len(t.forward)
@@ -261,7 +261,7 @@ def render_demo_report(state: DemoState, render_eval_report) -> str:
         first = f"{losses[min(losses)]:.4g}" if losses else "-"
         last = f"{losses[max(losses)]:.4g}" if losses else "-"
         val = _validation_summary(result.validation) or "-"
-        per_step, rest = _step_split(result, phase_seconds[_PHASE_OF_STAGE[key]])
+        per_step, rest = step_split(result, phase_seconds[PHASE_OF_STAGE[key]])
         lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {per_step:.2f} | "
                      f"{rest:.1f} | {val} |")
     lines += ["", "A few steps per stage on a tiny random-initialised model: the numbers below show the "
