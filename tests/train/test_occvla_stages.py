@@ -143,6 +143,14 @@ def test_stage_3_trains_on_the_cached_predicted_meta_actions(staged_runs, micro_
     assert seen == {t: e[:2] for t, e in edited.items()}
 
 
+def test_stage_3_with_ground_truth_meta_actions_plans_from_the_labels(micro_data):
+    config = resolve_config("tiny", Stage.PLANNING_HEAD, [*OVERFIT, "meta_action_source=ground_truth"])
+    task = build_occvla_task(config, None, micro_data["prepared"])
+    # No cache and no batch rewriting; the model plans from the batch, never generating in a step.
+    assert task.prepare is None and task.transform_batch is None
+    assert task.model.config.planning_meta_source.value == "ground_truth"
+
+
 def test_fsdp2_two_processes_train_the_tiny_preset_like_one_process(staged_runs, micro_data, tmp_path):
     """FSDP2 (per-part units, sharded over 2 gloo processes) against one process with the same global
     batch. One process equals 2-process DDP bit for bit (test_vqvae_training.py), so this is also

@@ -60,9 +60,10 @@ def _weights_fingerprint(path: Path | None) -> str:
 
 def build_model(config: TrainConfig, tokenizer) -> OccVLA:
     model_config = preset(config.model_preset).with_tokenizer(tokenizer)
-    if config.stage is Stage.PLANNING_HEAD and config.meta_action_source is MetaActionSource.PREDICTED:
-        # The batch carries the cached predictions in its meta-action fields, so the model plans from
-        # the batch (its "ground truth" path) instead of generating text at every step.
+    if config.stage is Stage.PLANNING_HEAD:
+        # Stage 3 always plans from the batch's meta-action fields (the model's "ground truth" path):
+        # they hold the labels, or with meta_action_source=predicted the cached predictions swapped
+        # in by the task, so no step generates text.
         model_config = replace(model_config, planning_meta_source=PlanningMetaSource.GROUND_TRUTH)
     if config.backbone_dir is not None:
         model = OccVLA.from_backbone_dir(model_config, config.backbone_dir)
