@@ -34,7 +34,7 @@ WORLD_DIR = "world"
 PREPARED_DIR = "prepared"
 STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
 # Validation scalars worth a line in the summary (the run's metrics log holds them all).
-_SUMMARY_SUFFIXES = ("loss", "miou_pct", "l2_mean_upto_avg_m", "l2_at_avg_m", "overall_acc_pct")
+_SUMMARY_SUFFIXES = ("loss", "miou_pct", "l2_mean_upto_avg_m", "l2_at_avg_m", "overall_acc_pct", "unparsed_pct")
 
 
 def _validation_summary(validation: dict[str, float]) -> str:

@@ -51,6 +51,9 @@ def test_demo_report_holds_every_table_and_picture(demo_run):
         assert section in report, section
     for stage in ("vqvae", "1", "2", "3"):
         assert re.search(rf"^\| {stage} \| `", report, re.M), stage
+    # Table 4's occupancy column follows the checkpoint lineage: stage 3 <- stage 2 (occupancy) <- stage 1.
+    table4 = report.split("Table 4")[1].split("###")[0]
+    assert re.search(r"^\| OccVLA \(tiny, step 2\) \| ✓ \|", table4, re.M)
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
     assert len(pictures) == 3 and all(p.startswith("eval/pictures/") for p in pictures)
     kinds = {Path(p).stem.rsplit("_", 1)[1] for p in pictures}

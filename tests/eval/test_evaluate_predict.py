@@ -86,6 +86,8 @@ def test_eval_report_holds_every_table_and_its_pictures(evaluated):
         assert section in report, section
     for header in ("L2 1s (m)", "Col. 3s (%)", "exist h0 (%)", "speed (%)", "Ego trajectory", "mIoU (%)"):
         assert header in report, header
+    table4 = report.split("Table 4")[1].split("###")[0]
+    assert "| OccVLA (tiny, step 0) | ✗ |" in table4  # never trained with occupancy supervision
     pictures = [line.split("](")[1].rstrip(")") for line in report.splitlines() if line.startswith("![")]
     assert len(pictures) == 3  # one frame: views, BEV, 3D voxels
     for picture in pictures:

@@ -15,9 +15,9 @@ from occvla.eval.report_tables import (
     planning_table,
     qa_table,
 )
-from occvla.eval.trained_model import TrainedModel
+from occvla.eval.trained_model import TrainedModel, trained_with_occupancy
 
-CHECK, CROSS = "✓", "✗"
+CHECK, CROSS, UNKNOWN = "✓", "✗", "?"
 # Headings the demo test looks for: every table and picture section of the report.
 SECTION_TABLE1 = "## Table 1: planning (L2 and collision rate)"
 SECTION_TABLE3 = "## Table 3: NuScenes-QA accuracy"
@@ -33,8 +33,8 @@ PICTURE_CAPTIONS = {
 }
 
 
-def _mark(flag: bool) -> str:
-    return CHECK if flag else CROSS
+def _mark(flag: bool | None) -> str:
+    return UNKNOWN if flag is None else CHECK if flag else CROSS
 
 
 def render_eval_report(results: EvalResults, trained: TrainedModel, split_dir: Path, title: str,
@@ -65,7 +65,7 @@ def render_eval_report(results: EvalResults, trained: TrainedModel, split_dir: P
         shift + SECTION_TABLE4,
         "",
         meta_action_table([ReportRow(method, (results.meta_action,),
-                                     (("Occupancy", _mark(config.occ_loss_weight > 0)),))]),
+                                     (("Occupancy", _mark(trained_with_occupancy(trained))),))]),
         meta_action_confusion_table(results.meta_action),
         shift + SECTION_TABLE5,
         "",

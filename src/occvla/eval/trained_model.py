@@ -128,3 +128,35 @@ def save_inference_checkpoint(model: OccVLA, run_dir: Path, model_preset: str, s
     state = TrainerState(step=step, samples_seen=0, world_size=1, schedule={},
                          config={"model_preset": model_preset, "note": note})
     return save_checkpoint(Path(run_dir) / CHECKPOINTS_DIR, model, optimizer, state, keep_last=1)
+
+
+# Stage 2 (joint occupancy-language training) is where occupancy supervision enters the VLM.
+_OCC_STAGE = "2"
+_MAX_LINEAGE = 16  # init_from hops followed before giving up (a cycle would be a corrupt run tree)
+
+
+def stages_in_lineage(train_config: dict) -> list[str] | None:
+    """The stages of this checkpoint and of every checkpoint it was initialised from (`init_from`),
+    newest first; None when a link cannot be followed (moved or deleted run)."""
+    from occvla.train.checkpoint import CheckpointError
+
+    stages, config = [], train_config
+    for _ in range(_MAX_LINEAGE):
+        stages.append(str(config.get("stage")))
+        parent = config.get("init_from")
+        if not parent:
+            return stages
+        try:
+            config = load_trainer_state(resolve_checkpoint(Path(parent))).config
+        except (CheckpointError, FileNotFoundError, OSError, ValueError):
+            return None
+    return None
+
+
+def trained_with_occupancy(trained: TrainedModel) -> bool | None:
+    """Whether occupancy supervision (stage 2 with lambda > 0) is in the model's history; None if unknown."""
+    stages = stages_in_lineage(trained.train_config)
+    if stages is None:
+        return None
+    return _OCC_STAGE in stages and trained.config.occ_loss_weight > 0
+
