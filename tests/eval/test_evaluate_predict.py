@@ -188,3 +188,24 @@ def test_ego_state_errors_name_the_file_and_the_field(tmp_path):
     state = read_ego_state(path)  # no past_meta_action: labelled from the history
     assert state.past_meta_action.velocity.text == "maintain speed"
     assert state.past_meta_action.direction.text == "go straight"
+
+
+def test_comparison_report_reads_evaluations_back_and_shows_the_seed_spread(evaluated, tmp_path):
+    from occvla.eval.compare import ComparedRun, comparison_report, load_results
+    from occvla.eval.metrics import to_scalars
+
+    loaded = load_results(evaluated)
+    scalars = json.loads((evaluated / "metrics.json").read_text())["scalars"]
+    for result in (loaded.planning.l2, loaded.planning.collision, loaded.meta_action, loaded.qa, loaded.occupancy):
+        assert to_scalars(result).items() <= scalars.items()
+    report = comparison_report([
+        ComparedRun("OccVLA", (("Occupancy", "✓"),), (evaluated, evaluated)),
+        ComparedRun("OccVLA", (("Occupancy", "✗"),), (evaluated,)),
+    ], "ablation")
+    table4 = report.split("(Table 4)")[1].split("##")[0]
+    rows = [line for line in table4.splitlines() if line.startswith("| OccVLA")]
+    assert len(rows) == 2 and "± 0.00" in rows[0] and "±" not in rows[1]  # two identical seeds: sd 0
+    assert "| ✓ |" in rows[0] and "| ✗ |" in rows[1]
+    assert "## Occupancy" in report and "## NuScenes-QA" in report
+    with pytest.raises(DataFormatError, match="not a finished `occvla eval` folder"):
+        load_results(tmp_path)
