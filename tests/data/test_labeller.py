@@ -105,7 +105,9 @@ def test_short_future_at_the_end_of_a_scene():
 
 
 # --- agreement with the world's true intent ----------------------------------------------------
-AGREEMENT_SCENES, AGREEMENT_FRAMES, AGREEMENT_SEED = 24, 40, 11
+# Seed 7: a world in which all six directions occur (seed 11, used before, has no left turn, so the
+# per-class report never covered one).
+AGREEMENT_SCENES, AGREEMENT_FRAMES, AGREEMENT_SEED = 24, 40, 7
 REQUIRED_AGREEMENT = 0.97
 
 
@@ -150,9 +152,8 @@ def test_labeller_agrees_with_the_worlds_true_intent(with_map):
         per_class = {c: f"{hits[key][c]}/{totals[key][c]}" for c in sorted(totals[key])}
         report.append(f"{key}: {overall:.3f} overall; per class {per_class}")
         assert overall >= REQUIRED_AGREEMENT, report[-1]
-    # every direction the world produces shows up, so the per-class numbers mean something
-    seen = set(totals["direction"])
-    assert len(seen) >= 5 and D.STOP.text in seen, seen
-    assert seen & {D.TURN_LEFT.text, D.TURN_RIGHT.text} and seen & {D.CHANGE_LANE_LEFT.text, D.CHANGE_LANE_RIGHT.text}
+    # every class occurs, so there is a per-class number for each
+    assert set(totals["direction"]) == {d.text for d in D}, totals["direction"]
+    assert set(totals["velocity"]) == {v.text for v in V}, totals["velocity"]
     print(f"\nlabeller ({'map-aware' if with_map else 'map-free'}) vs true intent over", n, "frames:\n  "
           + "\n  ".join(report))
