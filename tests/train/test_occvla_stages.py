@@ -159,8 +159,10 @@ def test_fsdp2_two_processes_train_the_tiny_preset_like_one_process(staged_runs,
     ~lr * 1e-2 where a gradient is near zero (the zero-initialised adapter up-projections: measured
     1.35e-6 at lr 1e-4), hence the small lr and the 1e-5 bound on weights."""
     root, _ = staged_runs
-    overrides = ["global_batch_size=2", "micro_batch_size=1", "optim.warmup_steps=1", "val_batches=0",
-                 "text_tasks=[cot]", "max_steps=2", "checkpoint_every=2", "optim.lr=1e-4",
+    # Global batch 4 of single samples: 4 accumulated on one process, 2 per FSDP2 process (the
+    # no-gradient-sync micro-batches are exercised); CoT + description items give 6 to draw from.
+    overrides = ["global_batch_size=4", "micro_batch_size=1", "optim.warmup_steps=1", "val_batches=0",
+                 "text_tasks=[cot,description]", "max_steps=2", "checkpoint_every=2", "optim.lr=1e-4",
                  f"init_from={root / 's1'}", f"vqvae_from={root / 'vqvae'}"]
     config = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, overrides)
     with one_thread():
