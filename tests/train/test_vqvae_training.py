@@ -67,6 +67,23 @@ def test_two_process_ddp_gives_the_single_process_losses_and_weights(reference_r
     assert max_abs_diff(final_weights(ref_out), final_weights(tmp_path)) <= 1e-6
 
 
+def test_ddp_with_gradient_accumulation_matches_one_process_up_to_fp32_summation_order(occ3d_root, tmp_path):
+    """Global batch 4 of single samples: 4 accumulated on one process, 2 per DDP process (the
+    `no_sync` micro-batch is exercised). Summing (g1+g2+g3+g4)/4 in a row and ((g1+g2)/2+(g3+g4)/2)/2
+    across processes round differently in fp32, and Adam turns that into weight differences of a few
+    1e-6 at lr 1e-3 (measured 3.2e-6 over 4 steps); without accumulation the two are bit-identical
+    (the test above)."""
+    overrides = [*VQVAE_QUICK, "global_batch_size=4", "max_steps=2", "checkpoint_every=2", "val_batches=0"]
+    config = resolve_config("tiny", Stage.VQVAE, overrides)
+    with one_thread():
+        train(config, functools.partial(build_task, data=occ3d_root), tmp_path / "one", progress=False)
+    run_cli(cli_args("tiny", "vqvae", occ3d_root, tmp_path / "ddp", overrides), nproc=2)
+    ref, ddp = train_losses(tmp_path / "one"), train_losses(tmp_path / "ddp")
+    assert ref.keys() == ddp.keys() == {1, 2}
+    assert max(abs(ref[s] - ddp[s]) / abs(ref[s]) for s in ref) <= 1e-6
+    assert max_abs_diff(final_weights(tmp_path / "one"), final_weights(tmp_path / "ddp")) <= 1e-5
+
+
 _KILL_WHILE_SAVING_STEP_4 = textwrap.dedent("""
     import functools, os, signal, sys
     from pathlib import Path
