@@ -44,10 +44,11 @@ def _validation_summary(validation: dict[str, float]) -> str:
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Defaults sized to finish in < 10 minutes on a 2-core CPU. Measured (benchmarks/bench_demo.py, shared
-    2-core machine at load ~4.5, 16 steps): 484 s wall / 403 s CPU, of which per optimizer step (global
-    batch 4) VQ-VAE 9.5 s, stage 1 4.7 s, stage 2 9.8 s, stage 3 2.6 s; the rest of the pipeline ~70 s.
-    12 steps per stage is then ~380 s at that load, leaving room for a busier machine."""
+    """Defaults sized to finish in < 10 minutes on a 2-core CPU. Measured with benchmarks/bench_demo.py on
+    this project's shared 2-core machine, whose other load changes the wall clock several-fold: 16 steps
+    at load ~4.5 took 484 s (per optimizer step of global batch 4: VQ-VAE 9.5 s, stage 1 4.7 s, stage 2
+    9.8 s, stage 3 2.6 s); these defaults (12 steps) at load ~3 took 156 s. 12 steps leave room for a
+    busier machine."""
 
     scenes: int = 4
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
