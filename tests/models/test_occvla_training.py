@@ -139,3 +139,21 @@ def test_a_stage_with_nothing_to_train_is_refused():
     )
     with pytest.raises(ValueError, match="nothing trains in stage 1"):
         configure_stage(OccVLA(config), Stage.DRIVING_FINETUNE)
+
+
+def test_rows_up_to_max_sequence_length_train_stage_two_and_one_more_token_is_refused(setup):
+    """The local layers' cache keeps `sliding_window - 1` tokens; `max_sequence_length` is the bound
+    the data layer is given, so a row of exactly that length must still reach every image K/V."""
+    config, model, _ = setup
+    bb = config.backbone
+    n_img = bb.num_image_tokens
+    longest = bb.max_sequence_length
+    assert longest == bb.sliding_window - 1
+    prompt_len = longest - n_img - 1 - 3  # bos + prompt, then 2 target words + eos
+    batch = random_driving_batch(config, batch_size=1, prompt_lengths=(prompt_len,), target_lengths=(2,))
+    assert batch.input_ids_BL.shape[1] == longest
+    loss = model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+    assert torch.isfinite(loss.total)
+    too_long = random_driving_batch(config, batch_size=1, prompt_lengths=(prompt_len + 1,), target_lengths=(2,))
+    with pytest.raises(Exception, match="sliding"):
+        model.compute_loss(too_long, Stage.JOINT_OCC_LANGUAGE)

@@ -162,6 +162,14 @@ class BackboneConfig:
     def num_image_tokens(self) -> int:
         return self.num_views * self.tokens_per_view
 
+    @property
+    def max_sequence_length(self) -> int:
+        """The longest training row or prompt (image tokens included) the occupancy stream can serve.
+
+        Hugging Face's cache for Gemma2's local layers keeps only the last `sliding_window - 1`
+        tokens; a longer row would drop image K/V the stream must read, so it refuses them."""
+        return min(self.max_position_embeddings, self.sliding_window - 1)
+
     def with_tokenizer(self, tokenizer: TokenizerLike) -> BackboneConfig:
         """The same backbone sized for `tokenizer`'s vocabulary and special ids (needs an "<image>" token)."""
         image_id = tokenizer.convert_tokens_to_ids(IMAGE_TOKEN)

@@ -127,7 +127,7 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
         occ_grid_xyz=model.config.grid_xyz,
         occ_mask=OccMaskMode(config.occ_mask),
         tasks=tuple(TextTask(t) for t in (config.text_tasks or _DEFAULT_TASKS[stage])),
-        max_text_length=config.max_text_length or backbone.max_position_embeddings,
+        max_text_length=config.max_text_length or backbone.max_sequence_length,
         seed=config.seed,
     )
     train_set = DrivingDataset(train_dir, dataset_config, tokenizer)
