@@ -178,13 +178,15 @@ def phase_stage1(state: DemoState) -> str:
     return _train_stage(state, "1", state.out / PREPARED_DIR, [])
 
 
+# init_from / vqvae_from are written absolute: a stage's lineage (the report's occupancy column) must
+# not depend on the directory the run is later read from.
 def phase_stage2(state: DemoState) -> str:
     return _train_stage(state, "2", state.out / PREPARED_DIR, [
-        f"init_from={state.out / STAGE_DIRS['1']}", f"vqvae_from={state.out / STAGE_DIRS['vqvae']}"])
+        f"init_from={state.out.resolve() / STAGE_DIRS['1']}", f"vqvae_from={state.out.resolve() / STAGE_DIRS['vqvae']}"])
 
 
 def phase_stage3(state: DemoState) -> str:
-    return _train_stage(state, "3", state.out / PREPARED_DIR, [f"init_from={state.out / STAGE_DIRS['2']}"])
+    return _train_stage(state, "3", state.out / PREPARED_DIR, [f"init_from={state.out.resolve() / STAGE_DIRS['2']}"])
 
 
 def phase_eval(state: DemoState) -> str:
