@@ -16,6 +16,10 @@ from occvla.models.vqvae_config import VQVAEConfig
 # these with `OccVLAConfig.with_tokenizer`.
 TINY_VOCAB_SIZE = 2048
 TINY_SPECIAL_IDS = {"pad_token_id": 0, "eos_token_id": 1, "bos_token_id": 2, "image_token_id": 4}
+# Generation budget of the tiny-vocabulary presets: the synthetic world's CoT targets run to ~95 tiny-BPE
+# tokens (scene line, history, reasoning, meta action), and the meta action is the LAST line, so a
+# budget below that (it was 48) cut every CoT before "Meta action:" and nothing could ever parse.
+TINY_MAX_NEW_TOKENS = 128
 
 
 def tiny() -> OccVLAConfig:
@@ -46,7 +50,7 @@ def tiny() -> OccVLAConfig:
         vqvae=vqvae,
         occ_head=OccupancyHeadConfig.for_vqvae(vqvae, hidden_size=backbone.text_hidden_size, patch_size=5),
         planning=PlanningHeadConfig(visual_dim=backbone.text_hidden_size, hidden_dim=128),
-        max_new_tokens=48,
+        max_new_tokens=TINY_MAX_NEW_TOKENS,
     )
 
 
@@ -78,7 +82,7 @@ def small() -> OccVLAConfig:
         vqvae=vqvae,
         occ_head=OccupancyHeadConfig.for_vqvae(vqvae, hidden_size=backbone.text_hidden_size, patch_size=1),
         planning=PlanningHeadConfig(visual_dim=backbone.text_hidden_size),
-        max_new_tokens=64,
+        max_new_tokens=TINY_MAX_NEW_TOKENS,
     )
 
 
