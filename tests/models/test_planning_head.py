@@ -67,21 +67,63 @@ def test_waypoint_mse_hand_case_skips_invalid_waypoints():
     assert none_valid.item() == 0.0
 
 
-def test_head_learns_constant_velocity_rollout():
-    # Target: keep the current velocity for 6 steps of 0.5 s; the head must learn it from velocity_B2.
-    torch.manual_seed(0)
-    head = PlanningHead(PlanningHeadConfig(visual_dim=8, hidden_dim=64, use_ego_history=False))
+def _train_losses(head: PlanningHead, target_of, steps: int = 200) -> list[float]:
     opt = torch.optim.Adam(head.parameters(), lr=3e-3)
-    times = KEYFRAME_DT_S * torch.arange(1, FUTURE_STEPS + 1).view(1, -1, 1)
     valid = torch.ones(64, FUTURE_STEPS, dtype=torch.bool)
     losses = []
-    for step in range(200):
+    for step in range(steps):
         inputs = _inputs(64, 8, seed=step)
-        target = inputs["velocity_B2"].unsqueeze(1) * times
+        target = target_of(inputs)
         loss = head.loss(head(**inputs), target, valid)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
+    return losses
+
+
+TIMES_1T1 = KEYFRAME_DT_S * torch.arange(1, FUTURE_STEPS + 1).view(1, -1, 1)
+
+
+def test_head_learns_constant_velocity_rollout_without_the_prior():
+    # Target: keep the current velocity for 6 steps of 0.5 s; without the prior the MLP must learn it
+    # from velocity_B2 alone.
+    torch.manual_seed(0)
+    head = PlanningHead(
+        PlanningHeadConfig(visual_dim=8, hidden_dim=64, use_ego_history=False, constant_velocity_prior=False)
+    )
+    losses = _train_losses(head, lambda inputs: inputs["velocity_B2"].unsqueeze(1) * TIMES_1T1)
+    assert math.isfinite(losses[-1])
+    assert sum(losses[-10:]) / 10 < 0.05 * sum(losses[:10]) / 10
+
+
+def test_untrained_head_with_prior_is_the_constant_velocity_rollout():
+    torch.manual_seed(0)
+    inputs = _inputs(5, 16)
+    rollout_BT2 = inputs["velocity_B2"].unsqueeze(1) * TIMES_1T1
+    head = PlanningHead(PlanningHeadConfig(visual_dim=16, use_ego_history=False))
+    out_BT2 = head(**inputs)
+    # Within centimetres of v x t (the small-gain output layer), yet not exactly it (inputs still act).
+    assert (out_BT2 - rollout_BT2).abs().max() < 0.1
+    assert not torch.equal(out_BT2, rollout_BT2)
+    # Without the prior the untrained output is metres away from the rollout at 3 s.
+    torch.manual_seed(0)
+    plain = PlanningHead(PlanningHeadConfig(visual_dim=16, use_ego_history=False, constant_velocity_prior=False))
+    assert (plain(**inputs) - rollout_BT2)[:, -1].norm(dim=-1).mean() > 1.0
+
+
+def test_head_with_prior_learns_a_braking_correction():
+    # Target: a constant deceleration of 2 m/s^2 from the current velocity; the prior alone is off by
+    # a t^2 = 9 m at 3 s, so the head must learn the offset.
+    decel_mps2 = 2.0
+    torch.manual_seed(0)
+    head = PlanningHead(PlanningHeadConfig(visual_dim=8, hidden_dim=64, use_ego_history=False))
+
+    def braking(inputs):
+        v_B12 = inputs["velocity_B2"].unsqueeze(1)
+        direction_B12 = v_B12 / v_B12.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        return v_B12 * TIMES_1T1 - 0.5 * decel_mps2 * TIMES_1T1**2 * direction_B12
+
+    losses = _train_losses(head, braking)
     assert math.isfinite(losses[-1])
     assert sum(losses[-10:]) / 10 < 0.05 * sum(losses[:10]) / 10

@@ -1,5 +1,6 @@
 """Planning head (paper §3.4): MLP over the meta action, current velocity, pooled visual tokens and
-(switchable, paper Table 5) ego history -> future waypoints.
+(switchable, paper Table 5) ego history -> future waypoints, by default as the offset from the
+constant-velocity rollout (see `PlanningHeadConfig.constant_velocity_prior`).
 
 Shape legend: B batch; D pooled visual feature width; H history steps (4); T future waypoints (6);
 2 = (x forward, y left) in the current ego frame, metres (velocity: m/s).
@@ -10,12 +11,16 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from occvla.constants import KEYFRAME_DT_S
 from occvla.data.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.models.planning_head_config import PlanningHeadConfig
 
 __all__ = ["PlanningHead", "PlanningHeadConfig", "waypoint_mse"]
 
 XY = 2  # planar coordinates per waypoint / velocity
+# With the constant-velocity prior the output layer starts this small (not zero, so every input
+# still moves the plan): the untrained head is then the kinematic rollout within centimetres.
+RESIDUAL_INIT_GAIN = 0.01
 
 
 class PlanningHead(nn.Module):
@@ -33,8 +38,16 @@ class PlanningHead(nn.Module):
         for _ in range(config.num_layers - 1):
             layers += [nn.Linear(in_dim, config.hidden_dim), nn.GELU()]
             in_dim = config.hidden_dim
-        layers.append(nn.Linear(in_dim, config.num_waypoints * XY))
+        out_layer = nn.Linear(in_dim, config.num_waypoints * XY)
+        if config.constant_velocity_prior:
+            with torch.no_grad():
+                out_layer.weight.mul_(RESIDUAL_INIT_GAIN)
+                out_layer.bias.zero_()
+        layers.append(out_layer)
         self.mlp = nn.Sequential(*layers)
+        # Waypoint times t = dt, 2 dt, ... (s): the constant-velocity rollout is velocity x t.
+        times_T = KEYFRAME_DT_S * torch.arange(1, config.num_waypoints + 1, dtype=torch.float32)
+        self.register_buffer("times_T", times_T, persistent=False)
 
     def forward(
         self,
@@ -44,7 +57,8 @@ class PlanningHead(nn.Module):
         visual_BD: torch.Tensor,
         ego_history_BH2: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """-> waypoints (B, T, 2), metres, current ego frame.
+        """-> waypoints (B, T, 2), metres, current ego frame: with `constant_velocity_prior` the
+        rollout velocity x t plus the MLP's offset, else the MLP's output alone.
 
         With `use_ego_history` off the history is not read at all (it may be None), so the output
         cannot depend on it; with it on, it is required.
@@ -78,7 +92,11 @@ class PlanningHead(nn.Module):
                 )
             parts.append((ego_history_BH2 / cfg.position_scale_m).reshape(b, -1).to(dtype))
         out_BK = self.mlp(torch.cat(parts, dim=-1))
-        return out_BK.reshape(b, cfg.num_waypoints, XY) * cfg.position_scale_m
+        waypoints_BT2 = out_BK.reshape(b, cfg.num_waypoints, XY) * cfg.position_scale_m
+        if cfg.constant_velocity_prior:
+            times_T = self.times_T.to(dtype)
+            waypoints_BT2 = waypoints_BT2 + velocity_B2.to(dtype)[:, None, :] * times_T[None, :, None]
+        return waypoints_BT2
 
     def loss(self, pred_BT2: torch.Tensor, target_BT2: torch.Tensor, valid_BT: torch.Tensor) -> torch.Tensor:
         return waypoint_mse(pred_BT2, target_BT2, valid_BT)

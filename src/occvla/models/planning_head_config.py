@@ -22,6 +22,11 @@ class PlanningHeadConfig:
     # network sees O(1) numbers: nuScenes 3 s futures span ~0-40 m, speeds ~0-15 m/s.
     position_scale_m: float = 10.0
     velocity_scale_mps: float = 10.0
+    # The MLP predicts the offset from the constant-velocity rollout (current velocity x t) instead of
+    # absolute positions: an absolute-metre output starts as noise of ~position_scale_m at every
+    # horizon, and a short schedule left it with a larger error at 1 s than at 3 s. With the prior the
+    # untrained head is the kinematic baseline and training learns the correction (braking, turns).
+    constant_velocity_prior: bool = True
 
     def __post_init__(self) -> None:
         for name in (
@@ -36,10 +41,9 @@ class PlanningHeadConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"PlanningHeadConfig.{name} must be a positive int, got {value!r}")
-        if not isinstance(self.use_ego_history, bool):
-            raise ValueError(
-                f"PlanningHeadConfig.use_ego_history must be True or False, got {self.use_ego_history!r}"
-            )
+        for name in ("use_ego_history", "constant_velocity_prior"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"PlanningHeadConfig.{name} must be True or False, got {getattr(self, name)!r}")
         for name in ("position_scale_m", "velocity_scale_mps"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or value <= 0:
