@@ -31,6 +31,7 @@ from occvla.train.checkpoint import (
     load_trainer_state,
     resolve_checkpoint,
 )
+from occvla.train.config import ModelOverrides
 
 # A run directory is <run>/checkpoints/step_N: the run is two levels above a checkpoint.
 _RUN_LEVELS_ABOVE_CHECKPOINT = 2
@@ -74,9 +75,10 @@ def model_config_for(train_config: dict, tokenizer, where: str) -> OccVLAConfig:
     name = train_config.get("model_preset")
     if not isinstance(name, str):
         raise DataFormatError(f"{where}: trainer config names no model_preset")
-    # The trainer builds every stage's model from the preset alone (occvla.train.occvla_task.build_model);
-    # stage 3's planning meta source only changes how training feeds the head, not any weight.
-    return preset(name).with_tokenizer(tokenizer)
+    # The trainer builds every stage's model as the preset plus the run's model overrides (lambda, the
+    # ego-history switch: occvla.train.occvla_task.build_model); stage 3's planning meta source only
+    # changes how training feeds the head, not any weight.
+    return ModelOverrides.from_train_dict(train_config, where).apply(preset(name).with_tokenizer(tokenizer))
 
 
 def load_trained_model(
@@ -135,17 +137,17 @@ _OCC_STAGE = "2"
 _MAX_LINEAGE = 16  # init_from hops followed before giving up (a cycle would be a corrupt run tree)
 
 
-def stages_in_lineage(train_config: dict) -> list[str] | None:
-    """The stages of this checkpoint and of every checkpoint it was initialised from (`init_from`),
-    newest first; None when a link cannot be followed (moved or deleted run)."""
+def configs_in_lineage(train_config: dict) -> list[dict] | None:
+    """The resolved configs of this checkpoint and of every checkpoint it was initialised from
+    (`init_from`), newest first; None when a link cannot be followed (moved or deleted run)."""
     from occvla.train.checkpoint import CheckpointError
 
-    stages, config = [], train_config
+    configs, config = [], train_config
     for _ in range(_MAX_LINEAGE):
-        stages.append(str(config.get("stage")))
+        configs.append(config)
         parent = config.get("init_from")
         if not parent:
-            return stages
+            return configs
         try:
             config = load_trainer_state(resolve_checkpoint(Path(parent))).config
         except (CheckpointError, FileNotFoundError, OSError, ValueError):
@@ -153,10 +155,26 @@ def stages_in_lineage(train_config: dict) -> list[str] | None:
     return None
 
 
+def stages_in_lineage(train_config: dict) -> list[str] | None:
+    """The stages of this checkpoint and of every checkpoint it was initialised from, newest first."""
+    configs = configs_in_lineage(train_config)
+    return None if configs is None else [str(c.get("stage")) for c in configs]
+
+
 def trained_with_occupancy(trained: TrainedModel) -> bool | None:
-    """Whether occupancy supervision (stage 2 with lambda > 0) is in the model's history; None if unknown."""
-    stages = stages_in_lineage(trained.train_config)
-    if stages is None:
+    """Whether occupancy supervision (stage 2 with lambda > 0) is in the model's history; None if unknown.
+
+    Lambda is the stage-2 run's own (its override, else its preset's): a stage-3 checkpoint's config
+    need not repeat it, so the ablation's lambda-0 lineage reads as without occupancy."""
+    configs = configs_in_lineage(trained.train_config)
+    if configs is None:
         return None
-    return _OCC_STAGE in stages and trained.config.occ_loss_weight > 0
+    for config in configs:
+        if str(config.get("stage")) == _OCC_STAGE:
+            where = f"stage-{_OCC_STAGE} config of {trained.checkpoint}"
+            weight = ModelOverrides.from_train_dict(config, where).occ_loss_weight
+            if weight is None:
+                weight = preset(str(config.get("model_preset"))).occ_loss_weight
+            return weight > 0
+    return False
 

@@ -2,20 +2,28 @@
 resolved beside every run.
 
 The tree is TrainConfig -> OptimConfig, ParallelConfig. The model itself is named by a preset
-(`model_preset`), whose architecture lives in `occvla.models.presets`; only training knobs live here.
+(`model_preset`), whose architecture lives in `occvla.models.presets`; only training knobs live here,
+plus the two model switches the paper ablates (Tables 4 and 5), which a run may override:
+`occ_loss_weight` (lambda; 0 = no occupancy supervision) and `use_ego_history` (the planning head's
+input). `ModelOverrides.apply(model_config)` is the one place they reach a model config: on the
+training side via `TrainConfig.model_overrides`, on the evaluation side via
+`ModelOverrides.from_train_dict` on a checkpoint's trainer.json.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from occvla.models.stage import Stage
+
+if TYPE_CHECKING:
+    from occvla.models.config import OccVLAConfig
 
 
 class ParallelStrategy(enum.Enum):
@@ -105,6 +113,43 @@ class ParallelConfig:
             raise ValueError(f"ParallelConfig.strategy must be one of {allowed}, got {self.strategy!r}")
 
 
+# The largest lambda accepted: L_occ is O(1) per voxel; beyond this the text loss would not matter.
+MAX_OCC_LOSS_WEIGHT = 1e3
+
+
+@dataclass(frozen=True)
+class ModelOverrides:
+    """The per-run model switches of the paper's ablations; None keeps the preset's value."""
+
+    occ_loss_weight: float | None = None  # lambda in L = L_text + lambda * L_occ
+    use_ego_history: bool | None = None  # the planning head reads the 2 s ego history
+
+    def __post_init__(self) -> None:
+        owner = "TrainConfig"  # the fields are TrainConfig's (and trainer.json's config)
+        if self.occ_loss_weight is not None:
+            _finite_number(owner, "occ_loss_weight", self.occ_loss_weight, 0.0, MAX_OCC_LOSS_WEIGHT)
+        if self.use_ego_history is not None and not isinstance(self.use_ego_history, bool):
+            raise ValueError(f"{owner}.use_ego_history must be true, false or null, got {self.use_ego_history!r}")
+
+    @classmethod
+    def from_train_dict(cls, train_config: dict[str, Any], where: str) -> ModelOverrides:
+        """From a resolved TrainConfig dict (a run's config.json or a checkpoint's trainer.json); a
+        dict written before the overrides existed has neither key and means the preset itself."""
+        try:
+            return cls(occ_loss_weight=train_config.get("occ_loss_weight"),
+                       use_ego_history=train_config.get("use_ego_history"))
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+    def apply(self, model_config: OccVLAConfig) -> OccVLAConfig:
+        if self.occ_loss_weight is not None:
+            model_config = replace(model_config, occ_loss_weight=float(self.occ_loss_weight))
+        if self.use_ego_history is not None:
+            model_config = replace(model_config, planning=replace(model_config.planning,
+                                                                  use_ego_history=self.use_ego_history))
+        return model_config
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     stage: Stage
@@ -131,6 +176,10 @@ class TrainConfig:
     # Text items per frame (cot, qa, description); empty = the stage's default (stages.py).
     text_tasks: tuple[str, ...] = ()
     max_text_length: int | None = None  # tokens incl. image tokens; None = the backbone's positions
+    # Model overrides (None = the preset's value); see ModelOverrides. Part of the model, so a run
+    # initialised from another must agree on use_ego_history unless it trains a fresh planning head.
+    occ_loss_weight: float | None = None
+    use_ego_history: bool | None = None
 
     def __post_init__(self) -> None:
         owner = "TrainConfig"
@@ -158,6 +207,11 @@ class TrainConfig:
         if not isinstance(self.meta_action_source, MetaActionSource):
             allowed = ", ".join(s.value for s in MetaActionSource)
             raise ValueError(f"{owner}.meta_action_source must be one of {allowed}, got {self.meta_action_source!r}")
+        ModelOverrides(self.occ_loss_weight, self.use_ego_history)  # validates both
+
+    @property
+    def model_overrides(self) -> ModelOverrides:
+        return ModelOverrides(occ_loss_weight=self.occ_loss_weight, use_ego_history=self.use_ego_history)
 
     def accumulation_steps(self, world_size: int) -> int:
         """Micro-batches per process per optimizer step, so that the global batch is fixed."""
@@ -219,7 +273,7 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
                     raise ValueError(f"{where}.{name}: {value!r} is not one of {allowed}") from None
         elif name == "betas":
             value = tuple(float(v) for v in value)
-        elif field_types[name] == "float" and isinstance(value, str):
+        elif field_types[name] in ("float", "float | None") and isinstance(value, str):
             # PyYAML reads "1e-3" (no dot) as a string; a float field takes it as the number it is.
             try:
                 value = float(value)

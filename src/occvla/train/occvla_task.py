@@ -36,7 +36,7 @@ from occvla.models.stage import Stage
 from occvla.models.trainable import configure_stage
 from occvla.train import checkpoint as ckpt
 from occvla.train import plan_cache
-from occvla.train.config import MetaActionSource, TrainConfig
+from occvla.train.config import MetaActionSource, ModelOverrides, TrainConfig
 from occvla.train.distributed import DistInfo
 from occvla.train.splits import locate_splits
 from occvla.train.task import ParamGroup, StageTask
@@ -59,7 +59,7 @@ def _weights_fingerprint(path: Path | None) -> str:
 
 
 def build_model(config: TrainConfig, tokenizer) -> OccVLA:
-    model_config = preset(config.model_preset).with_tokenizer(tokenizer)
+    model_config = config.model_overrides.apply(preset(config.model_preset).with_tokenizer(tokenizer))
     if config.stage is Stage.PLANNING_HEAD:
         # Stage 3 always plans from the batch's meta-action fields (the model's "ground truth" path):
         # they hold the labels, or with meta_action_source=predicted the cached predictions swapped
@@ -72,11 +72,34 @@ def build_model(config: TrainConfig, tokenizer) -> OccVLA:
     model.attach_tokenizer(tokenizer)
     if config.init_from is not None:
         source = ckpt.resolve_checkpoint(Path(config.init_from))
-        load_state_strict(model, ckpt.load_model_weights(source), source=str(source))
+        weights = _with_fresh_planning_head(config, model, ckpt.load_model_weights(source), source)
+        load_state_strict(model, weights, source=str(source))
     if config.vqvae_from is not None:
         source = ckpt.resolve_checkpoint(Path(config.vqvae_from))
         load_vqvae_decoder(model.occ_head.decoder, ckpt.load_model_weights(source), source=str(source))
     return model
+
+
+def _with_fresh_planning_head(config: TrainConfig, model: OccVLA, weights: dict, source: Path) -> dict:
+    """Stage 3 with the ego-history switch flipped against its init_from run (the Table 5 ablation):
+    the source's planning head has another input width, and was never trained (stages 1 and 2
+    freeze it), so this run's freshly initialised head replaces it; every other key loads strictly."""
+    if config.stage is not Stage.PLANNING_HEAD:
+        return weights
+    where = str(source / ckpt.TRAINER_FILE)
+    source_config = ckpt.load_trainer_state(source).config
+    source_history = ModelOverrides.from_train_dict(source_config, where).use_ego_history
+    if source_history is None:
+        source_history = preset(str(source_config.get("model_preset"))).planning.use_ego_history
+    if source_history == model.config.planning.use_ego_history:
+        return weights
+    if str(source_config.get("stage")) == Stage.PLANNING_HEAD.value:
+        raise ValueError(f"{where}: a trained planning head with use_ego_history={source_history} cannot "
+                         f"initialise one with use_ego_history={model.config.planning.use_ego_history}")
+    prefix = "planning_head."
+    kept = {k: v for k, v in weights.items() if not k.startswith(prefix)}
+    kept.update({k: v for k, v in model.state_dict().items() if k.startswith(prefix)})
+    return kept
 
 
 class PredictionMetrics:
