@@ -117,7 +117,7 @@ def sample_from_images(trained: TrainedModel, images: dict[str, Path], ego: EgoS
     size = config.backbone.image_size
     views = np.stack([load_image(Path(images[name]), size, f"--images {name}") for name in CAMERA_NAMES])
     images_VCHW = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
-    layout = TextLayout(trained.tokenizer, config.backbone.num_image_tokens, config.backbone.max_position_embeddings)
+    layout = TextLayout(trained.tokenizer, config.backbone.num_image_tokens, config.backbone.max_sequence_length)
     prompt = cot_prompt(ego.past_meta_action)
     # The target is only there to satisfy the training layout; predict() reads the prompt ids alone.
     text = layout.encode(prompt, FALLBACK_META_ACTION.to_text(), where="--ego-state prompt")

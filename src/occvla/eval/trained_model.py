@@ -115,7 +115,7 @@ def dataset_config_for(config: OccVLAConfig, tasks: tuple[TextTask, ...], occ_ma
     if max_text_length is not None:
         values["max_text_length"] = max_text_length
     else:
-        values["max_text_length"] = bb.max_position_embeddings
+        values["max_text_length"] = bb.max_sequence_length
     return DatasetConfig(**values)
 
 
