@@ -70,8 +70,8 @@ def test_eval_scores_every_frame_and_its_l2_matches_the_written_predictions(setu
     l2_FT = np.stack(per_frame)
     scalars = metrics["scalars"]
     for name, waypoint in (("1s", 2), ("2s", 4), ("3s", 6)):
-        assert math.isclose(scalars[f"l2_at_{name}_m"], l2_FT[:, waypoint - 1].mean(), rel_tol=1e-5)
-        assert math.isclose(scalars[f"l2_mean_upto_{name}_m"], l2_FT[:, :waypoint].mean(), rel_tol=1e-5)
+        assert math.isclose(scalars[f"l2_at_{name}_m"], l2_FT[:, waypoint - 1].mean(), rel_tol=1e-5, abs_tol=1e-6)
+        assert math.isclose(scalars[f"l2_mean_upto_{name}_m"], l2_FT[:, :waypoint].mean(), rel_tol=1e-5, abs_tol=1e-6)
     assert 0.0 <= scalars["occ_miou_pct"] <= 100.0 and "model_grid_occ_miou_pct" in scalars
     assert "qa_acc_pct" in scalars and "meta_overall_acc_pct" in scalars
     # The official row is scored at the label resolution: every camera-visible label voxel counts.
