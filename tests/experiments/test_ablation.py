@@ -1,0 +1,109 @@
+"""The CI-sized ablation: a micro synthetic world, two seeds, one optimizer step per run, the four
+variants trained through the shared prefix, evaluated, and reported side by side."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from occvla.cli import main as occvla_main
+from occvla.eval.trained_model import load_trained_model
+from occvla.experiments.ablation import VARIANTS, AblationConfig, seed_dir
+from occvla.train.metrics_log import read_metrics
+
+SEEDS = (0, 1)
+MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--seeds", *map(str, SEEDS), "--vqvae-steps", "1",
+         "--stage1-steps", "1", "--stage2-steps", "1", "--stage3-steps", "1", "--global-batch-size", "1",
+         "--micro-batch-size", "1", "--eval-max-questions", "2"]
+SHARED_RUNS = ("vqvae", "stage1")
+
+
+def _run(out: Path) -> str:
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert occvla_main(["ablation", "--out", str(out), *MICRO]) == 0
+    return printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def ablation_run(tmp_path_factory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("ablation") / "run"
+    return out, _run(out)
+
+
+def _config(out: Path, seed: int, run: str) -> dict:
+    return json.loads((seed_dir(out, seed) / run / "config.json").read_text())
+
+
+@pytest.mark.slow
+def test_report_holds_table4_and_table5_with_mean_and_sd_for_every_variant(ablation_run):
+    out, printed = ablation_run
+    report = (out / "ablation.md").read_text()
+    planning = report.split("## Planning (Tables 1 / 5)")[1].split("## ")[0]
+    meta = report.split("## Meta-action accuracy (Table 4)")[1].split("## ")[0]
+    for table in (planning, meta):
+        for occupancy in ("✓", "✗"):
+            for history in ("✓", "✗"):
+                row = re.search(rf"^\| OccVLA \| {occupancy} \| {history} \|(.*)$", table, re.M)
+                assert row, (occupancy, history, table)
+                assert "±" in row.group(1)  # two seeds: mean ± sd
+    assert "## Findings" in report and "ego history (with occupancy): planning L2 avg" in report
+    content = json.loads((out / "ablation.json").read_text())
+    assert set(content["variants"]) == {v.key for v in VARIANTS}
+    for variant in content["variants"].values():
+        assert set(variant["scalars"]) == {str(s) for s in SEEDS}
+        assert "l2_mean_upto_avg_m" in variant["mean"] and variant["sd"]["l2_mean_upto_avg_m"] is not None
+    assert f"report: {out / 'ablation.md'}" in printed
+
+
+@pytest.mark.slow
+def test_variants_differ_in_their_configs_and_share_the_common_prefix(ablation_run):
+    out, printed = ablation_run
+    for seed in SEEDS:
+        runs = sorted(p.name for p in seed_dir(out, seed).iterdir() if p.name != "eval")
+        assert runs == sorted([*SHARED_RUNS, "stage2_occ", "stage2_no_occ", *(v.stage3_run for v in VARIANTS)])
+        stage1 = str((seed_dir(out, seed) / "stage1").resolve())
+        assert _config(out, seed, "stage2_occ")["init_from"] == _config(out, seed, "stage2_no_occ")["init_from"] == stage1
+        assert (_config(out, seed, "stage2_occ")["occ_loss_weight"], _config(out, seed, "stage2_no_occ")["occ_loss_weight"]) == (1.0, 0.0)
+        # lambda 0: the occupancy term is computed and logged, and the total is the text loss alone.
+        for record in read_metrics(seed_dir(out, seed) / "stage2_no_occ", "train"):
+            assert record["occ"] > 0 and record["loss"] == record["text"]
+        for v in VARIANTS:
+            c = _config(out, seed, v.stage3_run)
+            assert c["use_ego_history"] is v.ego_history and c["seed"] == seed
+            assert c["init_from"] == str((seed_dir(out, seed) / v.stage2_run).resolve())
+        # Each shared stage trained once per seed: one line each, not one per variant.
+        assert printed.count(f"seed {seed}: stage 1 (shared) -> seed_{seed}/stage1 done") == 1
+    trained = load_trained_model(seed_dir(out, 0) / VARIANTS[3].stage3_run, split_dir=out / "prepared" / "val")
+    assert trained.config.planning.use_ego_history is False
+    report = (out / "ablation.md").read_text()
+    # The variants' evaluations are their own: the per-seed eval folders point at four checkpoints.
+    checkpoints = {json.loads((seed_dir(out, 0) / "eval" / v.key / "metrics.json").read_text())["checkpoint"] for v in VARIANTS}
+    assert len(checkpoints) == 4 and "## Runs" in report
+
+
+@pytest.mark.slow
+def test_rerun_reuses_every_run_and_a_different_config_is_refused(ablation_run):
+    out, _ = ablation_run
+    printed = _run(out)
+    done = [line for line in printed.splitlines() if " done in " in line]
+    assert done and all("reused" in line for line in done[1:]), done
+    assert (out / "ablation.md").is_file()
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert occvla_main(["ablation", "--out", str(out), *MICRO, "--stage3-steps", "2"]) == 2
+    assert "not an ablation with this config" in err.getvalue()
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError, match="seeds"):
+        AblationConfig(seeds=(0, 0))
+    with pytest.raises(ValueError, match="occ_loss_weight"):
+        AblationConfig(occ_loss_weight=0.0)
+    with pytest.raises(ValueError, match="model_preset"):
+        AblationConfig(model_preset="huge")
