@@ -42,7 +42,7 @@ def main() -> int:
     print(f"{'stage':<10} {'s/step':>8} {'rest s':>8}")
     for key, (per_step, rest) in splits.items():
         print(f"{key:<10} {per_step:8.2f} {rest:8.1f}")
-    fixed = total_wall - sum(per_step * config.steps_per_stage for per_step, _ in splits.values())
+    fixed = total_wall - sum(per_step * config.steps(key) for key, (per_step, _) in splits.items())
     for steps in args.extrapolate:
         estimate = fixed + sum(per_step * steps for per_step, _ in splits.values())
         print(f"estimated wall at {steps} steps per stage (same load): {estimate:.0f} s")

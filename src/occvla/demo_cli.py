@@ -42,20 +42,32 @@ def _validation_summary(validation: dict[str, float]) -> str:
     return ", ".join(f"{k} {v:.3g}" for k, v in sorted(kept.items()))
 
 
+# Stage keys in the order the demo trains them (STAGE_DIRS' keys).
+STAGE_KEYS = ("vqvae", "1", "2", "3")
+
+
 @dataclass(frozen=True)
 class DemoConfig:
-    """Defaults sized to finish in < 10 minutes on a 2-core CPU. Measured with benchmarks/bench_demo.py on
-    this project's shared 2-core machine, whose other load changes the wall clock several-fold: 16 steps
-    at load ~4.5 took 484 s (per optimizer step of global batch 4: VQ-VAE 9.5 s, stage 1 4.7 s, stage 2
-    9.8 s, stage 3 2.6 s); these defaults (12 steps) at load ~3 took 156 s. 12 steps leave room for a
-    busier machine."""
+    """Defaults sized to finish in < 10 minutes on a 2-core CPU while the report shows learning (see
+    `benchmarks/bench_demo.py` and the measured numbers in the README). Steps and learning rates are
+    per stage: the tiny preset is random-initialised, so the stages that fine-tune a pretrained VLM
+    in the paper (1e-4) here have to learn text from scratch, and a stage's step cost differs
+    several-fold (stage 3 trains an MLP only; the VQ-VAE and stage 2 decode 100 x 100 x 8 grids)."""
 
     scenes: int = 4
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     seed: int = 0
-    steps_per_stage: int = 12
-    vqvae_steps: int = 0  # 0: steps_per_stage
+    steps_per_stage: int = 0  # 0: the per-stage counts below; N > 0: every stage trains N steps
+    vqvae_steps: int = 12
+    stage1_steps: int = 12
+    stage2_steps: int = 12
+    stage3_steps: int = 12
+    # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages).
+    vqvae_lr: float = 0.0
+    stage1_lr: float = 0.0
+    stage2_lr: float = 0.0
+    stage3_lr: float = 0.0
     model_preset: str = "tiny"
     global_batch_size: int = 4
     micro_batch_size: int = 2
@@ -65,18 +77,31 @@ class DemoConfig:
     workers: int = 1  # synth processes (the output does not depend on it)
 
     def __post_init__(self) -> None:
-        for name in ("scenes", "frames_per_scene", "image_size", "steps_per_stage", "global_batch_size",
-                     "micro_batch_size", "workers"):
+        for name in ("scenes", "frames_per_scene", "image_size", "vqvae_steps", "stage1_steps", "stage2_steps",
+                     "stage3_steps", "global_batch_size", "micro_batch_size", "workers"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"DemoConfig.{name} must be a positive int, got {value!r}")
-        for name in ("seed", "vqvae_steps", "eval_max_frames", "eval_max_questions", "eval_pictures"):
+        for name in ("seed", "steps_per_stage", "eval_max_frames", "eval_max_questions", "eval_pictures"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"DemoConfig.{name} must be a non-negative int, got {value!r}")
+        for name in ("vqvae_lr", "stage1_lr", "stage2_lr", "stage3_lr"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
+                raise ValueError(f"DemoConfig.{name} must be a number in [0, 1) (0: the stage's default), got {value!r}")
         if self.global_batch_size % self.micro_batch_size:
             raise ValueError(f"DemoConfig.global_batch_size ({self.global_batch_size}) must be a multiple of "
                              f"micro_batch_size ({self.micro_batch_size})")
+
+    def steps(self, stage_key: str) -> int:
+        """Optimizer steps of a stage ("vqvae", "1", "2", "3")."""
+        per_stage = {"vqvae": self.vqvae_steps, "1": self.stage1_steps, "2": self.stage2_steps, "3": self.stage3_steps}
+        return self.steps_per_stage or per_stage[stage_key]
+
+    def lr(self, stage_key: str) -> float:
+        """Peak learning rate of a stage; 0 = the named stage config's."""
+        return {"vqvae": self.vqvae_lr, "1": self.stage1_lr, "2": self.stage2_lr, "3": self.stage3_lr}[stage_key]
 
 
 @dataclass
@@ -95,6 +120,7 @@ class DemoState:
     stage_results: dict[str, object] = field(default_factory=dict)  # stage -> train.loop.TrainResult
     eval_results: object | None = None
     trained: object | None = None
+    baselines: list = field(default_factory=list)  # demo_baselines.BaselineL2 on the eval's frames
 
 
 class MissingPartError(RuntimeError):
@@ -138,8 +164,10 @@ def phase_prepare(state: DemoState) -> str:
     return f"train {frames['train']} frames, val {frames['val']} frames"
 
 
-def _train_overrides(c: DemoConfig, steps: int) -> list[str]:
-    return [
+def _train_overrides(c: DemoConfig, stage_key: str) -> list[str]:
+    steps = c.steps(stage_key)
+    lr = [f"optim.lr={c.lr(stage_key)}"] if c.lr(stage_key) else []
+    return lr + [
         f"max_steps={steps}",
         f"global_batch_size={c.global_batch_size}",
         f"micro_batch_size={c.micro_batch_size}",
@@ -158,8 +186,7 @@ def _train_stage(state: DemoState, stage_key: str, data: Path, extra: list[str])
     from occvla.models.stage import Stage
 
     c = state.config
-    steps = (c.vqvae_steps or c.steps_per_stage) if stage_key == "vqvae" else c.steps_per_stage
-    config = stages.resolve_config(c.model_preset, Stage.parse(stage_key), _train_overrides(c, steps) + extra)
+    config = stages.resolve_config(c.model_preset, Stage.parse(stage_key), _train_overrides(c, stage_key) + extra)
     builder = functools.partial(stages.build_task, data=data)
     result = loop.train(config, builder, state.out / STAGE_DIRS[stage_key], progress=False)
     state.stage_results[stage_key] = result
@@ -199,6 +226,12 @@ def phase_eval(state: DemoState) -> str:
     config = EvalConfig(max_frames=c.eval_max_frames, max_questions=c.eval_max_questions,
                         num_pictures=c.eval_pictures, progress=False)
     state.eval_results = evaluate(state.trained, val, state.out / EVAL_DIR, config, title="Evaluation on the val split")
+    from occvla.data.dataset import DrivingDataset, TextTask
+    from occvla.demo_baselines import planning_baselines
+    from occvla.eval.trained_model import dataset_config_for
+
+    dataset = DrivingDataset(val, dataset_config_for(state.trained.model.config, (TextTask.COT,)), state.trained.tokenizer)
+    state.baselines = planning_baselines(dataset, c.eval_max_frames)
     s = state.eval_results.scalars()
     shown = [("L2 avg ST-P3 (m)", "l2_mean_upto_avg_m"), ("L2 avg UniAD (m)", "l2_at_avg_m"),
              ("meta overall (%)", "meta_overall_acc_pct"), ("Occ3D mIoU (%)", "occ_miou_pct"),
@@ -246,8 +279,8 @@ def render_demo_report(state: DemoState, render_eval_report) -> str:
     c = state.config
     lines = ["# OccVLA demo run", "",
              f"Synthetic world: {c.scenes} scenes x {c.frames_per_scene} key frames, {c.image_size}-px views, "
-             f"seed {c.seed}; model preset `{c.model_preset}`; {c.steps_per_stage} optimizer steps per stage "
-             f"(global batch {c.global_batch_size}). Resolved config: `{DEMO_CONFIG_FILE}`.", "",
+             f"seed {c.seed}; model preset `{c.model_preset}`; optimizer steps per stage "
+             f"{', '.join(f'{k} {c.steps(k)}' for k in STAGE_KEYS)} (global batch {c.global_batch_size}). Resolved config: `{DEMO_CONFIG_FILE}`.", "",
              "## Phases", "", "Wall seconds, and CPU seconds of this process (all threads; what one free core needs).",
              "", "| phase | wall (s) | CPU (s) | result |", "| --- | ---: | ---: | --- |"]
     lines += [f"| {p.name} | {p.seconds:.1f} | {p.cpu_seconds:.1f} | {p.summary} |" for p in state.phases]
@@ -269,6 +302,13 @@ def render_demo_report(state: DemoState, render_eval_report) -> str:
                      f"{rest:.1f} | {val} |")
     lines += ["", "A few steps per stage on a tiny random-initialised model: the numbers below show the "
               "pipeline working end to end, not a trained driver.", ""]
+    if state.baselines:
+        from occvla.demo_baselines import render_baselines_table
+
+        lines += ["## Planning beside kinematic baselines", "",
+                  "L2 at waypoint T (UniAD convention) and the ST-P3 average, on the frames the evaluation scores: "
+                  "the model against keeping the current velocity and against standing still.", "",
+                  render_baselines_table("OccVLA", state.eval_results.planning_l2, state.baselines), ""]
     lines.append(render_eval_report(state.eval_results, state.trained, state.out / PREPARED_DIR / "val",
                                     "Evaluation on the val split", picture_prefix=f"{EVAL_DIR}/",
                                     heading_level_offset=1))
@@ -316,8 +356,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="run directory (created)")
     parser.add_argument("--scenes", type=int, default=d.scenes)
     parser.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
-    parser.add_argument("--steps-per-stage", type=int, default=d.steps_per_stage)
-    parser.add_argument("--vqvae-steps", type=int, default=d.vqvae_steps, help="0: --steps-per-stage")
+    parser.add_argument("--steps-per-stage", type=int, default=d.steps_per_stage,
+                        help="every stage trains this many steps (0: the per-stage counts)")
+    for prefix, flag, name in (("vqvae", "vqvae", "VQ-VAE"), ("stage1", "stage-1", "stage 1"),
+                               ("stage2", "stage-2", "stage 2"), ("stage3", "stage-3", "stage 3")):
+        parser.add_argument(f"--{flag}-steps", dest=f"{prefix}_steps", type=int, default=getattr(d, f"{prefix}_steps"),
+                            help=f"{name} optimizer steps")
+        parser.add_argument(f"--{flag}-lr", dest=f"{prefix}_lr", type=float, default=getattr(d, f"{prefix}_lr"),
+                            help=f"{name} peak learning rate (0: the named stage config's)")
     parser.add_argument("--image-size", type=int, default=d.image_size)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--global-batch-size", type=int, default=d.global_batch_size)
@@ -333,7 +379,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = DemoConfig(
             scenes=args.scenes, frames_per_scene=args.frames_per_scene, image_size=args.image_size,
-            seed=args.seed, steps_per_stage=args.steps_per_stage, vqvae_steps=args.vqvae_steps,
+            seed=args.seed, steps_per_stage=args.steps_per_stage,
+            vqvae_steps=args.vqvae_steps, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
+            stage3_steps=args.stage3_steps, vqvae_lr=args.vqvae_lr, stage1_lr=args.stage1_lr,
+            stage2_lr=args.stage2_lr, stage3_lr=args.stage3_lr,
             global_batch_size=args.global_batch_size, micro_batch_size=args.micro_batch_size,
             eval_max_frames=args.eval_max_frames, eval_max_questions=args.eval_max_questions,
             eval_pictures=args.eval_pictures, workers=args.workers,

@@ -47,10 +47,13 @@ def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_
 def test_demo_report_holds_every_table_and_picture(demo_run):
     out, _ = demo_run
     report = (out / "report.md").read_text()
-    for section in ("## Phases", "## Training", *(f"#{s}" for s in REPORT_SECTIONS)):
+    for section in ("## Phases", "## Training", "## Planning beside kinematic baselines",
+                    *(f"#{s}" for s in REPORT_SECTIONS)):
         assert section in report, section
     for stage in ("vqvae", "1", "2", "3"):
         assert re.search(rf"^\| {stage} \| `", report, re.M), stage
+    for planner in ("OccVLA", "constant velocity", "stand still"):
+        assert re.search(rf"^\| {planner} \| [0-9.]+ \|", report, re.M), planner
     # Table 4's occupancy column follows the checkpoint lineage: stage 3 <- stage 2 (occupancy) <- stage 1.
     table4 = report.split("Table 4")[1].split("###")[0]
     assert re.search(r"^\| OccVLA \(tiny, step 2\) \| ✓ \|", table4, re.M)
@@ -72,8 +75,20 @@ def test_demo_refuses_a_non_empty_run_directory(tmp_path, capsys):
 
 
 def test_demo_config_and_missing_parts_fail_with_a_clear_message():
-    with pytest.raises(ValueError, match="DemoConfig.steps_per_stage must be a positive int"):
-        DemoConfig(steps_per_stage=0)
+    with pytest.raises(ValueError, match="DemoConfig.stage2_steps must be a positive int"):
+        DemoConfig(stage2_steps=0)
+    with pytest.raises(ValueError, match="DemoConfig.steps_per_stage must be a non-negative int"):
+        DemoConfig(steps_per_stage=-1)
+    with pytest.raises(ValueError, match="DemoConfig.stage1_lr must be a number in"):
+        DemoConfig(stage1_lr=2.0)
+
+
+def test_demo_steps_and_learning_rates_per_stage():
+    c = DemoConfig(vqvae_steps=5, stage1_steps=6, stage2_steps=7, stage3_steps=8, stage1_lr=3e-3)
+    assert [c.steps(k) for k in ("vqvae", "1", "2", "3")] == [5, 6, 7, 8]
+    assert [c.lr(k) for k in ("vqvae", "1", "2", "3")] == [0.0, 3e-3, 0.0, 0.0]
+    uniform = DemoConfig(steps_per_stage=2, stage3_steps=8)
+    assert [uniform.steps(k) for k in ("vqvae", "1", "2", "3")] == [2, 2, 2, 2]
     with pytest.raises(ValueError, match="global_batch_size \\(3\\) must be a multiple of micro_batch_size \\(2\\)"):
         DemoConfig(global_batch_size=3, micro_batch_size=2)
     with pytest.raises(MissingPartError, match="phase stage 9: occvla.no_such_part is not available"):

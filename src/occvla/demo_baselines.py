@@ -1,0 +1,65 @@
+"""Kinematic planning baselines for the demo report, scored by the same metric on the same frames as
+the model: a planner that has learned nothing useful should not look good next to them.
+
+* constant velocity: keep the current velocity (ego frame) for 3 s, waypoint t = velocity x t;
+* stand still: every waypoint at the origin (the current position).
+
+Shape legend: B frames, T future waypoints (6 at 0.5 s), 2 = (x forward, y left) metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
+from occvla.data.dataset import DrivingDataset, collate_driving
+from occvla.eval.metrics.planning import PlanningL2Metric, PlanningL2Result
+
+# Frames per collated batch while scoring (the demo's val split is a few frames; no model runs).
+_BATCH_FRAMES = 16
+
+
+def constant_velocity_BT2(velocity_B2: torch.Tensor) -> torch.Tensor:
+    times_1T1 = KEYFRAME_DT_S * torch.arange(1, FUTURE_STEPS + 1, dtype=velocity_B2.dtype).view(1, -1, 1)
+    return velocity_B2[:, None, :] * times_1T1
+
+
+def stand_still_BT2(velocity_B2: torch.Tensor) -> torch.Tensor:
+    return torch.zeros(velocity_B2.shape[0], FUTURE_STEPS, 2, dtype=velocity_B2.dtype)
+
+
+BASELINES = (("constant velocity", constant_velocity_BT2), ("stand still", stand_still_BT2))
+
+
+@dataclass(frozen=True)
+class BaselineL2:
+    name: str
+    result: PlanningL2Result
+
+
+def planning_baselines(dataset: DrivingDataset, max_frames: int = 0) -> list[BaselineL2]:
+    """Planning L2 of each baseline over the dataset's first `max_frames` items (0: all), which must
+    be the driving (CoT) items the evaluation scores."""
+    frames = list(range(len(dataset)))[: max_frames or None]
+    metrics = {name: PlanningL2Metric(sync=False) for name, _ in BASELINES}
+    for start in range(0, len(frames), _BATCH_FRAMES):
+        batch = collate_driving([dataset[i] for i in frames[start : start + _BATCH_FRAMES]], dataset.pad_token_id)
+        for name, plan in BASELINES:
+            metrics[name].update(plan(batch.velocity_B2), batch.ego_future_BT2, batch.future_valid_BT)
+    return [BaselineL2(name, metrics[name].compute()) for name, _ in BASELINES]
+
+
+def render_baselines_table(model_name: str, model_l2: PlanningL2Result, baselines: list[BaselineL2]) -> str:
+    """Markdown: L2 (both conventions) of the model beside the baselines."""
+    lines = ["| planner | L2 1s (m) | L2 2s (m) | L2 3s (m) | L2 Avg. (m) | ST-P3 Avg. (m) | frames |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, result in ((model_name, model_l2), *((b.name, b.result) for b in baselines)):
+        if result.l2_at_horizon_m is None:
+            lines.append(f"| {name} | - | - | - | - | - | 0 |")
+            continue
+        at = result.l2_at_horizon_m.as_tuple()
+        upto = result.l2_mean_upto_horizon_m.avg
+        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in at) + f" | {upto:.2f} | {result.num_frames} |")
+    return "\n".join(lines)
