@@ -1,8 +1,9 @@
 """Loading a trained OccVLA for inference: a training checkpoint (or a run directory) + a tokenizer.
 
 A checkpoint written by `occvla train` holds `model.safetensors` (the OccVLA state dict, HF names
-kept) and `trainer.json` whose `config` names the model preset. The architecture is rebuilt from
-that preset sized for the tokenizer, then every key is loaded strictly (a missing or unexpected key
+kept) and `trainer.json` whose `config` names the model preset and the run's model overrides
+(`occ_loss_weight`, `use_ego_history`). The architecture is rebuilt from that preset, overridden and
+sized for the tokenizer, then every key is loaded strictly (a missing or unexpected key
 is an error naming it, never a silently random weight).
 
 The tokenizer is the one the model was trained with: `<run>/tokenizer` when the run saved one,
@@ -78,7 +79,11 @@ def model_config_for(train_config: dict, tokenizer, where: str) -> OccVLAConfig:
     # The trainer builds every stage's model as the preset plus the run's model overrides (lambda, the
     # ego-history switch: occvla.train.occvla_task.build_model); stage 3's planning meta source only
     # changes how training feeds the head, not any weight.
-    return ModelOverrides.from_train_dict(train_config, where).apply(preset(name).with_tokenizer(tokenizer))
+    try:
+        overrides = ModelOverrides.from_train_dict(train_config, where)
+    except ValueError as exc:
+        raise DataFormatError(str(exc)) from None
+    return overrides.apply(preset(name).with_tokenizer(tokenizer))
 
 
 def load_trained_model(
