@@ -28,6 +28,7 @@ from occvla.data.meta_action import (
     MetaAction,
     VelocityAction,
 )
+from occvla.data.nuscenes_qa import STATUS_BY_ATTRIBUTE, STATUSES
 from occvla.data.nuscenes_source import ObjectBox
 
 # nuScenes detection classes, written with spaces in text.
@@ -40,18 +41,9 @@ REGIONS: tuple[str, ...] = (
     "ahead", "ahead left", "left", "behind left", "behind", "behind right", "right", "ahead right",
 )
 SECTOR_RAD = 2 * math.pi / len(REGIONS)
-# nuScenes attribute -> the state word NuScenes-QA's answer vocabulary uses.
-ATTRIBUTE_STATES: dict[str, str] = {
-    "vehicle.moving": "moving",
-    "vehicle.parked": "parked",
-    "vehicle.stopped": "stopped",
-    "pedestrian.moving": "moving",
-    "pedestrian.standing": "standing",
-    "pedestrian.sitting_lying_down": "not standing",
-    "cycle.with_rider": "with rider",
-    "cycle.without_rider": "without rider",
-}
-STATES: tuple[str, ...] = tuple(sorted(set(ATTRIBUTE_STATES.values())))
+# Object states are NuScenes-QA's status words.
+ATTRIBUTE_STATES = STATUS_BY_ATTRIBUTE
+STATES = STATUSES
 
 SCENE_PREFIX = "Scene:"
 HISTORY_PREFIX = "History:"

@@ -12,6 +12,18 @@ from occvla.data.errors import DataFormatError
 
 QA_FILENAME = "NuScenes_{split}_questions.json"
 TEMPLATE_TYPES: tuple[str, ...] = ("exist", "count", "object", "status", "comparison")
+# nuScenes attribute -> the status word of NuScenes-QA's closed answer vocabulary.
+STATUS_BY_ATTRIBUTE: dict[str, str] = {
+    "vehicle.moving": "moving",
+    "vehicle.parked": "parked",
+    "vehicle.stopped": "stopped",
+    "pedestrian.moving": "moving",
+    "pedestrian.standing": "standing",
+    "pedestrian.sitting_lying_down": "not standing",
+    "cycle.with_rider": "with rider",
+    "cycle.without_rider": "without rider",
+}
+STATUSES: tuple[str, ...] = tuple(sorted(set(STATUS_BY_ATTRIBUTE.values())))
 _REQUIRED_FIELDS = {"sample_token": str, "question": str, "answer": str, "num_hop": int, "template_type": str}
 
 

@@ -16,23 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from occvla.data.nuscenes_qa import STATUS_BY_ATTRIBUTE, STATUSES, TEMPLATE_TYPES  # noqa: F401 (synth imports them here)
 from occvla.sim.agents import ALL_CLASSES
 
-STATUS_BY_ATTRIBUTE = {
-    "vehicle.moving": "moving",
-    "vehicle.parked": "parked",
-    "vehicle.stopped": "stopped",
-    "pedestrian.moving": "moving",
-    "pedestrian.standing": "standing",
-    "pedestrian.sitting_lying_down": "not standing",
-    "cycle.with_rider": "with rider",
-    "cycle.without_rider": "without rider",
-}
 OBJECT_NAMES: tuple[str, ...] = tuple(c.qa_name for c in ALL_CLASSES)
 PLURAL = {name: (name + "es" if name.endswith("s") else name + "s") for name in OBJECT_NAMES}
-STATUSES = tuple(sorted(set(STATUS_BY_ATTRIBUTE.values())))
 MAX_COUNT_ANSWER = 10  # NuScenes-QA counts are "0".."10"
-TEMPLATE_TYPES = ("exist", "count", "object", "status", "comparison")
 # Spatial relations of an object relative to a reference, by the bearing of (object - reference)
 # in the ego frame, sectors matching the six camera directions (degrees, counter-clockwise).
 RELATIONS = (("front", -30, 30), ("front left", 30, 90), ("back left", 90, 150), ("front right", -90, -30),
