@@ -48,25 +48,27 @@ STAGE_KEYS = ("vqvae", "1", "2", "3")
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Defaults sized to finish in < 10 minutes on a 2-core CPU while the report shows learning (see
-    `benchmarks/bench_demo.py` and the measured numbers in the README). Steps and learning rates are
-    per stage: the tiny preset is random-initialised, so the stages that fine-tune a pretrained VLM
-    in the paper (1e-4) here have to learn text from scratch, and a stage's step cost differs
-    several-fold (stage 3 trains an MLP only; the VQ-VAE and stage 2 decode 100 x 100 x 8 grids)."""
+    """Defaults sized to finish in < 10 minutes on this shared 2-core CPU. Steps and learning rates are per
+    stage: the tiny preset is random-initialised, so the text stages cannot use the paper's fine-tuning
+    rate (1e-4: 12 steps left the text loss at its start), and step costs differ several-fold. Measured
+    (engineer H, one run at load ~2-3, wall s/step): VQ-VAE 10.4, stage 1 6.4, stage 2 0.7, stage 3 0.14;
+    30/40/16/40 steps took 606 s in all, so these counts (~400 s at that load) keep a margin. That run:
+    VQ-VAE val mIoU 1.3 % -> 7.5 %, stage-1 train text loss 6.30 -> 4.22 (val 6.21; CoT still unparsable),
+    planning L2 at 1/2/3 s 0.28/0.70/1.44 m vs constant velocity 0.22/0.63/1.66 m."""
 
     scenes: int = 4
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     seed: int = 0
     steps_per_stage: int = 0  # 0: the per-stage counts below; N > 0: every stage trains N steps
-    vqvae_steps: int = 12
-    stage1_steps: int = 12
-    stage2_steps: int = 12
-    stage3_steps: int = 12
-    # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages).
+    vqvae_steps: int = 20
+    stage1_steps: int = 24
+    stage2_steps: int = 16
+    stage3_steps: int = 40  # an MLP on cached features: cheap, and the planning numbers need it
+    # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages: VQ-VAE and stage 3 1e-3).
     vqvae_lr: float = 0.0
-    stage1_lr: float = 0.0
-    stage2_lr: float = 0.0
+    stage1_lr: float = 3e-3  # text from scratch through adapters (the named config's 1e-4 barely moved it)
+    stage2_lr: float = 1e-3
     stage3_lr: float = 0.0
     model_preset: str = "tiny"
     global_batch_size: int = 4

@@ -84,9 +84,10 @@ def test_demo_config_and_missing_parts_fail_with_a_clear_message():
 
 
 def test_demo_steps_and_learning_rates_per_stage():
-    c = DemoConfig(vqvae_steps=5, stage1_steps=6, stage2_steps=7, stage3_steps=8, stage1_lr=3e-3)
+    c = DemoConfig(vqvae_steps=5, stage1_steps=6, stage2_steps=7, stage3_steps=8, vqvae_lr=0.0, stage1_lr=3e-3,
+                   stage2_lr=2e-3, stage3_lr=0.0)
     assert [c.steps(k) for k in ("vqvae", "1", "2", "3")] == [5, 6, 7, 8]
-    assert [c.lr(k) for k in ("vqvae", "1", "2", "3")] == [0.0, 3e-3, 0.0, 0.0]
+    assert [c.lr(k) for k in ("vqvae", "1", "2", "3")] == [0.0, 3e-3, 2e-3, 0.0]
     uniform = DemoConfig(steps_per_stage=2, stage3_steps=8)
     assert [uniform.steps(k) for k in ("vqvae", "1", "2", "3")] == [2, 2, 2, 2]
     with pytest.raises(ValueError, match="global_batch_size \\(3\\) must be a multiple of micro_batch_size \\(2\\)"):
