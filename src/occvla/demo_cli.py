@@ -49,8 +49,8 @@ STAGE_KEYS = ("vqvae", "1", "2", "3")
 @dataclass(frozen=True)
 class DemoConfig:
     """Defaults sized to finish in < 10 minutes on this shared 2-core CPU. Steps and learning rates are per
-    stage: the tiny preset is random-initialised, so the text stages cannot use the paper's fine-tuning
-    rate (1e-4: 12 steps left the text loss at its start), and step costs differ several-fold. Measured
+    stage: the tiny preset is random-initialised, so the text stages get more than the paper's rate for
+    fine-tuning a pretrained VLM (1e-4), and step costs differ several-fold. Measured
     (engineer H, one run at load ~2-3, wall s/step): VQ-VAE 10.4, stage 1 6.4, stage 2 0.7, stage 3 0.14;
     30/40/16/40 steps took 606 s in all, so these counts (~400 s at that load) keep a margin. That run:
     VQ-VAE val mIoU 1.3 % -> 7.5 %, stage-1 train text loss 6.30 -> 4.22 (val 6.21; CoT still unparsable),
