@@ -59,6 +59,7 @@ def test_report_holds_table4_and_table5_with_mean_and_sd_for_every_variant(ablat
         assert set(variant["scalars"]) == {str(s) for s in SEEDS}
         assert "l2_mean_upto_avg_m" in variant["mean"] and variant["sd"]["l2_mean_upto_avg_m"] is not None
     assert f"report: {out / 'ablation.md'}" in printed
+    assert len(content["timings"]) == 2 * 8 and all(t["seconds_per_step"] > 0 for t in content["timings"])
 
 
 @pytest.mark.slow
@@ -77,6 +78,8 @@ def test_variants_differ_in_their_configs_and_share_the_common_prefix(ablation_r
             c = _config(out, seed, v.stage3_run)
             assert c["use_ego_history"] is v.ego_history and c["seed"] == seed
             assert c["init_from"] == str((seed_dir(out, seed) / v.stage2_run).resolve())
+        # The no-history stage 3 starts from its sibling's meta-action cache (same stage 2, same VLM).
+        assert re.search(rf"seed_{seed}/stage3_occ_no_hist done .*meta-action cache from stage3_occ_hist", printed)
         # Each shared stage trained once per seed: one line each, not one per variant.
         assert printed.count(f"seed {seed}: stage 1 (shared) -> seed_{seed}/stage1 done") == 1
     trained = load_trained_model(seed_dir(out, 0) / VARIANTS[3].stage3_run, split_dir=out / "prepared" / "val")

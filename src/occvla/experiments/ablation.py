@@ -21,18 +21,24 @@ numbers and every run's resolved config.
 Re-running with the same config reuses every finished run and evaluation (a run is finished when its
 newest checkpoint is at max_steps and holds the same resolved config) and resumes an interrupted one.
 
-Sizing (measured on this project's shared 2-core CPU, tiny preset, global batch 4 = 2 x 2, 112-px views,
-OMP threads = 2; benchmarks/bench_demo.py's numbers, load ~4.5: VQ-VAE 9.5 s, stage 1 4.7 s, stage 2
-9.8 s, stage 3 2.6 s per optimizer step; on a quiet machine about a third of that). A seed costs
-    K_vq x t_vq + K_1 x t_1 + 2 K_2 x t_2 + 4 K_3 x t_3 + 4 evaluations (+ the stage-3 meta-action caches).
-The `small` experiment, sized to run in well under an hour on this machine when it is not shared,
-is (do not start it while others need the CPU):
+Sizing. Measured by this runner (its progress lines; `timings` in ablation.json) on this project's
+shared 2-core CPU at load ~4, tiny preset, global batch 4 = 2 x 2, 112-px views, 10 x 20 world, one
+seed, 3 steps per run: wall seconds per optimizer step VQ-VAE 6.6, stage 1 9.7, stage 2 16.8 (lambda 1)
+and 19.0 (lambda 0: the occupancy loss is still computed), stage 3 0.5; but each stage-3 lineage
+first generates a CoT for every train frame (the cache of predicted meta actions): ~250 s for 80
+frames, ~3 s per frame, shared by the two stage-3 runs of one stage 2. Evaluation was not timed at
+that size (it generates a CoT per val frame too: expect ~3 s per frame plus QA). A seed costs about
 
-    occvla ablation --out runs/ablation_small --scenes 6 --frames-per-scene 16 --seeds 0 1 \\
-        --vqvae-steps 40 --stage1-steps 40 --stage2-steps 40 --stage3-steps 60
+    K_vq x 6.6 + K_1 x 9.7 + 2 K_2 x 18 + 4 K_3 x 0.5 + 2 x 3 s x train frames + 4 x (3 s x val frames + QA)
 
-i.e. per seed 40 x (9.5 + 4.7 + 2 x 9.8) + 240 x 2.6 = 1976 s at load 4.5, ~660 s on a quiet machine;
-two seeds ~22 min quiet.
+The defaults are the `small` experiment (8 scenes x 16 frames: ~40 train and ~10 val frames; 20, 20,
+20, 40 steps; seeds 0 and 1): per seed ~130 + 195 + 720 + 80 + 240 + ~200 = ~1570 s at load 4, so
+~50 min for both seeds on the loaded machine and roughly half that on a quiet one. It has NOT been
+run here (the CPU is shared); launch it when the machine is free:
+
+    occvla ablation --out runs/ablation_small
+
+CI runs the same code on a micro world (tests/experiments/test_ablation.py: 2 seeds, 1 step per run).
 """
 
 from __future__ import annotations
@@ -59,16 +65,16 @@ EVAL_DIR = "eval"
 
 @dataclass(frozen=True)
 class AblationConfig:
-    scenes: int = 6
+    scenes: int = 8
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     world_seed: int = 0  # one synthetic world for every seed and variant
     seeds: tuple[int, ...] = (0, 1)  # training seeds (weights init and data order)
     model_preset: str = "tiny"
-    vqvae_steps: int = 40
-    stage1_steps: int = 40
-    stage2_steps: int = 40
-    stage3_steps: int = 60
+    vqvae_steps: int = 20
+    stage1_steps: int = 20
+    stage2_steps: int = 20
+    stage3_steps: int = 40
     global_batch_size: int = 4
     micro_batch_size: int = 2
     occ_loss_weight: float = 1.0  # lambda of the "with occupancy" variants (the paper's)
@@ -132,6 +138,10 @@ class RunSpec:
     data: Path
     overrides: tuple[str, ...]
     label: str  # what the progress line says
+    # A stage-3 sibling from the same stage 2 whose cache of predicted meta actions this run may start
+    # from: the VLM (and so the cache) is the same, only the planning head differs. The trainer still
+    # checks the cache's source fingerprint against this run's init_from, so it can never go stale.
+    plan_cache_from: str | None = None
 
 
 def seed_dir(out: Path, seed: int) -> Path:
@@ -168,10 +178,11 @@ def plan_runs(out: Path, config: AblationConfig) -> list[RunSpec]:
                 f"init_from={base / 'stage1'}", f"vqvae_from={base / 'vqvae'}", f"occ_loss_weight={weight}"),
                 f"stage 2, lambda {weight:g}"))
         for variant in VARIANTS:
+            sibling = None if variant.ego_history else Variant(variant.occupancy, True).stage3_run
             runs.append(RunSpec(seed, variant.stage3_run, Stage.PLANNING_HEAD, prepared, common(config.stage3_steps) + (
                 f"init_from={base / variant.stage2_run}", f"use_ego_history={str(variant.ego_history).lower()}"),
                 f"stage 3, {'with' if variant.occupancy else 'without'} occupancy, "
-                f"{'with' if variant.ego_history else 'without'} ego history"))
+                f"{'with' if variant.ego_history else 'without'} ego history", plan_cache_from=sibling))
     return runs
 
 
@@ -191,8 +202,20 @@ def _finished(run_dir: Path, resolved: dict) -> bool:
     return ckpt.load_trainer_state(checkpoints[-1][1]).config == resolved
 
 
-def train_run(out: Path, config: AblationConfig, spec: RunSpec) -> str:
-    """Train one planned run (or reuse it when finished); -> a one-line summary."""
+def _seed_plan_cache(run_dir: Path, sibling_dir: Path) -> bool:
+    from occvla.train.plan_cache import PLAN_CACHE_FILE
+
+    source, target = sibling_dir / PLAN_CACHE_FILE, run_dir / PLAN_CACHE_FILE
+    if not source.is_file() or target.is_file():
+        return False
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_atomic(target, source.read_text())
+    return True
+
+
+def train_run(out: Path, config: AblationConfig, spec: RunSpec, timings: list[dict]) -> str:
+    """Train one planned run (or reuse it when finished); -> a one-line summary. A run trained now
+    appends its mean wall seconds per optimizer step (data + forward + backward + update) to `timings`."""
     from occvla.train.loop import RESOLVED_CONFIG_FILE, train
     from occvla.train.stages import build_task
 
@@ -204,12 +227,20 @@ def train_run(out: Path, config: AblationConfig, spec: RunSpec) -> str:
     saved = run_dir / RESOLVED_CONFIG_FILE
     if saved.is_file() and json.loads(saved.read_text()) != resolved:
         raise ValueError(f"{run_dir}: holds a run with another config (pass overwrite to start the ablation afresh)")
+    shared = spec.plan_cache_from is not None and _seed_plan_cache(run_dir, seed_dir(out, spec.seed) / spec.plan_cache_from)
+    t0 = time.perf_counter()
     result = train(train_config, functools.partial(build_task, data=spec.data), run_dir, resume="latest",
                    progress=False)
+    t = result.times
+    steps = len(t.forward)
+    per_step = (sum(t.data_wait) + sum(t.forward) + sum(t.backward) + sum(t.optimizer)) / steps if steps else 0.0
+    timings.append({"seed": spec.seed, "run": spec.name, "stage": spec.stage.value, "steps": steps,
+                    "seconds_per_step": per_step, "seconds": time.perf_counter() - t0})
     losses = result.train_losses
-    if not losses:
-        return f"{result.final_step} steps"
-    return f"{result.final_step} steps, loss {losses[min(losses)]:.4g} -> {losses[max(losses)]:.4g}"
+    text = f"{result.final_step} steps ({per_step:.2f} s / step)"
+    if losses:
+        text += f", loss {losses[min(losses)]:.4g} -> {losses[max(losses)]:.4g}"
+    return text + (f"; meta-action cache from {spec.plan_cache_from}" if shared else "")
 
 
 def evaluate_variant(out: Path, config: AblationConfig, seed: int, variant: Variant) -> str:
@@ -281,8 +312,9 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
 
     runs = plan_runs(out, config)
     steps: list[tuple[str, Callable[[], str]]] = [("world: synth + prepare", lambda: _prepare_world(out, config))]
-    steps += [(f"seed {r.seed}: {r.label} -> seed_{r.seed}/{r.name}", functools.partial(train_run, out, config, r))
-              for r in runs]
+    timings: list[dict] = []
+    steps += [(f"seed {r.seed}: {r.label} -> seed_{r.seed}/{r.name}",
+               functools.partial(train_run, out, config, r, timings)) for r in runs]
     steps += [(f"seed {s}: eval {v.key}", functools.partial(evaluate_variant, out, config, s, v))
               for s in config.seeds for v in VARIANTS]
     t_all = time.perf_counter()
@@ -292,6 +324,7 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
         summary = step()
         echo(f"[{number}/{len(steps)}] {label} done in {time.perf_counter() - t0:.1f} s: {summary}")
     content, markdown = render_ablation(out, config, runs)
+    content["timings"] = timings  # the runs trained by this invocation (reused ones are not timed)
     write_atomic(out / JSON_FILE, json.dumps(content, indent=1, allow_nan=False))
     write_atomic(out / REPORT_FILE, markdown)
     echo(f"ablation finished in {time.perf_counter() - t_all:.1f} s; report: {out / REPORT_FILE}")
