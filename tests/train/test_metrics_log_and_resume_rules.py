@@ -26,10 +26,13 @@ def test_non_finite_values_are_logged_as_strings_not_invalid_json(tmp_path):
     assert read_metrics(tmp_path) == [{"kind": "train", "step": 1, "loss": "nan", "grad_norm": "inf"}]
 
 
-@pytest.mark.parametrize("field", ["stage", "model_preset", "global_batch_size", "seed"])
+@pytest.mark.parametrize(
+    "field", ["stage", "model_preset", "global_batch_size", "seed", "occ_loss_weight", "use_ego_history"]
+)
 def test_resume_refuses_a_checkpoint_from_an_incompatible_run(field, tmp_path):
     saved = config_to_dict(TrainConfig(stage=Stage.JOINT_OCC_LANGUAGE))
-    changed = {"stage": Stage.DRIVING_FINETUNE, "model_preset": "small", "global_batch_size": 16, "seed": 1}
+    changed = {"stage": Stage.DRIVING_FINETUNE, "model_preset": "small", "global_batch_size": 16, "seed": 1,
+               "occ_loss_weight": 0.0, "use_ego_history": False}
     current = TrainConfig(**{"stage": Stage.JOINT_OCC_LANGUAGE, field: changed[field]})
     with pytest.raises(CheckpointError, match=f"written with {field}="):
         _check_resume_compatible(saved, current, tmp_path)

@@ -47,7 +47,8 @@ from occvla.train.validation import run_validation
 
 RESOLVED_CONFIG_FILE = "config.json"
 # Config fields a resumed run must share with the checkpoint, or its numbers mean nothing.
-_RESUME_MUST_MATCH = ("stage", "model_preset", "global_batch_size", "seed")
+# occ_loss_weight and use_ego_history change what the model is (the ablation switches).
+_RESUME_MUST_MATCH = ("stage", "model_preset", "global_batch_size", "seed", "occ_loss_weight", "use_ego_history")
 # Per-rank RNG streams are offset so that processes draw different random numbers.
 _RANK_SEED_STRIDE = 7919
 
