@@ -48,13 +48,15 @@ STAGE_KEYS = ("vqvae", "1", "2", "3")
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Defaults sized to finish in < 10 minutes on this shared 2-core CPU. Steps and learning rates are per
-    stage: the tiny preset is random-initialised, so the text stages get more than the paper's rate for
-    fine-tuning a pretrained VLM (1e-4), and step costs differ several-fold. Measured
-    (engineer H, one run at load ~2-3, wall s/step): VQ-VAE 10.4, stage 1 6.4, stage 2 0.7, stage 3 0.14;
-    30/40/16/40 steps took 606 s in all, so these counts (~400 s at that load) keep a margin. That run:
-    VQ-VAE val mIoU 1.3 % -> 7.5 %, stage-1 train text loss 6.30 -> 4.22 (val 6.21; CoT still unparsable),
-    planning L2 at 1/2/3 s 0.28/0.70/1.44 m vs constant velocity 0.22/0.63/1.66 m."""
+    """Defaults sized to finish in < 10 minutes on a 2-core CPU. Steps and learning rates are per stage:
+    the tiny preset is random-initialised, so the text stages get more than the paper's rate for
+    fine-tuning a pretrained VLM (1e-4), and step costs differ several-fold. Measured on a quiet 2-core
+    machine (wall s/step): VQ-VAE 0.62, stage 1 0.30, stage 2 0.58, stage 3 0.11. With 20/24/16/40 steps the
+    demo took 48 s (QA 0 %, Occ3D mIoU 1.5 %); with these 20/200/40/40 it took 114 s and stage 1 learns the
+    answers (text loss 6.30 -> 3.41, QA 31 %, Occ3D mIoU 2.4 %), though its chains of thought are still not
+    readable (the 8 questions per frame outweigh the one CoT). Planning L2 at 1/2/3 s 0.28/0.69/1.43 m vs
+    constant velocity 0.22/0.63/1.66 m on the same frames. On a machine loaded ~4x the same run is several
+    times slower (20/24/16/40 took 447 s at load ~4)."""
 
     scenes: int = 4
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
@@ -62,8 +64,8 @@ class DemoConfig:
     seed: int = 0
     steps_per_stage: int = 0  # 0: the per-stage counts below; N > 0: every stage trains N steps
     vqvae_steps: int = 20
-    stage1_steps: int = 24
-    stage2_steps: int = 16
+    stage1_steps: int = 200
+    stage2_steps: int = 40
     stage3_steps: int = 40  # an MLP on cached features: cheap, and the planning numbers need it
     # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages: VQ-VAE and stage 3 1e-3).
     vqvae_lr: float = 0.0
