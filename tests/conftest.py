@@ -1,6 +1,27 @@
 """Suite-wide settings. Tests run as 2 xdist workers on a 2-core machine: one intra-op thread per
 worker avoids oversubscription (measured ~4x slower with torch's default threads under load)."""
 
+import pytest
 import torch
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def write_micro_prepared(tmp_path_factory):
+    """Returns `build(scenes, frames) -> (world, prepared)`: a micro world written by the project's own
+    `occvla synth` (seed 0, 112 px, one worker) and prepared into prepared/train and prepared/val (val
+    tokenized with train's tokenizer). The synthetic world puts one scene of two in train, one in val."""
+    from occvla.cli import main
+
+    def build(scenes: int, frames: int, image_px: int = 112):
+        root = tmp_path_factory.mktemp("micro")
+        world, prepared = root / "world", root / "prepared"
+        assert main(["synth", "--out", str(world), "--scenes", str(scenes), "--frames", str(frames),
+                     "--image-size", str(image_px), "--seed", "0", "--workers", "1"]) == 0
+        assert main(["prepare", "--synthetic", str(world), "--split", "train", "--out", str(prepared / "train")]) == 0
+        assert main(["prepare", "--synthetic", str(world), "--split", "val", "--out", str(prepared / "val"),
+                     "--tokenizer-from", str(prepared / "train" / "tokenizer")]) == 0
+        return world, prepared
+
+    return build

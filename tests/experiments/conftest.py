@@ -14,15 +14,7 @@ MICRO_SCENES, MICRO_FRAMES, MICRO_IMAGE_PX = 2, 12, 112
 
 
 @pytest.fixture(scope="session")
-def micro_prepared(tmp_path_factory) -> Path:
+def micro_prepared(write_micro_prepared) -> Path:
     """A directory with prepared train/ and val/ splits (val tokenized with train's tokenizer)."""
-    from occvla.cli import main
-
-    root = tmp_path_factory.mktemp("micro")
-    world, prepared = root / "world", root / "prepared"
-    assert main(["synth", "--out", str(world), "--scenes", str(MICRO_SCENES), "--frames", str(MICRO_FRAMES),
-                 "--image-size", str(MICRO_IMAGE_PX), "--seed", "0", "--workers", "1"]) == 0
-    assert main(["prepare", "--synthetic", str(world), "--split", "train", "--out", str(prepared / "train")]) == 0
-    assert main(["prepare", "--synthetic", str(world), "--split", "val", "--out", str(prepared / "val"),
-                 "--tokenizer-from", str(prepared / "train" / "tokenizer")]) == 0
+    _, prepared = write_micro_prepared(MICRO_SCENES, MICRO_FRAMES, MICRO_IMAGE_PX)
     return prepared

@@ -62,15 +62,7 @@ MICRO_SCENES, MICRO_FRAMES, MICRO_IMAGE_PX = 2, 13, 112
 
 
 @pytest.fixture(scope="session")
-def micro_data(tmp_path_factory) -> dict[str, Path]:
+def micro_data(write_micro_prepared) -> dict[str, Path]:
     """{"world": synth output, "prepared": dir with train/ and val/ splits, "occ3d": its Occ3D root}."""
-    from occvla.cli import main
-
-    root = tmp_path_factory.mktemp("micro")
-    world, prepared = root / "world", root / "prepared"
-    assert main(["synth", "--out", str(world), "--scenes", str(MICRO_SCENES), "--frames", str(MICRO_FRAMES),
-                 "--image-size", str(MICRO_IMAGE_PX), "--seed", "0", "--workers", "1"]) == 0
-    assert main(["prepare", "--synthetic", str(world), "--split", "train", "--out", str(prepared / "train")]) == 0
-    assert main(["prepare", "--synthetic", str(world), "--split", "val", "--out", str(prepared / "val"),
-                 "--tokenizer-from", str(prepared / "train" / "tokenizer")]) == 0
+    world, prepared = write_micro_prepared(MICRO_SCENES, MICRO_FRAMES, MICRO_IMAGE_PX)
     return {"world": world, "prepared": prepared, "occ3d": world / "occ3d"}
