@@ -1,4 +1,4 @@
-# Stage 1: driving-domain fine-tuning on text (CoT, QA, descriptions); adapters + vision train.
+# Stage 1: driving-domain fine-tuning on text (CoT, QA, descriptions); adapters, vision and (random-init preset) the text base train.
 # Written from occvla.train.stages.named_config('tiny', Stage.DRIVING_FINETUNE); every field is a
 # TrainConfig field (occvla/train/config.py). Run: occvla train --config configs/tiny_stage1.yaml --data DIR --out runs/tiny_stage1
 stage: '1'
@@ -8,7 +8,7 @@ micro_batch_size: 2
 max_steps: 200
 seed: 0
 optim:
-  lr: 0.0001
+  lr: 0.001
   weight_decay: 0.01
   betas:
   - 0.9
@@ -36,4 +36,7 @@ vqvae_from: null
 meta_action_source: predicted
 plan_cache_batch_size: 4
 text_tasks: []
+text_task_repeats:
+- - cot
+  - 8
 max_text_length: null

@@ -8,7 +8,7 @@ micro_batch_size: 2
 max_steps: 200
 seed: 0
 optim:
-  lr: 0.0001
+  lr: 0.001
   weight_decay: 0.01
   betas:
   - 0.9
@@ -36,4 +36,7 @@ vqvae_from: runs/tiny_vqvae
 meta_action_source: predicted
 plan_cache_batch_size: 4
 text_tasks: []
+text_task_repeats:
+- - cot
+  - 8
 max_text_length: null

@@ -36,4 +36,5 @@ vqvae_from: null
 meta_action_source: predicted
 plan_cache_batch_size: 4
 text_tasks: []
+text_task_repeats: []
 max_text_length: null

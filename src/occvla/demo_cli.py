@@ -58,7 +58,7 @@ class DemoConfig:
     constant velocity 0.22/0.63/1.66 m on the same frames. On a machine loaded ~4x the same run is several
     times slower (20/24/16/40 took 447 s at load ~4)."""
 
-    scenes: int = 4
+    scenes: int = 8
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     seed: int = 0
@@ -69,20 +69,23 @@ class DemoConfig:
     stage3_steps: int = 40  # an MLP on cached features: cheap, and the planning numbers need it
     # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages: VQ-VAE and stage 3 1e-3).
     vqvae_lr: float = 0.0
-    stage1_lr: float = 3e-3  # text from scratch through adapters (the named config's 1e-4 barely moved it)
+    stage1_lr: float = 1e-3  # text from scratch (the named config's 1e-4 barely moved it; 3e-3 ended higher)
     stage2_lr: float = 1e-3
     stage3_lr: float = 0.0
+    # Stages 1 and 2 list each frame's one CoT this many times beside its 8 questions: at 1 the tiny
+    # model learned the answers but started every CoT with the commonest answer ("no").
+    cot_repeats: int = 8
     model_preset: str = "tiny"
     global_batch_size: int = 4
     micro_batch_size: int = 2
     eval_max_frames: int = 0  # 0: the whole val split
-    eval_max_questions: int = 16
+    eval_max_questions: int = 64
     eval_pictures: int = 2
     workers: int = 1  # synth processes (the output does not depend on it)
 
     def __post_init__(self) -> None:
         for name in ("scenes", "frames_per_scene", "image_size", "vqvae_steps", "stage1_steps", "stage2_steps",
-                     "stage3_steps", "global_batch_size", "micro_batch_size", "workers"):
+                     "stage3_steps", "global_batch_size", "micro_batch_size", "workers", "cot_repeats"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"DemoConfig.{name} must be a positive int, got {value!r}")
@@ -205,14 +208,18 @@ def phase_vqvae(state: DemoState) -> str:
     return _train_stage(state, "vqvae", state.out / WORLD_DIR / "occ3d", [])
 
 
+def _mixture(c: DemoConfig) -> list[str]:
+    return [f"text_task_repeats={{cot: {c.cot_repeats}}}"]
+
+
 def phase_stage1(state: DemoState) -> str:
-    return _train_stage(state, "1", state.out / PREPARED_DIR, [])
+    return _train_stage(state, "1", state.out / PREPARED_DIR, _mixture(state.config))
 
 
 # init_from / vqvae_from are written absolute: a stage's lineage (the report's occupancy column) must
 # not depend on the directory the run is later read from.
 def phase_stage2(state: DemoState) -> str:
-    return _train_stage(state, "2", state.out / PREPARED_DIR, [
+    return _train_stage(state, "2", state.out / PREPARED_DIR, _mixture(state.config) + [
         f"init_from={state.out.resolve() / STAGE_DIRS['1']}", f"vqvae_from={state.out.resolve() / STAGE_DIRS['vqvae']}"])
 
 
@@ -376,6 +383,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-max-questions", type=int, default=d.eval_max_questions)
     parser.add_argument("--eval-pictures", type=int, default=d.eval_pictures)
     parser.add_argument("--workers", type=int, default=d.workers, help="synth processes")
+    parser.add_argument("--cot-repeats", type=int, default=d.cot_repeats,
+                        help="stages 1-2 list each frame's CoT this many times beside its questions")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
 
@@ -389,7 +398,7 @@ def run(args: argparse.Namespace) -> int:
             stage2_lr=args.stage2_lr, stage3_lr=args.stage3_lr,
             global_batch_size=args.global_batch_size, micro_batch_size=args.micro_batch_size,
             eval_max_frames=args.eval_max_frames, eval_max_questions=args.eval_max_questions,
-            eval_pictures=args.eval_pictures, workers=args.workers,
+            eval_pictures=args.eval_pictures, workers=args.workers, cot_repeats=args.cot_repeats,
         )
         run_demo(args.out, config, overwrite=args.overwrite)
     except (MissingPartError, PhaseError, ValueError, FileExistsError) as exc:

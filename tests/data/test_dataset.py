@@ -97,6 +97,23 @@ def test_items_are_deterministic_and_the_val_split_shares_the_train_tokenizer(mi
     assert val_tok.get_vocab() == tokenizer.get_vocab()
 
 
+def test_task_repeats_list_each_item_of_a_task_that_many_times(micro_splits, tokenizer):
+    plain = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(tasks=ALL_TASKS), tokenizer)
+    mixed = DrivingDataset(micro_splits["train"], DatasetConfig.tiny(tasks=ALL_TASKS, task_repeats=((TextTask.COT, 3),)),
+                           tokenizer)
+    frames = len(plain.index.entries)
+    assert len(mixed) == len(plain) + 2 * frames
+    assert sum(item.task is TextTask.COT for item in mixed.items) == 3 * frames
+    assert [i.task for i in mixed.items if i.task is not TextTask.COT] == [i.task for i in plain.items if i.task is not TextTask.COT]
+    assert mixed[0].input_ids == mixed[1].input_ids == mixed[2].input_ids == plain[0].input_ids
+    with pytest.raises(ValueError, match="task_repeats entries must be"):
+        DatasetConfig.tiny(tasks=(TextTask.COT,), task_repeats=((TextTask.QA, 2),))
+    with pytest.raises(ValueError, match="task_repeats entries must be"):
+        DatasetConfig.tiny(task_repeats=((TextTask.COT, 0),))
+    with pytest.raises(ValueError, match="names a task twice"):
+        DatasetConfig.tiny(task_repeats=((TextTask.COT, 2), (TextTask.COT, 3)))
+
+
 def test_missing_image_at_load_time_names_the_file(micro_splits, tokenizer, tmp_path):
     import shutil
 

@@ -21,7 +21,7 @@ from occvla.data.errors import DataFormatError
 from occvla.data.occ3d import load_occ3d_label
 from occvla.data.records import read_index, read_record
 from occvla.eval.predict import prediction_schema, read_ego_state
-from occvla.eval.report import REPORT_SECTIONS
+from occvla.eval.report import REPORT_SECTIONS, SECTION_COT
 
 SCENES, FRAMES_PER_SCENE, IMAGE_PX = 2, 12, 112  # 2 scenes -> 1 train + 1 val scene, 2 frames each
 
@@ -61,6 +61,7 @@ def test_eval_scores_every_frame_and_its_l2_matches_the_written_predictions(setu
     assert metrics["num_frames"] == len(index.entries) and metrics["num_questions"] == 3
     rows = [json.loads(line) for line in (evaluated / "predictions.jsonl").read_text().splitlines()]
     assert [r["sample_token"] for r in rows] == [e.sample_token for e in index.entries]
+    assert all(r["gt_text"] == read_record(setup["val"], r["sample_token"]).cot.target for r in rows)
     # Recompute planning L2 in both conventions from the written waypoints and the records.
     per_frame = []
     for row in rows:
@@ -90,6 +91,11 @@ def test_eval_report_holds_every_table_and_its_pictures(evaluated):
     assert "| OccVLA (tiny, step 0) | ✗ |" in table4  # never trained with occupancy supervision
     pictures = [line.split("](")[1].rstrip(")") for line in report.splitlines() if line.startswith("![")]
     assert len(pictures) == 3  # one frame: views, BEV, 3D voxels
+    # The pictured frame's chain of thought, generated and true, quoted line by line.
+    example = json.loads((evaluated / "metrics.json").read_text())["examples"][0]
+    cot = report.split(SECTION_COT)[1]
+    assert f"Frame `{example['sample_token']}`" in cot
+    assert all(f"> {line}" in cot for line in example["gt_text"].splitlines())
     for picture in pictures:
         with Image.open(evaluated / picture) as image:
             assert image.format == "PNG" and min(image.size) > 200

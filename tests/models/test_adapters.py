@@ -16,7 +16,7 @@ from occvla.models.trainable import ParamKind, configure_stage, param_kind
 
 
 def _with_adapters(kind: AdapterKind):
-    config = tiny()
+    config = dataclasses.replace(tiny(), train_text_base=False)  # the pretrained recipe: only adapters adapt
     return dataclasses.replace(config, adapters=AdapterConfig(kind=kind, bottleneck_dim=16, lora_rank=4))
 
 

@@ -1,6 +1,7 @@
 """What trains in each stage: the occupancy loss reaches the queries, projector, adapters and vision
 tower and no frozen weight; the text loss never reaches the queries; the VQ-VAE decoder is in the graph
-with learning rate 0; stage 3 trains the planning head alone."""
+with learning rate 0; stage 3 trains the planning head alone. The shared fixture is the pretrained
+recipe (text base frozen); `train_text_base` (the random-init presets' setting) is tested on its own."""
 
 import dataclasses
 
@@ -18,7 +19,7 @@ from occvla.models.trainable import ParamKind, configure_stage, param_kind
 @pytest.fixture(scope="module")
 def setup():
     torch.manual_seed(0)
-    config = tiny()
+    config = dataclasses.replace(tiny(), train_text_base=False)
     model = OccVLA(config)
     return config, model, random_driving_batch(config, batch_size=2)
 
@@ -132,10 +133,24 @@ def test_text_loss_is_the_hugging_face_causal_lm_loss(setup):
     torch.testing.assert_close(ours, hf)
 
 
+def test_train_text_base_trains_decoder_embeddings_and_lm_head_in_stages_one_and_two_only():
+    config = tiny()
+    assert config.train_text_base  # the random-initialised presets train the text base
+    model = OccVLA(config)
+    for stage in (Stage.DRIVING_FINETUNE, Stage.JOINT_OCC_LANGUAGE):
+        kinds = {param_kind(n) for n in configure_stage(model, stage).trainable_names}
+        assert ParamKind.TEXT_BASE in kinds, stage
+        assert model.backbone.get_input_embeddings().weight.requires_grad
+        assert model.language_model.layers[0].self_attn.q_proj.weight.requires_grad
+    stage3 = configure_stage(model, Stage.PLANNING_HEAD)
+    assert {param_kind(n) for n in stage3.trainable_names} == {ParamKind.PLANNING}
+    assert not model.backbone.get_input_embeddings().weight.requires_grad
+
+
 def test_a_stage_with_nothing_to_train_is_refused():
     config = tiny()
     config = dataclasses.replace(
-        config, adapters=AdapterConfig(kind=AdapterKind.NONE), train_vision_tower=False
+        config, adapters=AdapterConfig(kind=AdapterKind.NONE), train_vision_tower=False, train_text_base=False
     )
     with pytest.raises(ValueError, match="nothing trains in stage 1"):
         configure_stage(OccVLA(config), Stage.DRIVING_FINETUNE)

@@ -75,6 +75,13 @@ def test_resolve_config_applies_overrides_and_checks_the_stage(tmp_path):
     assert config.max_steps == 5 and config.optim.lr == 3e-4
     with pytest.raises(ValueError, match="unknown TrainConfig field"):
         resolve_config("tiny", Stage.VQVAE, ["max_stepz=5"])
+    mixed = resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={cot: 8}"])
+    assert mixed.text_task_repeats == (("cot", 8),)
+    assert config_from_dict(config_to_dict(mixed)) == mixed
+    with pytest.raises(ValueError, match="text_task_repeats entries must be"):
+        resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={plan: 2}"])
+    with pytest.raises(ValueError, match=r"text_task_repeats\[cot\] must be a positive int"):
+        resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={cot: 0}"])
     path = tmp_path / "s2.yaml"
     path.write_text("stage: '2'\n")
     with pytest.raises(ValueError, match="stage 2 config but --stage vqvae"):

@@ -4,7 +4,9 @@ Shape legend: V camera views (6, order constants.CAMERA_NAMES), C=3, H=W=image_s
 model's occupancy grid, T horizon, L text length.
 
 Items: one per frame for each of the "cot" and "description" tasks, one per (frame, question) for
-"qa", in index order (frame-major, then the configured task order). Nothing in `__getitem__` is
+"qa", in index order (frame-major, then the configured task order); `task_repeats` lists a task's
+items that many times (the training mixture: a frame has one CoT but ~8 synthetic / ~13 NuScenes-QA
+questions, so without repeats the chain of thought the planner reads is ~10 % of the text items). Nothing in `__getitem__` is
 random (no augmentation), so an item is a pure function of (split, config, index); `seed` and
 `set_epoch` exist so that a future augmentation must draw from them, never from global RNG state.
 """
@@ -55,6 +57,7 @@ class DatasetConfig:
     occ_grid_xyz: tuple[int, int, int] = OCC_GRID_SHAPE
     occ_mask: OccMaskMode = OccMaskMode.CAMERA
     tasks: tuple[TextTask, ...] = (TextTask.COT,)
+    task_repeats: tuple[tuple[TextTask, int], ...] = ()  # (task, times each of its items is listed)
     max_text_length: int = 2048
     seed: int = 0
     # Decoded frames (resized uint8 views + pooled occupancy and mask) kept per worker, LRU, MiB:
@@ -76,6 +79,13 @@ class DatasetConfig:
                 or not all(isinstance(t, TextTask) for t in self.tasks)):
             raise ValueError(f"DatasetConfig.tasks must be a non-empty tuple of distinct "
                              f"{[t.value for t in TextTask]}, got {self.tasks!r}")
+        for entry in self.task_repeats:
+            if (not isinstance(entry, tuple) or len(entry) != 2 or entry[0] not in self.tasks
+                    or not isinstance(entry[1], int) or isinstance(entry[1], bool) or entry[1] < 1):
+                raise ValueError(f"DatasetConfig.task_repeats entries must be (one of tasks "
+                                 f"{[t.value for t in self.tasks]}, int >= 1), got {entry!r}")
+        if len({task for task, _ in self.task_repeats}) != len(self.task_repeats):
+            raise ValueError(f"DatasetConfig.task_repeats names a task twice: {self.task_repeats!r}")
         if not (isinstance(self.frame_cache_mib, int) and self.frame_cache_mib >= 0):
             raise ValueError(f"DatasetConfig.frame_cache_mib must be an int >= 0, got {self.frame_cache_mib!r}")
         if not (isinstance(self.max_text_length, int) and self.max_text_length > 0):
@@ -186,12 +196,14 @@ class DrivingDataset(Dataset):
         self.layout = TextLayout(tokenizer, config.image_tokens_per_view * NUM_VIEWS, config.max_text_length)
         self.pad_token_id = tokenizer.pad_token_id
         self.items: list[_Item] = []
+        repeats = dict(config.task_repeats)
         for frame, entry in enumerate(self.index.entries):
             for task in config.tasks:
                 if task is TextTask.QA:
-                    self.items += [_Item(frame, task, q) for q in range(entry.num_qa)]
+                    items = [_Item(frame, task, q) for q in range(entry.num_qa)]
                 else:
-                    self.items.append(_Item(frame, task, 0))
+                    items = [_Item(frame, task, 0)]
+                self.items += items * repeats.get(task, 1)
         self.epoch = 0
         self._records: OrderedDict[int, FrameRecord] = OrderedDict()
         self._frames = _ArrayCache(config.frame_cache_mib * BYTES_PER_MIB)

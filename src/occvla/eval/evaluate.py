@@ -92,6 +92,8 @@ class EvalResults:
     seconds_per_frame: float  # predict() wall time per driving frame (batched)
     seconds_total: float
     pictures: list[dict[str, str]] = field(default_factory=list)  # per frame: kind -> path relative to out
+    # The pictured frames' chains of thought: sample_token, prompt, generated text, gt_text (the target).
+    examples: list[dict[str, str]] = field(default_factory=list)
 
     def scalars(self) -> dict[str, float]:
         out: dict[str, float] = {}
@@ -162,7 +164,7 @@ def _evaluate_driving(trained, split_dir, config, out_dir, predictions_file):
     pictured = set(_picture_frames(len(frames), config.num_pictures))
     l2, collision, meta = PlanningL2Metric(sync=False), CollisionMetric(sync=False), MetaActionAccuracyMetric(sync=False)
     occ_official, occ_grid = OccupancyMetric(sync=False), OccupancyMetric(sync=False)
-    pictures, predict_seconds = [], 0.0
+    pictures, examples, predict_seconds = [], [], 0.0
     for chunk in tqdm(_chunks(frames, config.batch_size), desc="eval driving frames", disable=not config.progress,
                       dynamic_ncols=True):
         batch = collate_driving([dataset[i] for i in chunk], dataset.pad_token_id).to(device)
@@ -196,9 +198,12 @@ def _evaluate_driving(trained, split_dir, config, out_dir, predictions_file):
                 "gt_meta_action": {"velocity": record.meta_action.velocity.text,
                                    "direction": record.meta_action.direction.text},
                 "waypoints": pred.waypoints_BT2[row].cpu().tolist(),
+                "gt_text": record.cot.target,
             }
             predictions_file.write(json.dumps(entry, allow_nan=False) + "\n")
             if i in pictured:
+                examples.append({"sample_token": record.sample_token, "prompt": record.cot.prompt,
+                                 "text": entry["text"], "gt_text": record.cot.target})
                 occ = None if pred.occupancy_BXYZ is None else pred.occupancy_BXYZ[row].cpu().numpy()
                 pictures.append(_render_pictures(dataset, record, {**entry, "action": pred.meta_actions[row]},
                                                  labels[row], occ, out_dir))
@@ -212,6 +217,7 @@ def _evaluate_driving(trained, split_dir, config, out_dir, predictions_file):
         num_frames=len(frames),
         seconds_per_frame=predict_seconds / max(len(frames), 1),
         pictures=pictures,
+        examples=examples,
     )
 
 
@@ -272,6 +278,7 @@ def evaluate(trained: TrainedModel, split_dir: Path, out_dir: Path, config: Eval
             "results": _json_ready({k: getattr(results, k) for k in (
                 "planning_l2", "collision", "meta_action", "occupancy", "occupancy_model_grid", "qa")}),
             "pictures": results.pictures,
+            "examples": results.examples,
         }
         (tmp / METRICS_FILE).write_text(json.dumps(metrics, indent=1, allow_nan=False))
         (tmp / REPORT_FILE).write_text(render_eval_report(results, trained, split_dir, title))

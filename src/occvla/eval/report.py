@@ -25,7 +25,9 @@ SECTION_TABLE4 = "## Table 4: meta-action accuracy"
 SECTION_TABLE5 = "## Table 5: planning with / without ego history"
 SECTION_OCC = "## Occupancy (Occ3D mIoU)"
 SECTION_PICTURES = "## Pictures"
-REPORT_SECTIONS = (SECTION_TABLE1, SECTION_TABLE3, SECTION_TABLE4, SECTION_TABLE5, SECTION_OCC, SECTION_PICTURES)
+SECTION_COT = "## Generated chains of thought"
+REPORT_SECTIONS = (SECTION_TABLE1, SECTION_TABLE3, SECTION_TABLE4, SECTION_TABLE5, SECTION_OCC, SECTION_PICTURES,
+                   SECTION_COT)
 PICTURE_CAPTIONS = {
     "views": "the 6 camera views",
     "bev": "BEV: ground truth | prediction, with history (white), true future (cyan), predicted (orange)",
@@ -96,4 +98,15 @@ def render_eval_report(results: EvalResults, trained: TrainedModel, split_dir: P
             lines += [f"![{PICTURE_CAPTIONS.get(kind, kind)}]({picture_prefix}{path})", ""]
     if not results.pictures:
         lines += ["No frame was pictured.", ""]
+    lines += [shift + SECTION_COT, ""]
+    for example in results.examples:
+        lines += [f"Frame `{example['sample_token']}`, prompt: {example['prompt']}", "",
+                  "generated:", "", _quoted(example["text"]), "", "ground truth:", "", _quoted(example["gt_text"]), ""]
+    if not results.examples:
+        lines += ["No frame was pictured.", ""]
     return "\n".join(lines)
+
+
+def _quoted(text: str) -> str:
+    """A Markdown block quote that keeps the text's lines (an empty generation shows as such)."""
+    return "\n".join(f"> {line}" for line in (text.splitlines() or ["(empty)"]))

@@ -65,30 +65,39 @@ EVAL_DIR = "eval"
 
 @dataclass(frozen=True)
 class AblationConfig:
-    scenes: int = 8
+    scenes: int = 24
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     world_seed: int = 0  # one synthetic world for every seed and variant
-    seeds: tuple[int, ...] = (0, 1)  # training seeds (weights init and data order)
+    seeds: tuple[int, ...] = (0, 1, 2)  # training seeds (weights init and data order)
     model_preset: str = "tiny"
-    vqvae_steps: int = 20
-    stage1_steps: int = 20
-    stage2_steps: int = 20
-    stage3_steps: int = 40
+    vqvae_steps: int = 40
+    stage1_steps: int = 300
+    stage2_steps: int = 100
+    stage3_steps: int = 100
+    # Peak learning rates of the text stages (0: the named stage config's 1e-4, meant for a pretrained
+    # VLM) and the CoT repeats of stages 1-2: the demo's recipe for the random-initialised presets.
+    stage1_lr: float = 1e-3
+    stage2_lr: float = 1e-3
+    cot_repeats: int = 8
     global_batch_size: int = 4
     micro_batch_size: int = 2
     occ_loss_weight: float = 1.0  # lambda of the "with occupancy" variants (the paper's)
     eval_max_frames: int = 0  # 0: the whole val split
-    eval_max_questions: int = 16
+    eval_max_questions: int = 64
     workers: int = 1  # synth processes (the output does not depend on it)
 
     def __post_init__(self) -> None:
         owner = "AblationConfig"
         for name in ("scenes", "frames_per_scene", "image_size", "vqvae_steps", "stage1_steps", "stage2_steps",
-                     "stage3_steps", "global_batch_size", "micro_batch_size", "workers"):
+                     "stage3_steps", "global_batch_size", "micro_batch_size", "workers", "cot_repeats"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+        for name in ("stage1_lr", "stage2_lr"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
+                raise ValueError(f"{owner}.{name} must be a number in [0, 1) (0: the stage's default), got {value!r}")
         for name in ("world_seed", "eval_max_frames", "eval_max_questions"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
@@ -159,6 +168,10 @@ def _common_overrides(config: AblationConfig, seed: int, steps: int) -> tuple[st
             "keep_last=1", "val_every=0", "val_batches=1", f"optim.warmup_steps={max(1, steps // 10)}")
 
 
+def _text_stage_overrides(config: AblationConfig, lr: float) -> tuple[str, ...]:
+    return (f"text_task_repeats={{cot: {config.cot_repeats}}}",) + ((f"optim.lr={lr}",) if lr else ())
+
+
 def plan_runs(out: Path, config: AblationConfig) -> list[RunSpec]:
     """Every training run, in dependency order; init_from / vqvae_from are absolute so each run's
     lineage (the report's occupancy column) reads the same from anywhere."""
@@ -169,13 +182,13 @@ def plan_runs(out: Path, config: AblationConfig) -> list[RunSpec]:
         base = seed_dir(out, seed)
         common = functools.partial(_common_overrides, config, seed)
         runs.append(RunSpec(seed, "vqvae", Stage.VQVAE, occ3d, common(config.vqvae_steps), "VQ-VAE (shared)"))
-        runs.append(RunSpec(seed, "stage1", Stage.DRIVING_FINETUNE, prepared, common(config.stage1_steps),
-                            "stage 1 (shared)"))
+        runs.append(RunSpec(seed, "stage1", Stage.DRIVING_FINETUNE, prepared, common(config.stage1_steps)
+                            + _text_stage_overrides(config, config.stage1_lr), "stage 1 (shared)"))
         for occupancy in (True, False):
             weight = config.occ_loss_weight if occupancy else 0.0
             name = Variant(occupancy, True).stage2_run
-            runs.append(RunSpec(seed, name, Stage.JOINT_OCC_LANGUAGE, prepared, common(config.stage2_steps) + (
-                f"init_from={base / 'stage1'}", f"vqvae_from={base / 'vqvae'}", f"occ_loss_weight={weight}"),
+            runs.append(RunSpec(seed, name, Stage.JOINT_OCC_LANGUAGE, prepared, common(config.stage2_steps)
+                + _text_stage_overrides(config, config.stage2_lr) + (f"init_from={base / 'stage1'}", f"vqvae_from={base / 'vqvae'}", f"occ_loss_weight={weight}"),
                 f"stage 2, lambda {weight:g}"))
         for variant in VARIANTS:
             sibling = None if variant.ego_history else Variant(variant.occupancy, True).stage3_run

@@ -339,6 +339,10 @@ class OccVLAConfig:
     # Stage 1 and 2 also fine-tune SigLIP and its projector (PaliGemma's transfer recipe trains them);
     # False keeps the vision side frozen so only adapters, queries and the occupancy projector learn.
     train_vision_tower: bool = True
+    # Stage 1 and 2 also train the Gemma2 decoder, embeddings and lm_head (full fine-tuning). False for
+    # a pretrained backbone (the paper adapts it); the random-initialised presets set True, since frozen
+    # random embeddings and lm_head leave the adapters a fixed random code to write text through.
+    train_text_base: bool = False
     max_new_tokens: int = 96  # greedy CoT generation budget in predict()
 
     def __post_init__(self) -> None:
@@ -381,10 +385,9 @@ class OccVLAConfig:
                 f"{owner}.occ_loss_weight must be a non-negative number, got {self.occ_loss_weight!r}"
             )
         _require_enum(owner, "planning_meta_source", self.planning_meta_source, PlanningMetaSource)
-        if not isinstance(self.train_vision_tower, bool):
-            raise ValueError(
-                f"{owner}.train_vision_tower must be True or False, got {self.train_vision_tower!r}"
-            )
+        for name in ("train_vision_tower", "train_text_base"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{owner}.{name} must be True or False, got {getattr(self, name)!r}")
         _require_positive_int(owner, self, ("max_new_tokens",))
 
     @property

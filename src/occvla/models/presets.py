@@ -50,6 +50,7 @@ def tiny() -> OccVLAConfig:
         vqvae=vqvae,
         occ_head=OccupancyHeadConfig.for_vqvae(vqvae, hidden_size=backbone.text_hidden_size, patch_size=5),
         planning=PlanningHeadConfig(visual_dim=backbone.text_hidden_size, hidden_dim=128),
+        train_text_base=True,  # random-initialised: nothing pretrained to keep frozen
         max_new_tokens=TINY_MAX_NEW_TOKENS,
     )
 
@@ -82,6 +83,7 @@ def small() -> OccVLAConfig:
         vqvae=vqvae,
         occ_head=OccupancyHeadConfig.for_vqvae(vqvae, hidden_size=backbone.text_hidden_size, patch_size=1),
         planning=PlanningHeadConfig(visual_dim=backbone.text_hidden_size),
+        train_text_base=True,  # random-initialised: nothing pretrained to keep frozen
         max_new_tokens=TINY_MAX_NEW_TOKENS,
     )
 

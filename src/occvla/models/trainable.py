@@ -7,7 +7,7 @@ so the occupancy gradient flows through it to the projector, the queries and the
 
 | parameters                         | stage 1 | stage 2      | stage 3 |
 |------------------------------------|---------|--------------|---------|
-| Gemma2 decoder, embeddings, lm_head | frozen  | frozen       | frozen  |
+| Gemma2 decoder, embeddings, lm_head | frozen† | frozen†      | frozen  |
 | adapters / LoRA                    | train   | train        | frozen  |
 | SigLIP + multimodal projector      | train*  | train*       | frozen  |
 | occupancy queries                  | frozen  | train        | frozen  |
@@ -15,7 +15,9 @@ so the occupancy gradient flows through it to the projector, the queries and the
 | VQ-VAE decoder (in the occ head)   | frozen  | lr 0         | frozen  |
 | planning head                      | frozen  | frozen       | train   |
 
-(* when `OccVLAConfig.train_vision_tower`; otherwise frozen.) The VQ-VAE itself trains before all of
+(* when `OccVLAConfig.train_vision_tower`; otherwise frozen. † trained when
+`OccVLAConfig.train_text_base`: the random-initialised presets have no pretrained language to keep, and
+frozen random embeddings leave the adapters too little to learn from.) The VQ-VAE itself trains before all of
 this as the standalone `SceneVQVAE`, so Stage.VQVAE is refused here.
 """
 
@@ -93,17 +95,19 @@ class StagePlan:
         ]
 
 
-def _trained_kinds(stage: Stage, train_vision: bool) -> dict[ParamKind, float]:
+def _trained_kinds(stage: Stage, train_vision: bool, train_text: bool) -> dict[ParamKind, float]:
     """kind -> lr scale for the kinds that have requires_grad in `stage`."""
     if stage is Stage.VQVAE:
         raise ValueError("Stage.VQVAE trains the standalone SceneVQVAE (occvla.models.vqvae), not OccVLA")
     vision = {ParamKind.VISION: 1.0} if train_vision else {}
+    text = {ParamKind.TEXT_BASE: 1.0} if train_text else {}
     if stage is Stage.DRIVING_FINETUNE:
-        return {ParamKind.ADAPTER: 1.0, **vision}
+        return {ParamKind.ADAPTER: 1.0, **vision, **text}
     if stage is Stage.JOINT_OCC_LANGUAGE:
         return {
             ParamKind.ADAPTER: 1.0,
             **vision,
+            **text,
             ParamKind.QUERIES: 1.0,
             ParamKind.OCC_PROJECTOR: 1.0,
             ParamKind.OCC_DECODER: DECODER_LR_SCALE,
@@ -115,7 +119,7 @@ def _trained_kinds(stage: Stage, train_vision: bool) -> dict[ParamKind, float]:
 
 def configure_stage(model: nn.Module, stage: Stage) -> StagePlan:
     """Set requires_grad on every parameter of an OccVLA for `stage`; return its optimizer groups."""
-    kinds = _trained_kinds(stage, model.config.train_vision_tower)
+    kinds = _trained_kinds(stage, model.config.train_vision_tower, model.config.train_text_base)
     main, zero_lr, names = [], [], []
     for name, param in model.named_parameters():
         scale = kinds.get(param_kind(name))
@@ -127,7 +131,8 @@ def configure_stage(model: nn.Module, stage: Stage) -> StagePlan:
     if not main:
         raise ValueError(
             f"nothing trains in stage {stage.value}: adapters.kind={model.config.adapters.kind.value}, "
-            f"train_vision_tower={model.config.train_vision_tower} (enable adapters/LoRA or the vision tower)"
+            f"train_vision_tower={model.config.train_vision_tower}, train_text_base={model.config.train_text_base} "
+            f"(enable adapters/LoRA, the vision tower or the text base)"
         )
     groups = [ParamGroup("main", main, 1.0)]
     if zero_lr:

@@ -175,6 +175,9 @@ class TrainConfig:
     plan_cache_batch_size: int = 4  # frames per predict() call when filling the stage-3 cache
     # Text items per frame (cot, qa, description); empty = the stage's default (stages.py).
     text_tasks: tuple[str, ...] = ()
+    # Training mixture: (task, times each of its items is listed per epoch), e.g. (("cot", 8),) to see a
+    # frame's one chain of thought as often as its 8 questions together. Validation lists each item once.
+    text_task_repeats: tuple[tuple[str, int], ...] = ()
     max_text_length: int | None = None  # tokens incl. image tokens; None = the backbone's positions
     # Model overrides (None = the preset's value); see ModelOverrides. Part of the model, so a run
     # initialised from another must agree on use_ego_history unless it trains a fresh planning head.
@@ -202,6 +205,11 @@ class TrainConfig:
         for task in self.text_tasks:
             if task not in TEXT_TASKS:
                 raise ValueError(f"{owner}.text_tasks entries must be among {', '.join(TEXT_TASKS)}, got {task!r}")
+        for entry in self.text_task_repeats:
+            if len(entry) != 2 or entry[0] not in TEXT_TASKS:
+                raise ValueError(f"{owner}.text_task_repeats entries must be (one of {', '.join(TEXT_TASKS)}, "
+                                 f"times), got {entry!r}")
+            _positive_int(owner, f"text_task_repeats[{entry[0]}]", entry[1])
         if self.max_text_length is not None:
             _positive_int(owner, "max_text_length", self.max_text_length)
         if not isinstance(self.meta_action_source, MetaActionSource):
@@ -283,6 +291,8 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
             value = tuple(str(v) for v in value)
         elif name == "group_lr_scale":
             value = tuple((str(k), float(v)) for k, v in (value.items() if isinstance(value, dict) else value))
+        elif name == "text_task_repeats":
+            value = tuple((str(k), v) for k, v in (value.items() if isinstance(value, dict) else value))
         kwargs[name] = value
     return cls(**kwargs)
 

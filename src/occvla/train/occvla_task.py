@@ -153,7 +153,13 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
         max_text_length=config.max_text_length or backbone.max_sequence_length,
         seed=config.seed,
     )
-    train_set = DrivingDataset(train_dir, dataset_config, tokenizer)
+    try:
+        train_config = replace(dataset_config,
+                               task_repeats=tuple((TextTask(t), n) for t, n in config.text_task_repeats))
+    except ValueError as exc:
+        raise ValueError(f"TrainConfig.text_task_repeats: {exc} (the run's tasks are "
+                         f"{[t.value for t in dataset_config.tasks]})") from None
+    train_set = DrivingDataset(train_dir, train_config, tokenizer)
     val_set = DrivingDataset(val_dir, dataset_config, tokenizer) if val_dir is not None else None
 
     def token_of(index: int) -> str:

@@ -24,13 +24,22 @@ from occvla.train.distributed import DistInfo
 from occvla.train.task import StageTask
 
 # Peak learning rates per stage. The VQ-VAE and the planning MLP train from scratch (OccWorld
-# uses 1e-3 for its VAE); the VLM stages fine-tune a pretrained backbone through adapters.
+# uses 1e-3 for its VAE); the VLM stages fine-tune a pretrained backbone through adapters (the
+# paper preset; the random-initialised ones use _RANDOM_INIT_TEXT_LR).
 _STAGE_LR = {
     Stage.VQVAE: 1e-3,
     Stage.DRIVING_FINETUNE: 1e-4,
     Stage.JOINT_OCC_LANGUAGE: 1e-4,
     Stage.PLANNING_HEAD: 1e-3,
 }
+# The random-initialised presets (tiny, small) learn text from scratch: the fine-tuning rate barely
+# moves them, and with one CoT beside ~8 questions per frame they learned the answers but began every
+# CoT with the commonest answer. Measured on the demo world (2-core CPU, 200 stage-1 steps): text loss
+# 6.3 -> 3.4 and no parsable CoT at 3e-3 with the text base frozen; 6.3 -> 0.94 and every CoT parsable
+# with the text base trained, 1e-3 and the CoT listed 8 times.
+_RANDOM_INIT_TEXT_LR = 1e-3
+_RANDOM_INIT_COT_REPEATS = 8
+_TEXT_STAGES = (Stage.DRIVING_FINETUNE, Stage.JOINT_OCC_LANGUAGE)
 _STAGE_STEPS = {Stage.VQVAE: 300, Stage.DRIVING_FINETUNE: 200, Stage.JOINT_OCC_LANGUAGE: 200, Stage.PLANNING_HEAD: 200}
 # The 3 B model: micro-batch 1 (6 views = 1536 image tokens), sharded, longer schedule.
 _PAPER_PRESET = "paligemma2-3b-224"
@@ -55,15 +64,17 @@ def named_config(model_preset: str, stage: Stage) -> TrainConfig:
             # A GPU step is short next to decoding 6 JPEGs per frame: load in worker processes.
             num_workers=_PAPER_WORKERS,
         )
+    text_stage = stage in _TEXT_STAGES
     return TrainConfig(
         stage=stage,
         model_preset=model_preset,
         global_batch_size=8,
         micro_batch_size=2,
         max_steps=_STAGE_STEPS[stage],
-        optim=OptimConfig(lr=lr, warmup_steps=10),
+        optim=OptimConfig(lr=_RANDOM_INIT_TEXT_LR if text_stage else lr, warmup_steps=10),
         val_every=50,
         checkpoint_every=50,
+        text_task_repeats=(("cot", _RANDOM_INIT_COT_REPEATS),) if text_stage else (),
     )
 
 
