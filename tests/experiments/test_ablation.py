@@ -53,7 +53,15 @@ def test_report_holds_table4_and_table5_with_mean_and_sd_for_every_variant(ablat
                 assert row, (occupancy, history, table)
                 assert "±" in row.group(1)  # two seeds: mean ± sd
     assert "## Findings" in report and "ego history (with occupancy): planning L2 avg" in report
+    assert "occupancy (with ego history): Occ3D mIoU" in report
     content = json.loads((out / "ablation.json").read_text())
+    baselines = {b["name"]: b for b in content["baselines"]}
+    assert set(baselines) == {"constant velocity", "stand still"}
+    assert "constant velocity planning L2 avg (ST-P3)" in report
+    # Scored on the same frames as the variants.
+    assert baselines["constant velocity"]["num_frames"] == json.loads(
+        (seed_dir(out, SEEDS[0]) / "eval" / VARIANTS[0].key / "metrics.json").read_text()
+    )["results"]["planning_l2"]["num_frames"]
     assert set(content["variants"]) == {v.key for v in VARIANTS}
     for variant in content["variants"].values():
         assert set(variant["scalars"]) == {str(s) for s in SEEDS}

@@ -41,6 +41,13 @@ class Comparison:
 COMPARISONS = (
     Comparison("occupancy", "with ego history", "meta_overall_acc_pct", "meta-action both-right", "%",
                Variant(True, True), Variant(False, True)),
+    Comparison("occupancy", "with ego history", "meta_velocity_acc_pct", "meta-action velocity", "%",
+               Variant(True, True), Variant(False, True)),
+    Comparison("occupancy", "with ego history", "meta_direction_acc_pct", "meta-action direction", "%",
+               Variant(True, True), Variant(False, True)),
+    # The check that the switch did what it says: without supervision the occupancy head stays untrained.
+    Comparison("occupancy", "with ego history", "occ_miou_pct", "Occ3D mIoU", "%",
+               Variant(True, True), Variant(False, True)),
     Comparison("occupancy", "with ego history", "l2_mean_upto_avg_m", "planning L2 avg (ST-P3)", "m",
                Variant(True, True), Variant(False, True)),
     Comparison("ego history", "with occupancy", "l2_mean_upto_avg_m", "planning L2 avg (ST-P3)", "m",
@@ -112,10 +119,12 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
             "sd": {k: sd for k, (_, sd) in summary.items()},
         }
     findings = [_finding(c, per_variant) for c in COMPARISONS]
+    baselines = kinematic_baselines(out, config)
     run_configs = [{"seed": r.seed, "name": r.name, "stage": r.stage.value,
                     "config": json.loads((seed_dir(out, r.seed) / r.name / RESOLVED_CONFIG_FILE).read_text())}
                    for r in runs]
-    content = {"config": asdict(config), "variants": per_variant, "findings": findings, "runs": run_configs}
+    content = {"config": asdict(config), "variants": per_variant, "findings": findings, "baselines": baselines,
+               "runs": run_configs}
 
     budget = (f"VQ-VAE {config.vqvae_steps}, stage 1 {config.stage1_steps}, stage 2 {config.stage2_steps}, "
               f"stage 3 {config.stage3_steps} optimizer steps of global batch {config.global_batch_size}")
@@ -129,8 +138,29 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
              "variants of its lambda. Evaluated on the val split; rows print mean ± sd over seeds.", "",
              "## Findings", ""]
     lines += [f"- {f['text']}" for f in findings]
+    lines += ["", "Kinematic baselines on the same val frames (no model): "
+              + "; ".join(f"{b['name']} planning L2 avg (ST-P3) {b['l2_mean_upto_avg_m']:.3f} m, "
+                          f"(UniAD) {b['l2_at_avg_m']:.3f} m" for b in baselines) + "."]
     lines += ["", "## Runs", "", "| seed | run | stage | overrides |", "| ---: | --- | --- | --- |"]
     lines += [f"| {r.seed} | `seed_{r.seed}/{r.name}/` | {r.stage.value} | "
               f"{' '.join(f'`{o}`' for o in r.overrides if o.startswith(('occ_loss_weight', 'use_ego_history')))} |"
               for r in runs]
     return content, "\n".join(lines) + "\n"
+
+
+def kinematic_baselines(out: Path, config: AblationConfig) -> list[dict]:
+    """Constant velocity and standing still, scored like the variants on the frames they were evaluated on."""
+    from occvla.data.dataset import DrivingDataset, TextTask
+    from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
+    from occvla.demo_baselines import planning_baselines
+    from occvla.eval.trained_model import dataset_config_for
+    from occvla.experiments.ablation import PREPARED_DIR
+    from occvla.models.presets import preset
+
+    prepared = Path(out) / PREPARED_DIR
+    tokenizer = load_tokenizer(prepared / "train" / TOKENIZER_DIRNAME)
+    dataset = DrivingDataset(prepared / "val", dataset_config_for(preset(config.model_preset), (TextTask.COT,)),
+                             tokenizer)
+    return [{"name": b.name, "num_frames": b.result.num_frames,
+             "l2_mean_upto_avg_m": b.result.l2_mean_upto_horizon_m.avg, "l2_at_avg_m": b.result.l2_at_horizon_m.avg}
+            for b in planning_baselines(dataset, config.eval_max_frames)]
