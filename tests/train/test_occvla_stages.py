@@ -87,9 +87,12 @@ def test_stage_2_keeps_the_vqvae_decoder_and_trains_the_projector_and_queries_th
     for prefix in ("occ_head.projector.", "stream.queries_QD", "adapters."):
         keys = [k for k in after if k.startswith(prefix)]
         assert keys and any(not torch.equal(after[k], before[k]) for k in keys), prefix
-    # The Gemma2 base weights are frozen in every stage.
+    # The tiny preset is random-initialised, so stages 1-2 also train the Gemma2 base
+    # (OccVLAConfig.train_text_base); stage 3 trains the planning head alone and leaves it as stage 2 left it.
     base = [k for k in after if k.startswith("backbone.model.language_model.layers.")]
-    assert base and all(torch.equal(after[k], before[k]) for k in base)
+    assert base and any(not torch.equal(after[k], before[k]) for k in base)
+    planned = load_model_weights(root / "s3")
+    assert all(torch.equal(planned[k], after[k]) for k in base)
     # The validation pass decoded occupancy and scored it with the Occ3D metric.
     assert "occ_miou_pct" in staged_runs[1]["2"].validation
 
