@@ -38,22 +38,24 @@ class Comparison:
     b: Variant
 
 
+def _occupancy_switch(metric: str, label: str, unit: str) -> Comparison:
+    """Stage 2 with lambda > 0 against lambda = 0, both planning with the ego history (the paper's Table 4)."""
+    return Comparison("occupancy", "with ego history", metric, label, unit, Variant(True, True), Variant(False, True))
+
+
 COMPARISONS = (
-    Comparison("occupancy", "with ego history", "meta_overall_acc_pct", "meta-action both-right", "%",
-               Variant(True, True), Variant(False, True)),
-    Comparison("occupancy", "with ego history", "meta_velocity_acc_pct", "meta-action velocity", "%",
-               Variant(True, True), Variant(False, True)),
-    Comparison("occupancy", "with ego history", "meta_direction_acc_pct", "meta-action direction", "%",
-               Variant(True, True), Variant(False, True)),
+    _occupancy_switch("meta_overall_acc_pct", "meta-action both-right", "%"),
+    _occupancy_switch("meta_velocity_acc_pct", "meta-action velocity", "%"),
+    _occupancy_switch("meta_direction_acc_pct", "meta-action direction", "%"),
     # The check that the switch did what it says: without supervision the occupancy head stays untrained.
-    Comparison("occupancy", "with ego history", "occ_miou_pct", "Occ3D mIoU", "%",
-               Variant(True, True), Variant(False, True)),
-    Comparison("occupancy", "with ego history", "l2_mean_upto_avg_m", "planning L2 avg (ST-P3)", "m",
-               Variant(True, True), Variant(False, True)),
+    _occupancy_switch("occ_miou_pct", "Occ3D mIoU", "%"),
+    _occupancy_switch("l2_mean_upto_avg_m", "planning L2 avg (ST-P3)", "m"),
     Comparison("ego history", "with occupancy", "l2_mean_upto_avg_m", "planning L2 avg (ST-P3)", "m",
                Variant(True, True), Variant(True, False)),
     Comparison("ego history", "without occupancy", "l2_mean_upto_avg_m", "planning L2 avg (ST-P3)", "m",
                Variant(False, True), Variant(False, False)),
+    Comparison("ego history", "with occupancy", "l2_at_avg_m", "planning L2 avg (UniAD)", "m",
+               Variant(True, True), Variant(True, False)),
 )
 
 
