@@ -101,10 +101,17 @@ def test_variants_differ_in_their_configs_and_share_the_common_prefix(ablation_r
 @pytest.mark.slow
 def test_rerun_reuses_every_run_and_a_different_config_is_refused(ablation_run):
     out, _ = ablation_run
+    first = json.loads((out / "ablation.json").read_text())["timings"]
     printed = _run(out)
     done = [line for line in printed.splitlines() if " done in " in line]
     assert done and all("reused" in line for line in done[1:]), done
     assert (out / "ablation.md").is_file()
+    # The reused runs keep the timings measured when they were trained.
+    content = json.loads((out / "ablation.json").read_text())
+    assert len(first) == 2 * 8 and content["timings"] == first
+    # A variant whose generated meta action is one value on every frame is named in the report.
+    for entry in content["constant_meta_actions"]:
+        assert f"{entry['variant']} seed {entry['seed']}: {entry['action']}" in (out / "ablation.md").read_text()
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         assert occvla_main(["ablation", "--out", str(out), *MICRO, "--stage3-steps", "2"]) == 2

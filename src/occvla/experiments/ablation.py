@@ -65,7 +65,7 @@ EVAL_DIR = "eval"
 
 @dataclass(frozen=True)
 class AblationConfig:
-    scenes: int = 24
+    scenes: int = 60
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames
     image_size: int = 112  # the tiny preset's view size
     world_seed: int = 0  # one synthetic world for every seed and variant
@@ -226,9 +226,11 @@ def _seed_plan_cache(run_dir: Path, sibling_dir: Path) -> bool:
     return True
 
 
-def train_run(out: Path, config: AblationConfig, spec: RunSpec, timings: list[dict]) -> str:
+def train_run(out: Path, config: AblationConfig, spec: RunSpec, timings: list[dict],
+              previous: dict[tuple[int, str], dict] | None = None) -> str:
     """Train one planned run (or reuse it when finished); -> a one-line summary. A run trained now
-    appends its mean wall seconds per optimizer step (data + forward + backward + update) to `timings`."""
+    appends its mean wall seconds per optimizer step (data + forward + backward + update) to `timings`;
+    a reused one appends the timing an earlier invocation recorded for it (`previous`), if any."""
     from occvla.train.loop import RESOLVED_CONFIG_FILE, train
     from occvla.train.stages import build_task
 
@@ -236,6 +238,8 @@ def train_run(out: Path, config: AblationConfig, spec: RunSpec, timings: list[di
     train_config = resolved_run_config(config, spec)
     resolved = config_to_dict(train_config)
     if _finished(run_dir, resolved):
+        if previous and (spec.seed, spec.name) in previous:
+            timings.append(previous[(spec.seed, spec.name)])
         return "reused (finished with the same config)"
     saved = run_dir / RESOLVED_CONFIG_FILE
     if saved.is_file() and json.loads(saved.read_text()) != resolved:
@@ -274,6 +278,16 @@ def evaluate_variant(out: Path, config: AblationConfig, seed: int, variant: Vari
     shown = (("L2 avg ST-P3", "l2_mean_upto_avg_m"), ("meta overall %", "meta_overall_acc_pct"),
              ("mIoU %", "occ_miou_pct"))
     return ", ".join(f"{name} {s[key]:.3g}" for name, key in shown if key in s)
+
+
+def _previous_timings(report_json: Path) -> dict[tuple[int, str], dict]:
+    """The per-run timings of an earlier finished invocation (its ablation.json), by (seed, run)."""
+    if not report_json.is_file():
+        return {}
+    try:
+        return {(t["seed"], t["run"]): t for t in json.loads(report_json.read_text()).get("timings", [])}
+    except (ValueError, KeyError, TypeError):
+        return {}  # an unreadable old report only loses its timings
 
 
 def write_atomic(path: Path, text: str) -> None:
@@ -320,6 +334,7 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
                                   f"(pass --overwrite to replace it)")
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(config_path, wanted)
+    previous = _previous_timings(out / JSON_FILE)
     for stale in (out / JSON_FILE, out / REPORT_FILE):
         stale.unlink(missing_ok=True)  # a re-run's report is written anew at the end
 
@@ -327,7 +342,7 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
     steps: list[tuple[str, Callable[[], str]]] = [("world: synth + prepare", lambda: _prepare_world(out, config))]
     timings: list[dict] = []
     steps += [(f"seed {r.seed}: {r.label} -> seed_{r.seed}/{r.name}",
-               functools.partial(train_run, out, config, r, timings)) for r in runs]
+               functools.partial(train_run, out, config, r, timings, previous)) for r in runs]
     steps += [(f"seed {s}: eval {v.key}", functools.partial(evaluate_variant, out, config, s, v))
               for s in config.seeds for v in VARIANTS]
     t_all = time.perf_counter()
@@ -337,7 +352,7 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
         summary = step()
         echo(f"[{number}/{len(steps)}] {label} done in {time.perf_counter() - t0:.1f} s: {summary}")
     content, markdown = render_ablation(out, config, runs)
-    content["timings"] = timings  # the runs trained by this invocation (reused ones are not timed)
+    content["timings"] = timings  # per run: when it was trained (by this or an earlier invocation)
     write_atomic(out / JSON_FILE, json.dumps(content, indent=1, allow_nan=False))
     write_atomic(out / REPORT_FILE, markdown)
     echo(f"ablation finished in {time.perf_counter() - t_all:.1f} s; report: {out / REPORT_FILE}")

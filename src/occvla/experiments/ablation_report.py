@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from occvla.eval.compare import ComparedRun, comparison_report
-from occvla.eval.evaluate import METRICS_FILE
+from occvla.eval.evaluate import METRICS_FILE, PREDICTIONS_FILE
 from occvla.experiments.ablation import VARIANTS, AblationConfig, RunSpec, Variant, eval_dir, seed_dir
 from occvla.train.loop import RESOLVED_CONFIG_FILE
 
@@ -140,6 +140,12 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
              "variants of its lambda. Evaluated on the val split; rows print mean ± sd over seeds.", "",
              "## Findings", ""]
     lines += [f"- {f['text']}" for f in findings]
+    constant = constant_meta_actions(out, config)
+    content["constant_meta_actions"] = constant
+    if constant:
+        lines += ["", "Predicted meta actions that take one value on every val frame (the accuracy is then that "
+                  "value's share of the frames, not a sign of reading the scene): "
+                  + "; ".join(f"{c['variant']} seed {c['seed']}: {c['action']}" for c in constant) + "."]
     lines += ["", "Kinematic baselines on the same val frames (no model): "
               + "; ".join(f"{b['name']} planning L2 avg (ST-P3) {b['l2_mean_upto_avg_m']:.3f} m, "
                           f"(UniAD) {b['l2_at_avg_m']:.3f} m" for b in baselines) + "."]
@@ -166,3 +172,16 @@ def kinematic_baselines(out: Path, config: AblationConfig) -> list[dict]:
     return [{"name": b.name, "num_frames": b.result.num_frames,
              "l2_mean_upto_avg_m": b.result.l2_mean_upto_horizon_m.avg, "l2_at_avg_m": b.result.l2_at_horizon_m.avg}
             for b in planning_baselines(dataset, config.eval_max_frames)]
+
+
+def constant_meta_actions(out: Path, config: AblationConfig) -> list[dict]:
+    """The (variant, seed) evaluations whose generated meta action is the same on every frame."""
+    found = []
+    for variant in VARIANTS:
+        for seed in config.seeds:
+            rows = [json.loads(line) for line in
+                    (eval_dir(out, seed, variant) / PREDICTIONS_FILE).read_text().splitlines() if line]
+            actions = {(r["meta_action"]["velocity"], r["meta_action"]["direction"]) for r in rows}
+            if len(rows) > 1 and len(actions) == 1:
+                found.append({"variant": variant.key, "seed": seed, "action": ", ".join(actions.pop())})
+    return found
