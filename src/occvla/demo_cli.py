@@ -51,12 +51,12 @@ class DemoConfig:
     """Defaults sized to finish in < 10 minutes on a 2-core CPU. Steps and learning rates are per stage:
     the tiny preset is random-initialised, so the text stages get more than the paper's rate for
     fine-tuning a pretrained VLM (1e-4), and step costs differ several-fold. Measured on a quiet 2-core
-    machine (wall s/step): VQ-VAE 0.62, stage 1 0.30, stage 2 0.58, stage 3 0.11. With 20/24/16/40 steps the
-    demo took 48 s (QA 0 %, Occ3D mIoU 1.5 %); with these 20/200/40/40 it took 114 s and stage 1 learns the
-    answers (text loss 6.30 -> 3.41, QA 31 %, Occ3D mIoU 2.4 %), though its chains of thought are still not
-    readable (the 8 questions per frame outweigh the one CoT). Planning L2 at 1/2/3 s 0.28/0.69/1.43 m vs
-    constant velocity 0.22/0.63/1.66 m on the same frames. On a machine loaded ~4x the same run is several
-    times slower (20/24/16/40 took 447 s at load ~4)."""
+    machine with these defaults (8 scenes: 36 train / 12 val frames; 20/200/40/40 steps; the text base
+    trained, CoT listed 8 times): 188 s in all, wall s/step VQ-VAE 0.7, stage 1 0.5, stage 2 0.8, stage 3
+    0.1; text loss 6.31 -> 0.93 and every generated CoT ends in a parsable meta action (before the
+    text base trained and the CoT was repeated, none did: each began with the commonest QA answer).
+    Planning L2 (UniAD) 1/2/3 s 0.38/1.11/2.18 m vs constant velocity 0.25/0.79/2.04 m on the 12 val
+    frames (the head overfits 36 frames); meta-action both-right 33 %, QA 25 %, Occ3D mIoU 1.9 %."""
 
     scenes: int = 8
     frames_per_scene: int = 16  # the 2 s history + 3 s future window leaves frames_per_scene - 10 frames

@@ -22,22 +22,20 @@ Re-running with the same config reuses every finished run and evaluation (a run 
 newest checkpoint is at max_steps and holds the same resolved config) and resumes an interrupted one.
 
 Sizing. Measured by this runner (its progress lines; `timings` in ablation.json) on this project's
-shared 2-core CPU at load ~4, tiny preset, global batch 4 = 2 x 2, 112-px views, 10 x 20 world, one
-seed, 3 steps per run: wall seconds per optimizer step VQ-VAE 6.6, stage 1 9.7, stage 2 16.8 (lambda 1)
-and 19.0 (lambda 0: the occupancy loss is still computed), stage 3 0.5; but each stage-3 lineage
-first generates a CoT for every train frame (the cache of predicted meta actions): ~250 s for 80
-frames, ~3 s per frame, shared by the two stage-3 runs of one stage 2. Evaluation was not timed at
-that size (it generates a CoT per val frame too: expect ~3 s per frame plus QA). A seed costs about
+quiet 2-core CPU, tiny preset, global batch 4 = 2 x 2, 112-px views: wall seconds per optimizer step
+VQ-VAE 0.64-0.76, stage 1 0.43-0.46, stage 2 0.70-0.82 (lambda 1 and 0 alike: the occupancy loss is
+computed either way), stage 3 0.11-0.14; each stage-3 lineage first generates a CoT for every train
+frame (the cache of predicted meta actions, ~0.15 s per frame), and an evaluation took ~25 s per
+variant at 72 val frames + 64 questions. A seed costs about
 
-    K_vq x 6.6 + K_1 x 9.7 + 2 K_2 x 18 + 4 K_3 x 0.5 + 2 x 3 s x train frames + 4 x (3 s x val frames + QA)
+    K_vq x 0.7 + K_1 x 0.45 + 2 K_2 x 0.75 + 4 K_3 x 0.13 + 2 x 0.15 s x train frames + 4 x 25 s
 
-The defaults are the `small` experiment (8 scenes x 16 frames: ~40 train and ~10 val frames; 20, 20,
-20, 40 steps; seeds 0 and 1): per seed ~130 + 195 + 720 + 80 + 240 + ~200 = ~1570 s at load 4, so
-~50 min for both seeds on the loaded machine and roughly half that on a quiet one. It has NOT been
-run here (the CPU is shared); launch it when the machine is free:
+The defaults are the `small` experiment: 60 scenes x 16 frames (270 train / 72 val frames), 40 / 300 /
+100 / 100 steps, seeds 0, 1, 2: 1768 s (29.5 min) for the whole run here, ~9 min per seed.
 
     occvla ablation --out runs/ablation_small
 
+Its report is kept in the repository under results/ablation_small/ (README: what it shows).
 CI runs the same code on a micro world (tests/experiments/test_ablation.py: 2 seeds, 1 step per run).
 """
 
