@@ -69,7 +69,7 @@ class DemoConfig:
     stage3_steps: int = 40  # an MLP on cached features: cheap, and the planning numbers need it
     # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages: VQ-VAE and stage 3 1e-3).
     vqvae_lr: float = 0.0
-    stage1_lr: float = 1e-3  # text from scratch (the named config's 1e-4 barely moved it; 3e-3 ended higher)
+    stage1_lr: float = 1e-3  # text from scratch (the paper's fine-tuning 1e-4 barely moved it; 3e-3 ended higher)
     stage2_lr: float = 1e-3
     stage3_lr: float = 0.0
     # Stages 1 and 2 list each frame's one CoT this many times beside its 8 questions: at 1 the tiny
