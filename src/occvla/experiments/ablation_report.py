@@ -47,6 +47,7 @@ COMPARISONS = (
     _occupancy_switch("meta_overall_acc_pct", "meta-action both-right", "%"),
     _occupancy_switch("meta_velocity_acc_pct", "meta-action velocity", "%"),
     _occupancy_switch("meta_direction_acc_pct", "meta-action direction", "%"),
+    _occupancy_switch("qa_acc_pct", "NuScenes-QA accuracy", "%"),
     # The check that the switch did what it says: without supervision the occupancy head stays untrained.
     _occupancy_switch("occ_miou_pct", "Occ3D mIoU", "%"),
     _occupancy_switch("l2_mean_upto_avg_m", "planning L2 avg (ST-P3)", "m"),
