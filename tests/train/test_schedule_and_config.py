@@ -82,6 +82,8 @@ def test_resolve_config_applies_overrides_and_checks_the_stage(tmp_path):
         resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={plan: 2}"])
     with pytest.raises(ValueError, match=r"text_task_repeats\[cot\] must be a positive int"):
         resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={cot: 0}"])
+    with pytest.raises(ValueError, match=r"tiny.text_task_repeats: expected a mapping .* got 'cot'"):
+        resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats=cot"])
     path = tmp_path / "s2.yaml"
     path.write_text("stage: '2'\n")
     with pytest.raises(ValueError, match="stage 2 config but --stage vqvae"):

@@ -6,9 +6,10 @@ model's occupancy grid, T horizon, L text length.
 Items: one per frame for each of the "cot" and "description" tasks, one per (frame, question) for
 "qa", in index order (frame-major, then the configured task order); `task_repeats` lists a task's
 items that many times (the training mixture: a frame has one CoT but ~8 synthetic / ~13 NuScenes-QA
-questions, so without repeats the chain of thought the planner reads is ~10 % of the text items). Nothing in `__getitem__` is
-random (no augmentation), so an item is a pure function of (split, config, index); `seed` and
-`set_epoch` exist so that a future augmentation must draw from them, never from global RNG state.
+questions, so without repeats the chain of thought the planner reads is ~10 % of the text items).
+Nothing in `__getitem__` is random (no augmentation), so an item is a pure function of (split, config,
+index); `seed` and `set_epoch` exist so that a future augmentation must draw from them, never from
+global RNG state.
 """
 
 from __future__ import annotations

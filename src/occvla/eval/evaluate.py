@@ -203,7 +203,7 @@ def _evaluate_driving(trained, split_dir, config, out_dir, predictions_file):
             predictions_file.write(json.dumps(entry, allow_nan=False) + "\n")
             if i in pictured:
                 examples.append({"sample_token": record.sample_token, "prompt": record.cot.prompt,
-                                 "text": entry["text"], "gt_text": record.cot.target})
+                                 "text": entry["text"], "gt_text": entry["gt_text"]})
                 occ = None if pred.occupancy_BXYZ is None else pred.occupancy_BXYZ[row].cpu().numpy()
                 pictures.append(_render_pictures(dataset, record, {**entry, "action": pred.meta_actions[row]},
                                                  labels[row], occ, out_dir))

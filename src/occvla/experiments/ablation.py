@@ -73,8 +73,8 @@ class AblationConfig:
     stage1_steps: int = 300
     stage2_steps: int = 100
     stage3_steps: int = 100
-    # Peak learning rates of the text stages (0: the named stage config's 1e-4, meant for a pretrained
-    # VLM) and the CoT repeats of stages 1-2: the demo's recipe for the random-initialised presets.
+    # Peak learning rates of the text stages (0: the named stage config's) and the CoT repeats of
+    # stages 1-2: the demo's recipe for the random-initialised presets, spelled out so a run can vary it.
     stage1_lr: float = 1e-3
     stage2_lr: float = 1e-3
     cot_repeats: int = 8
@@ -185,9 +185,9 @@ def plan_runs(out: Path, config: AblationConfig) -> list[RunSpec]:
         for occupancy in (True, False):
             weight = config.occ_loss_weight if occupancy else 0.0
             name = Variant(occupancy, True).stage2_run
-            runs.append(RunSpec(seed, name, Stage.JOINT_OCC_LANGUAGE, prepared, common(config.stage2_steps)
-                + _text_stage_overrides(config, config.stage2_lr) + (f"init_from={base / 'stage1'}", f"vqvae_from={base / 'vqvae'}", f"occ_loss_weight={weight}"),
-                f"stage 2, lambda {weight:g}"))
+            overrides = common(config.stage2_steps) + _text_stage_overrides(config, config.stage2_lr) + (
+                f"init_from={base / 'stage1'}", f"vqvae_from={base / 'vqvae'}", f"occ_loss_weight={weight}")
+            runs.append(RunSpec(seed, name, Stage.JOINT_OCC_LANGUAGE, prepared, overrides, f"stage 2, lambda {weight:g}"))
         for variant in VARIANTS:
             sibling = None if variant.ego_history else Variant(variant.occupancy, True).stage3_run
             runs.append(RunSpec(seed, variant.stage3_run, Stage.PLANNING_HEAD, prepared, common(config.stage3_steps) + (

@@ -290,11 +290,20 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
         elif name == "text_tasks":
             value = tuple(str(v) for v in value)
         elif name == "group_lr_scale":
-            value = tuple((str(k), float(v)) for k, v in (value.items() if isinstance(value, dict) else value))
+            value = tuple((k, float(v)) for k, v in _named_pairs(value, f"{where}.{name}"))
         elif name == "text_task_repeats":
-            value = tuple((str(k), v) for k, v in (value.items() if isinstance(value, dict) else value))
+            value = _named_pairs(value, f"{where}.{name}")
         kwargs[name] = value
     return cls(**kwargs)
+
+
+def _named_pairs(value: Any, where: str) -> tuple[tuple[str, Any], ...]:
+    """A `{name: value}` mapping or a list of [name, value] pairs (how YAML writes the tuples back)."""
+    items = value.items() if isinstance(value, dict) else value
+    if not isinstance(items, (list, tuple, type({}.items()))) or not all(
+            isinstance(item, (list, tuple)) and len(item) == 2 for item in items):
+        raise ValueError(f"{where}: expected a mapping {{name: value}} or a list of [name, value] pairs, got {value!r}")
+    return tuple((str(k), v) for k, v in items)
 
 
 def config_from_dict(data: dict[str, Any], where: str = "config") -> TrainConfig:
