@@ -120,6 +120,8 @@ def test_bad_input_and_config_are_clear_errors():
         LabellerConfig(turn_heading_deg=-5)
     with pytest.raises(ValueError, match="stop_distance_m"):
         LabellerConfig(stop_distance_m=float("nan"))
+    with pytest.raises(ValueError, match="stop_distance_m"):
+        LabellerConfig(stop_distance_m=0)  # > 0: a zero threshold would make nothing a stop
     for centreline in ([[0, 0]], [[0], [10]], [[0, 0, 0], [10, 0, 0]], [[[0], [0]], [[10], [0]]], [[0, 0], [10, np.nan]]):
         with pytest.raises(ValueError, match="centerline_xy"):
             label_future_meta_action(_straight(10, 0), [10, 0], CFG, lanes=[{"lane_id": "x", "centerline_xy": centreline}])
@@ -164,6 +166,12 @@ def test_each_threshold_counts_once_it_is_reached():
     small_shift = shift * [1, 0.75 / 1.75]
     assert label_future_meta_action(small_shift, [10, 0], LabellerConfig(lane_change_offset_m=0.5)).direction == \
         D.CHANGE_LANE_LEFT
+    # The default limit of a lane change's heading change, 20 deg (the synthetic ego stays under it):
+    # 2.1 m across, ending 19.5 deg off the start heading, is a lane change; 20.5 deg is not.
+    for end_deg, direction in ((19.5, D.CHANGE_LANE_LEFT), (20.5, D.GO_STRAIGHT)):
+        rise = 5 * math.tan(math.radians(end_deg))
+        swerve = _along_x([5, 0], [10, 1], [15, 2], [20, 2], [25, 2], [30, 2 + rise])
+        assert label_future_meta_action(swerve, [10, 0], CFG).direction == direction, end_deg
     # Exactly stop_distance_m travelled is not a stop.
     creep = _along_x([0.25, 0], [0.5, 0], [0.75, 0], [1.0, 0], [1.25, 0], [1.5, 0])
     assert label_future_meta_action(creep, [0.5, 0], CFG).direction == D.GO_STRAIGHT
@@ -232,10 +240,15 @@ def test_a_heading_change_beyond_120_deg_keeps_its_side():
     assert label_future_meta_action(u_turn, [5 * np.radians(160) / 3, 0], CFG).direction == D.TURN_LEFT
 
 
-def test_a_lane_change_that_has_just_begun_is_one():
-    # 0.25 s into a 2 s lane change at 10 m/s: the start is tilted, the end aligned with the road.
-    _, future, velocity = _lane_change_frames(10, 2.0, 3.5, started_s_ago=0.25)
-    assert label_future_meta_action(future, velocity, CFG).direction == D.CHANGE_LANE_LEFT
+@pytest.mark.parametrize("speed, duration, width, started, direction", [
+    (10, 2.0, 3.5, 0.25, D.CHANGE_LANE_LEFT),  # ends inside the window, aligned with the road
+    (7, 3.5, 3.5, 0.5, D.CHANGE_LANE_LEFT),  # still turning back at the window's end
+    (11, 3.5, -3.5, 0.75, D.CHANGE_LANE_RIGHT),
+])
+def test_a_lane_change_under_way_is_one(speed, duration, width, started, direction):
+    # The start is tilted; under the end's heading either all chords lie on one side or they do not.
+    _, future, velocity = _lane_change_frames(speed, duration, width, started_s_ago=started)
+    assert label_future_meta_action(future, velocity, CFG).direction == direction
 
 
 def test_a_slow_start_above_the_noise_speed_uses_its_velocity_direction():
@@ -286,12 +299,10 @@ def test_the_lateral_move_across_a_densely_sampled_centreline_is_exact():
     # Map polylines repeat points: a zero-length segment changes nothing (and divides by nothing).
     repeated = np.insert(centreline, 5, centreline[5], axis=0)
     assert _lane_offset([{"lane_id": "repeated", "centerline_xy": repeated.tolist()}], start, end) == pytest.approx(0.7, abs=1e-9)
-    # A lane at 45 deg sampled every 5 m: from 0.35 m left of it to 0.35 m right of it.
-    k = 5 / math.sqrt(2)
-    diagonal = {"lane_id": "diagonal", "centerline_xy": [[0, 0], [k, k], [2 * k, 2 * k], [3 * k, 3 * k]]}
-    start = np.array([2.0, 2.5])
-    end = start + [6.0, 6.0] + np.array([1, -1]) / math.sqrt(2) * 0.7
-    assert _lane_offset([diagonal], start, end) == pytest.approx(-0.7, abs=1e-9)
+    # A lane at 30 deg sampled every 5 m: from 0.35 m left of it to 0.35 m right of it.
+    along, left = np.array([math.cos(math.pi / 6), math.sin(math.pi / 6)]), np.array([-0.5, math.cos(math.pi / 6)])
+    oblique = {"lane_id": "oblique", "centerline_xy": [(along * 5 * i).tolist() for i in range(5)]}
+    assert _lane_offset([oblique], along * 2 + left * 0.35, along * 8 - left * 0.35) == pytest.approx(-0.7, abs=1e-9)
 
 
 # --- agreement with the world's true intent ----------------------------------------------------

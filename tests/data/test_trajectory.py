@@ -72,3 +72,39 @@ def test_non_finite_pose_in_the_window_names_the_pose_and_frame():
     assert ego_window(poses, 4, tokens).future_valid_T.all()
     with pytest.raises(BadFrameError, match="ego_pose pose11"):
         ego_window(poses, 5, tokens)
+
+
+def test_acceleration_from_the_third_key_frame_on():
+    # From rest at 2 m/s^2: key frame 2 has two past intervals, so its acceleration is known.
+    poses = _poses([(0.5 * 2.0 * (i * 0.5) ** 2, 0.0) for i in range(12)], 0.0)
+    window = ego_window(poses, 2, [f"s{i}" for i in range(12)])
+    np.testing.assert_allclose(window.acceleration_2, [2.0, 0.0], atol=1e-9)
+
+
+def test_a_rotation_with_no_zero_component_is_a_rotation_and_an_all_zero_one_is_refused():
+    # A general orientation: every quaternion component non-zero (yaw 30 deg, with roll and pitch).
+    q = (0.9437, 0.1277, 0.0747, 0.2958)
+    tokens = [f"s{i}" for i in range(12)]
+    windows = []
+    for sign in (1, -1):  # -q is the same rotation
+        poses = [EgoPose(f"pose{i}", 1_000_000 + i * 500_000, (i * 5.0, 0.0, 0.0), tuple(sign * v for v in q))
+                 for i in range(12)]
+        windows.append(ego_window(poses, 5, tokens))
+    np.testing.assert_allclose(windows[0].future_T2, windows[1].future_T2, atol=1e-9)
+    poses[6] = EgoPose("pose6", poses[6].timestamp_us, poses[6].translation, (0.0, 0.0, 0.0, 0.0))
+    with pytest.raises(BadFrameError, match="s5: ego_pose pose6 has an all-zero rotation"):
+        ego_window(poses, 5, tokens)
+
+
+def test_a_pose_not_later_than_the_one_before_names_both():
+    poses = _poses([(i * 5.0, 0.0) for i in range(12)], 0.0)
+    poses[5] = EgoPose("pose5", poses[4].timestamp_us, poses[5].translation, poses[5].rotation_wxyz)
+    with pytest.raises(BadFrameError, match=r"ego_pose pose5 is not later than ego_pose pose4 \(dt = 0.0 s\)"):
+        ego_window(poses, 5, [f"s{i}" for i in range(12)])
+
+
+def test_the_scene_s_first_pose_is_checked_by_the_windows_that_read_it():
+    poses = _poses([(i * 5.0, 0.0) for i in range(12)], 0.0)
+    poses[0] = EgoPose("pose0", poses[0].timestamp_us, (float("nan"), 0.0, 0.0), poses[0].rotation_wxyz)
+    with pytest.raises(BadFrameError, match=r"s2: ego_pose pose0 has non-finite"):
+        ego_window(poses, 2, [f"s{i}" for i in range(12)])

@@ -3,6 +3,7 @@ model (paper fig. 2 taken literally), for both settings of query self-attention;
 rotary offsets do not change it; the joint attention mask matches a hand-written case."""
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -10,7 +11,7 @@ import torch
 from occvla.models.attention_mask import joint_attention_mask
 from occvla.models.config import AttentionImpl
 from occvla.models.joint_reference import dense_joint_forward
-from occvla.models.occupancy_stream import bev_positional_encoding, image_kv_from_cache
+from occvla.models.occupancy_stream import OccupancyStream, bev_positional_encoding, image_kv_from_cache
 from occvla.models.occvla import OccVLA, position_ids_from_mask
 from occvla.models.presets import tiny
 from occvla.models.random_batch import random_driving_batch
@@ -128,6 +129,43 @@ def test_cache_that_lost_image_tokens_to_the_sliding_window_is_refused():
     sliding.keys = sliding.keys[:, :, 1:]  # what a window shorter than the sequence leaves behind
     with pytest.raises(ValueError, match="sliding window"):
         image_kv_from_cache(cache, torch.zeros(1, dtype=torch.long), config.backbone.num_image_tokens)
+
+
+def test_bev_encoding_matches_its_formula_on_a_hand_case():
+    # Grid 2 x 3, width 8, temperature 100: cell centres normalised to (i + 0.5) / n * 2 pi along each
+    # axis (the metric range cancels), frequencies 100 ** (k * 2 / 4) for k = 0, 1, i.e. 1 and 10.
+    pe = bev_positional_encoding((2, 3), 8, 100.0)
+    expected = []
+    for ix in range(2):
+        for iy in range(3):
+            row = []
+            for c in ((ix + 0.5) / 2 * 2 * math.pi, (iy + 0.5) / 3 * 2 * math.pi):
+                row += [math.sin(c / 1), math.sin(c / 10), math.cos(c / 1), math.cos(c / 10)]
+            expected.append(row)
+    torch.testing.assert_close(pe, torch.tensor(expected), rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="divisible by 4"):
+        bev_positional_encoding((2, 3), 6, 100.0)
+
+
+def test_a_non_square_query_grid_gets_one_query_per_cell_drawn_at_the_configured_scale():
+    stream = OccupancyStream(tiny().stream, (2, 3), 16)
+    assert stream.num_queries == 6 and stream.initial_states(2).shape == (2, 6, 16)
+    torch.manual_seed(0)
+    queries = OccupancyStream(tiny().stream, (32, 32), 64).queries_QD.detach()  # 65,536 draws
+    std = tiny().stream.query_init_std
+    assert abs(float(queries.mean())) < 0.05 * std and abs(float(queries.std()) / std - 1) < 0.02
+
+
+def test_image_kv_for_another_number_of_layers_is_refused():
+    config = tiny()
+    model = OccVLA(config).eval()
+    batch = random_driving_batch(config, batch_size=1)
+    with torch.no_grad():
+        cache = model.prefill(batch).cache
+        image_kv = image_kv_from_cache(cache, torch.zeros(1, dtype=torch.long), config.backbone.num_image_tokens)
+        for wrong in (image_kv[:-1], [*image_kv, image_kv[-1]]):
+            with pytest.raises(ValueError, match=f"image K/V for {len(wrong)} layers"):
+                model.stream(model.language_model, wrong, torch.zeros(1, dtype=torch.long))
 
 
 def test_bev_encoding_is_distinct_per_query_cell_and_row_major():
