@@ -59,7 +59,7 @@ def _differences(a, b, where: str = "") -> list[str]:
         return out
     if isinstance(a, list):
         out = [f"{where}: {len(a)} vs {len(b)} entries"] if len(a) != len(b) else []
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=False)):
             out += _differences(x, y, f"{where}[{i}]")
         return out
     return [] if a == b else [f"{where}: {a!r} != {b!r}"]

@@ -29,6 +29,7 @@ import argparse
 import datetime
 import json
 import os
+import random
 import re
 import shlex
 import shutil
@@ -48,7 +49,12 @@ def _settings() -> dict:
     return tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["cosmic-ray"]
 
 
-def _copy_tree(dest: Path) -> None:
+def _copy_tree(dest: Path, rev: str | None) -> None:
+    if rev is not None:  # a commit's files, untouched by whatever the working tree holds meanwhile
+        archive = subprocess.run(["git", "archive", "--format=tar", rev], cwd=REPO, check=True, capture_output=True)
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
+        _link_shared(dest)
+        return
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=REPO, check=True,
                            capture_output=True).stdout.decode().split("\0")
     for name in filter(None, files):
@@ -56,6 +62,10 @@ def _copy_tree(dest: Path) -> None:
         if src.is_file():
             (dest / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, dest / name)
+    _link_shared(dest)
+
+
+def _link_shared(dest: Path) -> None:
     shared = REPO.parent / "shared"
     if shared.is_dir() and not (dest.parent / "shared").exists():
         (dest.parent / "shared").symlink_to(shared)
@@ -86,6 +96,21 @@ def _prune(session: Path, exclude: list[str]) -> int:
     return len(drop)
 
 
+def _sample(session: Path, size: int, seed: int) -> int:
+    """Keep a seeded random `size` of the session's mutants (all if fewer); returns how many there were.
+
+    For a module whose every mutant would take hours on this machine: the score is then measured on a
+    uniform sample, and reported with the sample size beside the total."""
+    with sqlite3.connect(session) as db:
+        jobs = sorted(job for (job,) in db.execute("SELECT job_id FROM work_items"))
+        if len(jobs) > size:
+            keep = set(random.Random(seed).sample(jobs, size))
+            drop = [(job,) for job in jobs if job not in keep]
+            for table in ("work_results", "mutation_specs", "work_items"):
+                db.executemany(f"DELETE FROM {table} WHERE job_id = ?", drop)
+    return len(jobs)
+
+
 def _counts(session: Path) -> dict[str, int]:
     with sqlite3.connect(session) as db:
         total = db.execute("SELECT COUNT(*) FROM work_items").fetchone()[0]
@@ -97,15 +122,22 @@ def _counts(session: Path) -> dict[str, int]:
     return counts
 
 
-def _retest_survivors(name: str, spec: dict, tree: Path, session: Path, env: dict[str, str]) -> None:
+def _file_at(rev: str | None, name: str) -> bytes:
+    if rev is None:
+        return (REPO / name).read_bytes()
+    return subprocess.run(["git", "show", f"{rev}:{name}"], cwd=REPO, check=True, capture_output=True).stdout
+
+
+def _retest_survivors(name: str, spec: dict, tree: Path, session: Path, env: dict[str, str],
+                      rev: str | None) -> None:
     """After tests were added: bring the module's test files (and the README, pyproject) into the copy,
     check that they pass on the unmutated copy, and mark the surviving mutants pending again. The source
     stays as the session was made from (the mutants' positions refer to it)."""
     files = {t.split("::")[0] for t in spec["tests"]}  # a test may be named by its node id
-    for name_ in (*files, "README.md", "pyproject.toml", "tests/conftest.py"):
-        shutil.copy2(REPO / name_, tree / name_)
-    for helper in {p for t in files for p in (REPO / t).parent.glob("*.py") if not p.name.startswith("test_")}:
-        shutil.copy2(helper, tree / helper.relative_to(REPO))  # conftest.py, runs.py, ...
+    helpers = {str(p.relative_to(REPO)) for t in files for p in (REPO / t).parent.glob("*.py")
+               if not p.name.startswith("test_")}  # conftest.py, runs.py, ...
+    for name_ in (*files, *helpers, "README.md", "pyproject.toml", "tests/conftest.py"):
+        (tree / name_).write_bytes(_file_at(rev, name_))
     baseline = subprocess.run(_test_command(spec), cwd=tree, env=env, capture_output=True, text=True)
     if baseline.returncode != 0:
         raise SystemExit(f"{name}: the updated tests fail on the unmutated copy:\n{baseline.stdout[-3000:]}")
@@ -115,17 +147,17 @@ def _retest_survivors(name: str, spec: dict, tree: Path, session: Path, env: dic
 
 
 def run_module(name: str, spec: dict, settings: dict, work: Path, report_only: bool, init_only: bool,
-               retest: bool) -> dict:
+               retest: bool, rev: str | None = None, sample: int | None = None, sample_seed: int = 0) -> dict:
     module_dir = work / name
     tree, config, session = module_dir / "main", module_dir / "cosmic-ray.toml", module_dir / "session.sqlite"
     env = _env(tree)
     if retest and session.is_file():
-        _retest_survivors(name, spec, tree, session, env)
+        _retest_survivors(name, spec, tree, session, env, rev)
     if not report_only:
         if not session.is_file():
             shutil.rmtree(module_dir, ignore_errors=True)
             tree.mkdir(parents=True)
-            _copy_tree(tree)
+            _copy_tree(tree, rev)
             t0 = time.perf_counter()
             baseline = subprocess.run(_test_command(spec), cwd=tree, env=env, capture_output=True, text=True)
             seconds = time.perf_counter() - t0
@@ -143,6 +175,10 @@ def run_module(name: str, spec: dict, settings: dict, work: Path, report_only: b
             subprocess.run([BIN / "cosmic-ray", "init", config, session], cwd=tree, env=env, check=True)
             subprocess.run([BIN / "cr-filter-pragma", session], cwd=tree, env=env, check=True)
             dropped = _prune(session, settings.get("exclude-operators", []))
+            all_mutants = _counts(session)["total"]
+            if sample is not None:
+                _sample(session, sample, sample_seed)
+            (module_dir / "sampled_from.txt").write_text(f"{all_mutants}\n")
             print(f"{name}: baseline {seconds:.1f} s, timeout {timeout:.0f} s; {_counts(session)['total']} mutants "
                   f"({dropped} of excluded operators or pragma lines dropped)", flush=True)
         if not init_only:
@@ -152,6 +188,9 @@ def run_module(name: str, spec: dict, settings: dict, work: Path, report_only: b
                             check=True, capture_output=True, text=True).stdout
     (RESULTS / f"{name}.txt").write_text(report)
     counts = _counts(session)
+    sampled_from = module_dir / "sampled_from.txt"
+    counts["mutants_in_module"] = int(sampled_from.read_text()) if sampled_from.is_file() else counts["total"]
+    counts["source"] = rev or "working tree"
     run = counts["killed"] + counts["survived"]
     counts["score_pct"] = round(100 * counts["killed"] / run, 1) if run else None
     counts["date"] = datetime.date.fromtimestamp(session.stat().st_mtime).isoformat()
@@ -168,20 +207,25 @@ def main() -> None:
     parser.add_argument("--init-only", action="store_true", help="make the sessions (count the mutants), run none")
     parser.add_argument("--retest-survivors", action="store_true",
                         help="after adding tests: run the surviving mutants again against the current test files")
+    parser.add_argument("--rev", default=None,
+                        help="mutate this commit's files (git archive) instead of the working tree's")
+    parser.add_argument("--sample", type=int, default=None,
+                        help="a new session keeps a seeded random sample of this many mutants")
+    parser.add_argument("--sample-seed", type=int, default=0)
     args = parser.parse_args()
     summary_file = RESULTS / "summary.json"
     for name in args.modules:
         counts = run_module(name, modules[name], settings, args.work, args.report_only, args.init_only,
-                            args.retest_survivors)
+                            args.retest_survivors, args.rev, args.sample, args.sample_seed)
         # read just before writing: another instance may be running other modules
         summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
         summary[name] = counts
         summary_file.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
-    print(f"{'module':<22} {'mutants':>7} {'killed':>6} {'survived':>8} {'pending':>7} {'score':>6}  date")
+    print(f"{'module':<22} {'in module':>9} {'run':>5} {'killed':>6} {'survived':>8} {'pending':>7} {'score':>6}  date")
     for name in sorted(summary):
         c = summary[name]
         score = "-" if c["score_pct"] is None else f"{c['score_pct']:.1f}%"
-        print(f"{name:<22} {c['total']:>7} {c['killed']:>6} {c['survived']:>8} {c['pending']:>7} {score:>6}  {c['date']}")
+        print(f"{name:<22} {c.get('mutants_in_module', c['total']):>9} {c['total']:>5} {c['killed']:>6} {c['survived']:>8} {c['pending']:>7} {score:>6}  {c['date']}")
 
 
 if __name__ == "__main__":
