@@ -16,7 +16,10 @@ import os
 import sys
 from pathlib import Path
 
-from occvla.demo_cli import PHASE_OF_STAGE, DemoConfig, run_demo, step_split
+from occvla.experiments.demo import run_demo
+from occvla.experiments.demo_config import DemoConfig
+from occvla.experiments.demo_report import PHASE_OF_STAGE, step_split
+from occvla.experiments.pipeline_config import WorldConfig
 
 
 def main() -> int:
@@ -24,12 +27,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--steps-per-stage", type=int, default=defaults.steps_per_stage)
-    parser.add_argument("--scenes", type=int, default=defaults.scenes)
-    parser.add_argument("--frames-per-scene", type=int, default=defaults.frames_per_scene)
+    parser.add_argument("--scenes", type=int, default=defaults.world.scenes)
+    parser.add_argument("--frames-per-scene", type=int, default=defaults.world.frames_per_scene)
     parser.add_argument("--extrapolate", type=int, nargs="*", default=[], help="step counts to estimate")
     args = parser.parse_args()
-    config = DemoConfig(steps_per_stage=args.steps_per_stage, scenes=args.scenes,
-                        frames_per_scene=args.frames_per_scene)
+    config = DemoConfig(steps_per_stage=args.steps_per_stage,
+                        world=WorldConfig(scenes=args.scenes, frames_per_scene=args.frames_per_scene))
     state = run_demo(args.out, config, overwrite=True, echo=lambda line: print(line, file=sys.stderr))
     print(f"cpus available: {len(os.sched_getaffinity(0))}, load average at the end: {os.getloadavg()}")
     print(f"{'phase':<10} {'wall s':>8} {'CPU s':>8}")

@@ -99,13 +99,13 @@ def _predict_vs_generate(kind: AdapterKind, tokenizer, repeats: int) -> None:
     stock = PaliGemmaForConditionalGeneration(config.backbone.to_hf_config()).eval()
     stock.load_state_dict(model.backbone.state_dict())
     batch = random_driving_batch(config, batch_size=BATCH)
-    inputs = model.generate_inputs(batch, GENERATE_TOKENS)
+    inputs = model.generate_inputs(batch.observation, GENERATE_TOKENS)
     with torch.no_grad():
-        n_new = stock.generate(**inputs).shape[1] - batch.prompt_ids_BP.shape[1]
+        n_new = stock.generate(**inputs).shape[1] - batch.observation.prompt_ids_BP.shape[1]
         t, fastest = interleaved_times(
             {
                 "stock": lambda: stock.generate(**inputs),
-                "predict": lambda: model.predict(batch, max_new_tokens=GENERATE_TOKENS),
+                "predict": lambda: model.predict(batch.observation, max_new_tokens=GENERATE_TOKENS),
             },
             2 * repeats,  # cheap calls, small differences: twice the repeats
         )
@@ -123,15 +123,15 @@ def bench_occupancy_and_train_steps(name: str, repeats: int) -> None:
     batch = random_driving_batch(config, batch_size=BATCH)
     model.eval()
     with torch.no_grad():
-        cache_out = model.prefill(batch)
+        cache_out = model.prefill(batch.observation)
         t = interleaved_medians(
             {
-                "prefill": lambda: model.prefill(batch),
+                "prefill": lambda: model.prefill(batch.observation),
                 "occupancy": lambda: model.occ_head(
-                    model.occupancy_from_cache(cache_out.cache, batch.prompt_ids_BP, batch.prompt_mask_BP)
+                    model.occupancy_from_cache(cache_out.cache, batch.observation.prompt_ids_BP, batch.observation.prompt_mask_BP)
                 ),
                 "stream_only": lambda: model.occupancy_from_cache(
-                    cache_out.cache, batch.prompt_ids_BP, batch.prompt_mask_BP
+                    cache_out.cache, batch.observation.prompt_ids_BP, batch.observation.prompt_mask_BP
                 ),
             },
             repeats,
@@ -147,7 +147,7 @@ def bench_occupancy_and_train_steps(name: str, repeats: int) -> None:
         def run() -> None:
             configure_stage(model, stage)
             model.zero_grad(set_to_none=True)
-            model.compute_loss(batch, stage).total.backward()
+            model.compute_loss(batch.observation, batch.targets, stage).total.backward()
 
         return run
 
@@ -194,27 +194,27 @@ def bench_stream_vs_dense(scale: int, repeats: int) -> None:
     batch = random_driving_batch(
         config, batch_size=BATCH, prompt_lengths=(half,) * BATCH, target_lengths=(half,) * BATCH
     )
-    pixels = model._pixel_values(batch)
-    positions = position_ids_from_mask(batch.attention_mask_BL)
+    pixels = model._pixel_values(batch.observation)
+    positions = position_ids_from_mask(batch.targets.attention_mask_BL)
 
     def ours():
-        out = model.joint_forward(batch, with_occupancy=False)
-        return model.occupancy_from_cache(out.cache, batch.input_ids_BL, batch.attention_mask_BL)
+        out = model.joint_forward(batch.observation, batch.targets, with_occupancy=False)
+        return model.occupancy_from_cache(out.cache, batch.targets.input_ids_BL, batch.targets.attention_mask_BL)
 
     def dense():
         return dense_joint_forward(
             model.backbone,
             model.stream,
-            batch.input_ids_BL,
+            batch.targets.input_ids_BL,
             pixels,
-            batch.attention_mask_BL,
-            batch.token_type_ids_BL,
+            batch.targets.attention_mask_BL,
+            batch.targets.token_type_ids_BL,
             positions,
         )
 
     with torch.no_grad():
         t = interleaved_medians({"ours": ours, "dense": dense}, repeats)
-    n_img, q, length = config.backbone.num_image_tokens, config.num_queries, batch.input_ids_BL.shape[1]
+    n_img, q, length = config.backbone.num_image_tokens, config.num_queries, batch.targets.input_ids_BL.shape[1]
     print(
         f"[4] stream / dense single sequence (paper ratios / {scale}: {n_img} image, {q} queries, "
         f"{length - n_img} text; width {config.backbone.text_hidden_size} x {config.backbone.text_num_layers} layers): "
@@ -230,7 +230,7 @@ def _memory_child(name: str, stage: Stage) -> None:
     configure_stage(model, stage)
     Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
     before = _status_kb("VmRSS")
-    model.compute_loss(batch, stage).total.backward()
+    model.compute_loss(batch.observation, batch.targets, stage).total.backward()
     print(json.dumps({"peak_mib": (_status_kb("VmHWM") - before) / 1024}))
 
 

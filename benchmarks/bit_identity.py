@@ -1,13 +1,15 @@
 """Is a refactor behaviour-preserving? Run the demo at a baseline commit and on this working tree, compare bits.
 
     python benchmarks/bit_identity.py --baseline REV [--work DIR] [--keep]
+    python benchmarks/bit_identity.py --baseline-run DIR [--work DIR]   # reuse a finished baseline demo
 
 Both runs use the same venv, one thread (OMP/MKL_NUM_THREADS=1, torch's intra-op threads follow), the
 demo's defaults (its fixed seed) and one synth worker. The baseline is a `git worktree` of REV imported
 through PYTHONPATH=<worktree>/src, ahead of the editable install, so each run executes its own code.
 
 Compared, byte for byte after parsing (floats as Python reads them, i.e. exactly):
-  eval/metrics.json                       every key except wall/CPU times;
+  eval/metrics.json                       every key except wall/CPU times (the demo folder's path,
+                                          different for the two runs, is replaced by <demo>);
   stage1/metrics.jsonl, stage2/metrics.jsonl  every training and validation row, times and throughput
                                           left out (they are clocks, not behaviour).
 Prints one line per compared file and `BIT-IDENTICAL` or the first differences; exits 1 on a difference.
@@ -35,18 +37,22 @@ def _is_clock(key: str) -> bool:
     return any(k.endswith(c) or c in k.split("_") or k.startswith(c) for c in CLOCK_KEYS)
 
 
-def _strip_clocks(value):
+def _strip_clocks(value, root: str):
+    """Clock fields dropped; the demo folder's own path (which differs between the two runs) named <demo>."""
     if isinstance(value, dict):
-        return {k: _strip_clocks(v) for k, v in value.items() if not _is_clock(k)}
+        return {k: _strip_clocks(v, root) for k, v in value.items() if not _is_clock(k)}
     if isinstance(value, list):
-        return [_strip_clocks(v) for v in value]
+        return [_strip_clocks(v, root) for v in value]
+    if isinstance(value, str):
+        return value.replace(root, "<demo>")
     return value
 
 
-def _load(path: Path):
+def _load(demo: Path, name: str):
+    path, root = demo / name, str(demo)
     if path.suffix == ".jsonl":
-        return [_strip_clocks(json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
-    return _strip_clocks(json.loads(path.read_text()))
+        return [_strip_clocks(json.loads(line), root) for line in path.read_text().splitlines() if line.strip()]
+    return _strip_clocks(json.loads(path.read_text()), root)
 
 
 def _differences(a, b, where: str = "") -> list[str]:
@@ -82,7 +88,7 @@ def run_demo(src: Path, out: Path) -> None:
 def compare(baseline: Path, tree: Path) -> list[str]:
     problems = []
     for name in COMPARED:
-        diffs = _differences(_load(baseline / name), _load(tree / name), name)
+        diffs = _differences(_load(baseline, name), _load(tree, name), name)
         print(f"{name}: {'identical' if not diffs else f'{len(diffs)} differences'}")
         problems += diffs
     return problems
@@ -90,12 +96,20 @@ def compare(baseline: Path, tree: Path) -> list[str]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--baseline", required=True, help="git revision whose behaviour is the reference")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--baseline", help="git revision whose behaviour is the reference")
+    source.add_argument("--baseline-run", type=Path,
+                        help="a demo folder an earlier run of this script made at the baseline (it is not rerun)")
     parser.add_argument("--work", type=Path, default=None, help="where the two demos run (default: a temp dir)")
     parser.add_argument("--keep", action="store_true", help="keep the work folder")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="occvla-bit-identity-"))
     work.mkdir(parents=True, exist_ok=True)
+    if args.baseline_run is not None:
+        print(f"this tree -> {work / 'tree'}", flush=True)
+        run_demo(REPO / "src", work / "tree")
+        problems = compare(args.baseline_run, work / "tree")
+        return _verdict(problems)
     worktree = work / "baseline-tree"
     if worktree.exists():
         subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=REPO, check=False)
@@ -114,6 +128,10 @@ def main() -> int:
         subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=REPO, check=False)
         if not args.keep and args.work is None:
             shutil.rmtree(work, ignore_errors=True)
+    return _verdict(problems)
+
+
+def _verdict(problems: list[str]) -> int:
     if problems:
         print("DIFFERENT:\n  " + "\n  ".join(problems[:40]))
         return 1

@@ -90,14 +90,14 @@ def gpu_step(steps: int, text_tokens: int) -> int:
     torch.cuda.synchronize()
     print(f"built on {torch.cuda.get_device_name()} in {time.perf_counter() - t0:.1f} s; "
           f"{_count(model.parameters()):,} parameters, {_count(p for g in plan.groups for p in g.params):,} trainable; "
-          f"sequence {batch.input_ids_BL.shape[1]} tokens ({config.backbone.num_image_tokens} image), "
+          f"sequence {batch.targets.input_ids_BL.shape[1]} tokens ({config.backbone.num_image_tokens} image), "
           f"{config.num_queries} occupancy queries, grid {config.grid_xyz}")
     torch.cuda.reset_peak_memory_stats()
     for step in range(steps):
         torch.cuda.synchronize()
         start = time.perf_counter()
         with torch.autocast("cuda", dtype=torch.bfloat16):
-            out = model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+            out = model.compute_loss(batch.observation, batch.targets, Stage.JOINT_OCC_LANGUAGE)
         out.total.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)

@@ -31,24 +31,24 @@ def test_batch_follows_the_driving_batch_contract(micro_splits, tokenizer):
     rows = [0, 1, 2]  # frame 0: cot, its first question, ... (frame-major, task order)
     batch = ds.collate_fn([ds[i] for i in rows])
     b, n_img = len(rows), NUM_VIEWS * config.image_tokens_per_view
-    assert batch.images_BVCHW.shape == (b, NUM_VIEWS, 3, 112, 112) and batch.images_BVCHW.dtype == torch.float32
-    assert -1.0 <= batch.images_BVCHW.min() and batch.images_BVCHW.max() <= 1.0
-    assert batch.occ_labels_BXYZ.shape == (b, 100, 100, 8) and batch.occ_labels_BXYZ.dtype == torch.int64
-    assert batch.occ_mask_BXYZ.dtype == torch.bool
-    assert batch.ego_history_BT2.shape == (b, HISTORY_STEPS, 2) and batch.ego_future_BT2.shape == (b, FUTURE_STEPS, 2)
-    assert batch.future_valid_BT.dtype == torch.bool and batch.meta_velocity_B.dtype == torch.int64
+    assert batch.observation.images_BVCHW.shape == (b, NUM_VIEWS, 3, 112, 112) and batch.observation.images_BVCHW.dtype == torch.float32
+    assert -1.0 <= batch.observation.images_BVCHW.min() and batch.observation.images_BVCHW.max() <= 1.0
+    assert batch.targets.occ_labels_BXYZ.shape == (b, 100, 100, 8) and batch.targets.occ_labels_BXYZ.dtype == torch.int64
+    assert batch.targets.occ_mask_BXYZ.dtype == torch.bool
+    assert batch.observation.ego_history_BT2.shape == (b, HISTORY_STEPS, 2) and batch.targets.ego_future_BT2.shape == (b, FUTURE_STEPS, 2)
+    assert batch.targets.future_valid_BT.dtype == torch.bool and batch.targets.meta_velocity_B.dtype == torch.int64
     assert batch.tasks[0] == "cot" and batch.target_texts[0].endswith(".")
     image_id = tokenizer.convert_tokens_to_ids("<image>")
     for row in range(b):
-        real = batch.attention_mask_BL[row].bool()
-        ids = batch.input_ids_BL[row][real]
+        real = batch.targets.attention_mask_BL[row].bool()
+        ids = batch.targets.input_ids_BL[row][real]
         assert ids[:n_img].eq(image_id).all() and ids[n_img] == tokenizer.bos_token_id
-        target = batch.labels_BL[row] != IGNORE_INDEX
-        assert tokenizer.decode(batch.input_ids_BL[row][target]) == batch.target_texts[row] + "<eos>"
-        assert batch.token_type_ids_BL[row][target].eq(1).all() and batch.token_type_ids_BL[row][real & ~target].eq(0).all()
+        target = batch.targets.labels_BL[row] != IGNORE_INDEX
+        assert tokenizer.decode(batch.targets.input_ids_BL[row][target]) == batch.target_texts[row] + "<eos>"
+        assert batch.targets.token_type_ids_BL[row][target].eq(1).all() and batch.targets.token_type_ids_BL[row][real & ~target].eq(0).all()
         assert real[: int(real.sum())].all()  # right padded
-        prompt = batch.prompt_ids_BP[row][batch.prompt_mask_BP[row].bool()]
-        assert batch.prompt_mask_BP[row][-1] == 1  # left padded
+        prompt = batch.observation.prompt_ids_BP[row][batch.observation.prompt_mask_BP[row].bool()]
+        assert batch.observation.prompt_mask_BP[row][-1] == 1  # left padded
         assert tokenizer.decode(prompt[n_img + 1 :]) == batch.prompt_texts[row] + "\n"
         assert torch.equal(prompt, ids[: len(prompt)])
 
@@ -138,15 +138,15 @@ def test_history_padding_and_label_flags_reach_the_batch(micro_splits, tokenizer
     assert all(entries[item.frame].has_meta_action for item in labelled.items)
     batch = every.collate_fn([every[i] for i in range(len(every))])
     records = [every.record(i) for i in range(len(every))]
-    assert batch.history_valid_BT.dtype == torch.bool and batch.history_valid_BT.shape == (len(every), HISTORY_STEPS)
-    assert batch.history_valid_BT.tolist() == [list(r.history_valid) for r in records]
-    assert batch.meta_action_valid_B.tolist() == [r.meta_action is not None for r in records]
+    assert batch.observation.history_valid_BT.dtype == torch.bool and batch.observation.history_valid_BT.shape == (len(every), HISTORY_STEPS)
+    assert batch.observation.history_valid_BT.tolist() == [list(r.history_valid) for r in records]
+    assert batch.targets.meta_action_valid_B.tolist() == [r.meta_action is not None for r in records]
     # A scene's first frame: the whole history is padding, zeros in the batch.
     first = next(i for i, r in enumerate(records) if r.frame_index == 0)
-    assert not batch.history_valid_BT[first].any() and batch.ego_history_BT2[first].eq(0).all()
+    assert not batch.observation.history_valid_BT[first].any() and batch.observation.ego_history_BT2[first].eq(0).all()
     # An unlabelled frame's CoT item has an empty target (evaluation runs its prompt only).
     last = next(i for i, r in enumerate(records) if r.meta_action is None)
-    assert batch.target_texts[last] == "" and not batch.meta_action_valid_B[last]
+    assert batch.target_texts[last] == "" and not batch.targets.meta_action_valid_B[last]
 
 
 def test_dataset_config_is_validated():
@@ -168,9 +168,11 @@ def test_a_worker_process_loads_the_same_batch_as_the_main_process(micro_splits,
     loader = DataLoader(ds, batch_size=len(rows), sampler=rows, num_workers=1, collate_fn=ds.collate_fn)
     from_worker = next(iter(loader))
     local = ds.collate_fn([ds[i] for i in rows])
-    for name in ("images_BVCHW", "occ_labels_BXYZ", "occ_mask_BXYZ", "ego_future_BT2", "input_ids_BL", "labels_BL",
-                 "prompt_ids_BP", "meta_direction_B"):
-        assert torch.equal(getattr(from_worker, name), getattr(local, name)), name
+    for part, name in (("observation", "images_BVCHW"), ("targets", "occ_labels_BXYZ"), ("targets", "occ_mask_BXYZ"),
+                       ("targets", "ego_future_BT2"), ("targets", "input_ids_BL"), ("targets", "labels_BL"),
+                       ("observation", "prompt_ids_BP"), ("targets", "meta_direction_B")):
+        worker_part, local_part = getattr(from_worker, part), getattr(local, part)
+        assert torch.equal(getattr(worker_part, name), getattr(local_part, name)), name
     assert from_worker.target_texts == local.target_texts
 
 

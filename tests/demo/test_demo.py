@@ -3,18 +3,23 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import io
 import json
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 from PIL import Image
 
 from occvla.cli import main as occvla_main
-from occvla.demo_cli import PHASES, DemoConfig, MissingPartError, _require
+from occvla.demo_cli import add_arguments, config_from_args
 from occvla.eval.report import REPORT_SECTIONS
+from occvla.experiments.demo import PHASES
+from occvla.experiments.demo_config import DemoConfig
+from occvla.experiments.pipeline_config import BatchConfig, StageBudget
 
 MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--steps-per-stage", "2", "--global-batch-size", "1",
          "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-pictures", "1", "--seed", "0"]
@@ -37,7 +42,7 @@ def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_
         assert re.search(rf"\[{number}/{len(PHASES)}\] {name} done in [0-9.]+ s \(CPU [0-9.]+ s\)", printed), name
     assert f"report: {out / 'report.md'}" in printed
     config = json.loads((out / "demo_config.json").read_text())
-    assert config["steps_per_stage"] == 2 and config["scenes"] == 2
+    assert config["steps_per_stage"] == 2 and config["world"]["scenes"] == 2
     for stage in ("vqvae", "stage1", "stage2", "stage3"):
         assert json.loads((out / stage / "config.json").read_text())["max_steps"] == 2
         assert list((out / stage / "checkpoints").glob("step_00000002/manifest.json"))
@@ -74,23 +79,39 @@ def test_demo_refuses_a_non_empty_run_directory(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err and (tmp_path / "keep.txt").is_file()
 
 
-def test_demo_config_and_missing_parts_fail_with_a_clear_message():
-    with pytest.raises(ValueError, match="DemoConfig.stage2_steps must be a positive int"):
-        DemoConfig(stage2_steps=0)
+def test_demo_config_fails_with_a_clear_message():
+    with pytest.raises(ValueError, match="DemoConfig.stage2.steps must be a positive int"):
+        DemoConfig(stage2=StageBudget(steps=0))
     with pytest.raises(ValueError, match="DemoConfig.steps_per_stage must be a non-negative int"):
         DemoConfig(steps_per_stage=-1)
-    with pytest.raises(ValueError, match="DemoConfig.stage1_lr must be a number in"):
-        DemoConfig(stage1_lr=2.0)
+    with pytest.raises(ValueError, match="DemoConfig.stage1.lr must be a number in"):
+        DemoConfig(stage1=StageBudget(steps=1, lr=2.0))
+    with pytest.raises(ValueError, match="DemoConfig.world.scenes must be a positive int"):
+        DemoConfig(world=replace(DemoConfig().world, scenes=0))
+    with pytest.raises(ValueError, match="DemoConfig.eval.max_questions must be a non-negative int"):
+        DemoConfig(eval=replace(DemoConfig().eval, max_questions=-1))
 
 
 def test_demo_steps_and_learning_rates_per_stage():
-    c = DemoConfig(vqvae_steps=5, stage1_steps=6, stage2_steps=7, stage3_steps=8, vqvae_lr=0.0, stage1_lr=3e-3,
-                   stage2_lr=2e-3, stage3_lr=0.0)
+    c = DemoConfig(vqvae=StageBudget(5, 0.0), stage1=StageBudget(6, 3e-3), stage2=StageBudget(7, 2e-3),
+                   stage3=StageBudget(8, 0.0))
     assert [c.steps(k) for k in ("vqvae", "1", "2", "3")] == [5, 6, 7, 8]
     assert [c.lr(k) for k in ("vqvae", "1", "2", "3")] == [0.0, 3e-3, 2e-3, 0.0]
-    uniform = DemoConfig(steps_per_stage=2, stage3_steps=8)
+    uniform = DemoConfig(steps_per_stage=2, stage3=StageBudget(8))
     assert [uniform.steps(k) for k in ("vqvae", "1", "2", "3")] == [2, 2, 2, 2]
+    assert uniform.budget("1") == StageBudget(2, 1e-3)
     with pytest.raises(ValueError, match="global_batch_size \\(3\\) must be a multiple of micro_batch_size \\(2\\)"):
-        DemoConfig(global_batch_size=3, micro_batch_size=2)
-    with pytest.raises(MissingPartError, match="phase stage 9: occvla.no_such_part is not available"):
-        _require("occvla.no_such_part", "stage 9")
+        DemoConfig(batch=BatchConfig(global_size=3, micro_size=2))
+
+
+def test_demo_cli_defaults_are_the_config_defaults_and_flags_fill_their_groups():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert config_from_args(parser.parse_args(["--out", "x"])) == DemoConfig()
+    flags = parser.parse_args(["--out", "x", "--scenes", "3", "--seed", "5", "--stage-2-steps", "9", "--stage-1-lr",
+                               "0.002", "--global-batch-size", "6", "--micro-batch-size", "3", "--eval-pictures", "0",
+                               "--workers", "2", "--cot-repeats", "4", "--steps-per-stage", "1"])
+    c = config_from_args(flags)
+    assert (c.world.scenes, c.world.seed, c.world.workers) == (3, 5, 2)
+    assert c.stage2 == StageBudget(9, 1e-3) and c.stage1 == StageBudget(200, 0.002)
+    assert c.batch == BatchConfig(6, 3) and c.eval.pictures == 0 and c.cot_repeats == 4 and c.steps_per_stage == 1

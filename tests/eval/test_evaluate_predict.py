@@ -170,8 +170,8 @@ def test_every_metric_family_recomputed_with_the_metric_functions_equals_metrics
         for start in range(0, len(driving), batch_size):
             chunk = range(start, min(start + batch_size, len(driving)))
             batch = collate_driving([driving[i] for i in chunk], driving.pad_token_id)
-            occupancy_BXYZ = model.prefill(batch, with_occupancy=True).occ_logits_BCXYZ.argmax(dim=1)
-            model_grid.update(occupancy_BXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
+            occupancy_BXYZ = model.prefill(batch.observation, with_occupancy=True).occ_logits_BCXYZ.argmax(dim=1)
+            model_grid.update(occupancy_BXYZ, batch.targets.occ_labels_BXYZ, batch.targets.occ_mask_BXYZ)
             labels = [load_occ3d_label(driving.occ3d_root / records[i].occ_path, ("semantics", "mask_camera"))
                       for i in chunk]
             official.update(upsample_to_grid(occupancy_BXYZ, OCC_GRID_SHAPE),
@@ -186,7 +186,7 @@ def test_every_metric_family_recomputed_with_the_metric_functions_equals_metrics
         for start in range(0, len(questions), batch_size):
             chunk = questions[start:start + batch_size]
             batch = collate_driving([qa_set[i] for i in chunk], qa_set.pad_token_id)
-            answers = model.predict(batch, with_occupancy=False, max_new_tokens=EvalConfig().qa_max_new_tokens).texts
+            answers = model.predict(batch.observation, with_occupancy=False, max_new_tokens=EvalConfig().qa_max_new_tokens).texts
             qa.update_from_pairs([a.strip() for a in answers],
                                  [qa_set.record(qa_set.items[i].frame).qa[qa_set.items[i].qa] for i in chunk])
     _assert_same_numbers(_as_written(qa.compute()), written["qa"], "qa")

@@ -14,7 +14,8 @@ import pytest
 from occvla.cli import main as occvla_main
 from occvla.eval.evaluate import PREDICTIONS_FILE
 from occvla.eval.trained_model import load_trained_model
-from occvla.experiments.ablation import VARIANTS, AblationConfig, eval_dir, seed_dir
+from occvla.experiments.ablation_config import VARIANTS, AblationConfig
+from occvla.experiments.ablation_plan import eval_dir, seed_dir
 from occvla.experiments.ablation_report import constant_meta_actions
 from occvla.train.metrics_log import read_metrics
 

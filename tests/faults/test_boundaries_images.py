@@ -12,9 +12,9 @@ import pytest
 from PIL import Image, ImageFile
 
 from occvla.cli import main
-from occvla.data.dataset import load_image
 from occvla.data.errors import DataFormatError
 from occvla.data.images import MAX_IMAGE_PIXELS
+from occvla.data.processor import load_image
 
 from .boundaries_world import (
     copy_tree,

@@ -22,7 +22,7 @@ def _with_adapters(kind: AdapterKind):
 
 def _outputs(model, batch):
     with torch.no_grad():
-        out = model.joint_forward(batch, with_occupancy=True)
+        out = model.joint_forward(batch.observation, batch.targets, with_occupancy=True)
     return out.text_logits_BKV, out.query_hidden_BQD
 
 

@@ -8,7 +8,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from occvla.models.backbone import CheckpointKeyError, build_backbone, count_parameters
-from occvla.models.checkpoint import load_model_weights, load_vqvae_decoder, save_model_weights
+from occvla.models.checkpoint import load_vqvae_decoder, load_weights_file, save_weights_file
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import paligemma2_3b_224, tiny
 from occvla.models.random_batch import random_driving_batch
@@ -50,14 +50,14 @@ def test_save_pretrained_backbone_reloads_into_occvla_with_equal_outputs(saved_b
     batch = random_driving_batch(config, batch_size=2)
     n_img = config.backbone.num_image_tokens
     with torch.no_grad():
-        ours = model.joint_forward(batch, with_occupancy=False).text_logits_BKV
+        ours = model.joint_forward(batch.observation, batch.targets, with_occupancy=False).text_logits_BKV
         ref = stock(
-            input_ids=batch.input_ids_BL,
-            pixel_values=batch.images_BVCHW.flatten(0, 1),
-            attention_mask=batch.attention_mask_BL,
-            token_type_ids=batch.token_type_ids_BL,
+            input_ids=batch.targets.input_ids_BL,
+            pixel_values=batch.observation.images_BVCHW.flatten(0, 1),
+            attention_mask=batch.targets.attention_mask_BL,
+            token_type_ids=batch.targets.token_type_ids_BL,
         ).logits[:, n_img:]
-    real = batch.attention_mask_BL[:, n_img:].bool()
+    real = batch.targets.attention_mask_BL[:, n_img:].bool()
     assert torch.equal(ours[real], ref[real])
 
 
@@ -120,18 +120,18 @@ def test_occvla_weights_round_trip_and_refuse_unknown_keys(tmp_path):
     model = OccVLA(config)
     with torch.no_grad():
         model.stream.queries_QD.normal_()
-    save_model_weights(model, tmp_path / "w.safetensors")
+    save_weights_file(model, tmp_path / "w.safetensors")
     assert not list(tmp_path.glob("*.tmp"))
     torch.manual_seed(1)
     fresh = OccVLA(config)
-    load_model_weights(fresh, tmp_path / "w.safetensors")
+    load_weights_file(fresh, tmp_path / "w.safetensors")
     for (k, a), (_, b) in zip(model.state_dict().items(), fresh.state_dict().items(), strict=True):
         assert torch.equal(a, b), k
     state = load_file(tmp_path / "w.safetensors")
     state["stream.stray"] = torch.zeros(1)
     save_file(state, tmp_path / "bad.safetensors")
     with pytest.raises(CheckpointKeyError, match="stream.stray"):
-        load_model_weights(fresh, tmp_path / "bad.safetensors")
+        load_weights_file(fresh, tmp_path / "bad.safetensors")
 
 
 def test_trained_vqvae_decoder_goes_into_the_occupancy_head():

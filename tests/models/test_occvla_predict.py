@@ -28,8 +28,8 @@ def setup():
 
 def test_predict_gives_the_same_text_and_waypoints_with_occupancy_on_and_off(setup):
     config, model, batch = setup
-    off = model.predict(batch, with_occupancy=False, max_new_tokens=MAX_NEW_TOKENS)
-    on = model.predict(batch, with_occupancy=True, max_new_tokens=MAX_NEW_TOKENS)
+    off = model.predict(batch.observation, with_occupancy=False, max_new_tokens=MAX_NEW_TOKENS)
+    on = model.predict(batch.observation, with_occupancy=True, max_new_tokens=MAX_NEW_TOKENS)
     assert off.occupancy_BXYZ is None
     assert on.texts == off.texts and all(on.texts)  # 12 greedy tokens, no early eos
     assert torch.equal(on.waypoints_BT2, off.waypoints_BT2)
@@ -44,22 +44,22 @@ def test_predict_text_is_stock_paligemma_generate_text(setup):
     stock = PaliGemmaForConditionalGeneration(config.backbone.to_hf_config()).eval()
     stock.load_state_dict(model.backbone.state_dict())  # same weights, no OccVLA modules attached
     with torch.no_grad():
-        sequences = stock.generate(**model.generate_inputs(batch, MAX_NEW_TOKENS))
-    new = sequences[:, batch.prompt_ids_BP.shape[1] :]
+        sequences = stock.generate(**model.generate_inputs(batch.observation, MAX_NEW_TOKENS))
+    new = sequences[:, batch.observation.prompt_ids_BP.shape[1] :]
     eos = model.config.backbone.eos_token_id
     expected = []
     for row in new.tolist():
         row = row[: row.index(eos)] if eos in row else row
         expected.append(model.tokenizer.decode(row, skip_special_tokens=True))
-    assert model.predict(batch, max_new_tokens=MAX_NEW_TOKENS).texts == expected
+    assert model.predict(batch.observation, max_new_tokens=MAX_NEW_TOKENS).texts == expected
 
 
 def test_occupancy_from_the_prefill_cache_equals_the_joint_training_forward(setup):
     _, model, batch = setup
     with torch.no_grad():
-        generated = model._generate(batch, MAX_NEW_TOKENS)  # predict's own generate call and its cache
-        from_cache = model.occupancy_from_cache(generated.cache, batch.prompt_ids_BP, batch.prompt_mask_BP)
-        joint = model.joint_forward(batch, with_occupancy=True)
+        generated = model._generate(batch.observation, MAX_NEW_TOKENS)  # predict's own generate call and its cache
+        from_cache = model.occupancy_from_cache(generated.cache, batch.observation.prompt_ids_BP, batch.observation.prompt_mask_BP)
+        joint = model.joint_forward(batch.observation, batch.targets, with_occupancy=True)
     torch.testing.assert_close(from_cache, joint.query_hidden_BQD, rtol=1e-5, atol=1e-5)
     classes_cache = model.occ_head(from_cache).argmax(dim=1)
     classes_joint = joint.occ_logits_BCXYZ.argmax(dim=1)
@@ -70,14 +70,14 @@ def test_occupancy_from_the_prefill_cache_equals_the_joint_training_forward(setu
     assert torch.equal(classes_cache[clear], classes_joint[clear])
     # predict(with_occupancy=True) returns exactly that decode.
     assert torch.equal(
-        model.predict(batch, with_occupancy=True, max_new_tokens=MAX_NEW_TOKENS).occupancy_BXYZ, classes_cache
+        model.predict(batch.observation, with_occupancy=True, max_new_tokens=MAX_NEW_TOKENS).occupancy_BXYZ, classes_cache
     )
 
 
 def test_predict_without_a_tokenizer_is_a_clear_error(setup):
     config, _, batch = setup
     with pytest.raises(ValueError, match="attach_tokenizer"):
-        OccVLA(config).eval().predict(batch)
+        OccVLA(config).eval().predict(batch.observation)
 
 
 @settings(max_examples=200, deadline=None)

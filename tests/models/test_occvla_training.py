@@ -32,8 +32,8 @@ def test_occupancy_loss_reaches_queries_projector_adapters_and_vision_but_no_fro
     config, model, batch = setup
     plan = configure_stage(model, Stage.JOINT_OCC_LANGUAGE)
     model.zero_grad(set_to_none=True)
-    out = model.joint_forward(batch, with_occupancy=True)
-    model.occ_head.loss(out.occ_logits_BCXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ).backward()
+    out = model.joint_forward(batch.observation, batch.targets, with_occupancy=True)
+    model.occ_head.loss(out.occ_logits_BCXYZ, batch.targets.occ_labels_BXYZ, batch.targets.occ_mask_BXYZ).backward()
     grads = _grads(model)
 
     def nonzero(name):
@@ -56,7 +56,7 @@ def test_text_loss_never_reaches_the_occupancy_queries(setup):
     _, model, batch = setup
     configure_stage(model, Stage.JOINT_OCC_LANGUAGE)
     model.zero_grad(set_to_none=True)
-    out = model.joint_forward(batch, with_occupancy=True)
+    out = model.joint_forward(batch.observation, batch.targets, with_occupancy=True)
     out.text_loss.backward()
     assert model.stream.queries_QD.grad is None
     assert model.occ_head.projector.weight.grad is None
@@ -69,7 +69,7 @@ def test_a_stage_two_step_moves_projector_and_queries_but_not_the_lr0_decoder(se
     optimizer = torch.optim.AdamW(plan.optimizer_groups(lr=1e-3, weight_decay=0.01))
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
     model.zero_grad(set_to_none=True)
-    loss = model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+    loss = model.compute_loss(batch.observation, batch.targets, Stage.JOINT_OCC_LANGUAGE)
     assert set(loss.terms) == {"text", "occ"}
     torch.testing.assert_close(
         loss.total, loss.terms["text"] + model.config.occ_loss_weight * loss.terms["occ"]
@@ -91,14 +91,14 @@ def test_stage_one_trains_adapters_and_vision_only_and_stage_three_the_planning_
     config, model, batch = setup
     stage1 = configure_stage(model, Stage.DRIVING_FINETUNE)
     assert {param_kind(n) for n in stage1.trainable_names} == {ParamKind.ADAPTER, ParamKind.VISION}
-    assert set(model.compute_loss(batch, Stage.DRIVING_FINETUNE).terms) == {"text"}
+    assert set(model.compute_loss(batch.observation, batch.targets, Stage.DRIVING_FINETUNE).terms) == {"text"}
 
     gt_config = dataclasses.replace(config, planning_meta_source=PlanningMetaSource.GROUND_TRUTH)
     planner = OccVLA(gt_config)
     planner.load_state_dict(model.state_dict())
     stage3 = configure_stage(planner, Stage.PLANNING_HEAD)
     assert {param_kind(n) for n in stage3.trainable_names} == {ParamKind.PLANNING}
-    loss = planner.compute_loss(batch, Stage.PLANNING_HEAD)
+    loss = planner.compute_loss(batch.observation, batch.targets, Stage.PLANNING_HEAD)
     loss.total.backward()
     grads = _grads(planner)
     assert all(grads[n] is not None for n in stage3.trainable_names)
@@ -114,7 +114,7 @@ def test_hf_gradient_checkpointing_dropping_the_cache_is_a_clear_error(setup):
     model.backbone.gradient_checkpointing_enable()
     try:
         with pytest.raises(ValueError, match="K/V cache"):
-            model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+            model.compute_loss(batch.observation, batch.targets, Stage.JOINT_OCC_LANGUAGE)
     finally:
         model.backbone.gradient_checkpointing_disable()
 
@@ -122,13 +122,13 @@ def test_hf_gradient_checkpointing_dropping_the_cache_is_a_clear_error(setup):
 def test_text_loss_is_the_hugging_face_causal_lm_loss(setup):
     config, model, batch = setup
     with torch.no_grad():
-        ours = model.joint_forward(batch, with_occupancy=False).text_loss
+        ours = model.joint_forward(batch.observation, batch.targets, with_occupancy=False).text_loss
         hf = model.backbone(
-            input_ids=batch.input_ids_BL,
-            pixel_values=batch.images_BVCHW.flatten(0, 1),
-            attention_mask=batch.attention_mask_BL,
-            token_type_ids=batch.token_type_ids_BL,
-            labels=batch.labels_BL,
+            input_ids=batch.targets.input_ids_BL,
+            pixel_values=batch.observation.images_BVCHW.flatten(0, 1),
+            attention_mask=batch.targets.attention_mask_BL,
+            token_type_ids=batch.targets.token_type_ids_BL,
+            labels=batch.targets.labels_BL,
         ).loss
     torch.testing.assert_close(ours, hf)
 
@@ -166,9 +166,9 @@ def test_rows_up_to_max_sequence_length_train_stage_two_and_one_more_token_is_re
     assert longest == bb.sliding_window - 1
     prompt_len = longest - n_img - 1 - 3  # bos + prompt, then 2 target words + eos
     batch = random_driving_batch(config, batch_size=1, prompt_lengths=(prompt_len,), target_lengths=(2,))
-    assert batch.input_ids_BL.shape[1] == longest
-    loss = model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+    assert batch.targets.input_ids_BL.shape[1] == longest
+    loss = model.compute_loss(batch.observation, batch.targets, Stage.JOINT_OCC_LANGUAGE)
     assert torch.isfinite(loss.total)
     too_long = random_driving_batch(config, batch_size=1, prompt_lengths=(prompt_len + 1,), target_lengths=(2,))
     with pytest.raises(ValueError, match="sliding"):
-        model.compute_loss(too_long, Stage.JOINT_OCC_LANGUAGE)
+        model.compute_loss(too_long.observation, too_long.targets, Stage.JOINT_OCC_LANGUAGE)

@@ -6,10 +6,10 @@ import pytest
 
 from occvla.data.tokenizer import build_tiny_tokenizer
 from occvla.models.config import AdapterConfig, BackboneConfig, OccupancyStreamConfig, OccVLAConfig
-from occvla.models.presets import PRESETS, preset, tiny
+from occvla.models.presets import ModelPreset, preset, tiny
 
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("name", [p.value for p in ModelPreset])
 def test_every_preset_is_consistent(name):
     config = preset(name)
     assert isinstance(config, OccVLAConfig)

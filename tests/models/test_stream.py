@@ -78,26 +78,28 @@ def test_stream_from_cache_equals_the_dense_joint_sequence(self_attention, attn_
             p.normal_(std=0.05)
     batch = random_driving_batch(config, batch_size=2, seed=1)
     with torch.no_grad():
-        ours = model.joint_forward(batch, with_occupancy=True)
+        ours = model.joint_forward(batch.observation, batch.targets, with_occupancy=True)
         dense = dense_joint_forward(
             model.backbone,
             model.stream,
-            batch.input_ids_BL,
-            model._pixel_values(batch),
-            batch.attention_mask_BL,
-            batch.token_type_ids_BL,
-            position_ids_from_mask(batch.attention_mask_BL),
+            batch.targets.input_ids_BL,
+            model._pixel_values(batch.observation),
+            batch.targets.attention_mask_BL,
+            batch.targets.token_type_ids_BL,
+            position_ids_from_mask(batch.targets.attention_mask_BL),
         )
     torch.testing.assert_close(ours.query_hidden_BQD, dense.query_hidden_BQD, rtol=1e-5, atol=1e-5)
     n_img = config.backbone.num_image_tokens
-    real = batch.attention_mask_BL[:, n_img:].bool()
+    real = batch.targets.attention_mask_BL[:, n_img:].bool()
     torch.testing.assert_close(
         ours.text_logits_BKV[real], dense.text_logits_BLV[:, n_img:][real], rtol=1e-5, atol=1e-5
     )
     # The queries read the images: different pictures, different query states.
-    other = dataclasses.replace(batch, images_BVCHW=batch.images_BVCHW.flip(0))
+    other = dataclasses.replace(
+        batch, observation=dataclasses.replace(batch.observation, images_BVCHW=batch.observation.images_BVCHW.flip(0))
+    )
     with torch.no_grad():
-        moved = model.joint_forward(other, with_occupancy=True).query_hidden_BQD
+        moved = model.joint_forward(other.observation, other.targets, with_occupancy=True).query_hidden_BQD
     assert not torch.allclose(moved, ours.query_hidden_BQD, atol=1e-3)
 
 
@@ -107,10 +109,10 @@ def test_left_and_right_padding_and_a_shifted_prompt_give_identical_occupancy():
     model = OccVLA(config).eval()
     batch = random_driving_batch(config, batch_size=2, seed=2)
     with torch.no_grad():
-        train_layout = model.joint_forward(batch, with_occupancy=True)
-        prompt_layout = model.prefill(batch, with_occupancy=True)
+        train_layout = model.joint_forward(batch.observation, batch.targets, with_occupancy=True)
+        prompt_layout = model.prefill(batch.observation, with_occupancy=True)
     # Row 0 is left-padded in the prompt layout: its image block starts later, with the same positions.
-    assert batch.prompt_mask_BP[0, 0] == 0
+    assert batch.observation.prompt_mask_BP[0, 0] == 0
     torch.testing.assert_close(
         prompt_layout.query_hidden_BQD, train_layout.query_hidden_BQD, rtol=1e-5, atol=1e-5
     )
@@ -124,7 +126,7 @@ def test_cache_that_lost_image_tokens_to_the_sliding_window_is_refused():
     model = OccVLA(config).eval()
     batch = random_driving_batch(config, batch_size=1)
     with torch.no_grad():
-        cache = model.prefill(batch).cache
+        cache = model.prefill(batch.observation).cache
     sliding = cache.layers[0]
     sliding.keys = sliding.keys[:, :, 1:]  # what a window shorter than the sequence leaves behind
     with pytest.raises(ValueError, match="sliding window"):
@@ -161,7 +163,7 @@ def test_image_kv_for_another_number_of_layers_is_refused():
     model = OccVLA(config).eval()
     batch = random_driving_batch(config, batch_size=1)
     with torch.no_grad():
-        cache = model.prefill(batch).cache
+        cache = model.prefill(batch.observation).cache
         image_kv = image_kv_from_cache(cache, torch.zeros(1, dtype=torch.long), config.backbone.num_image_tokens)
         for wrong in (image_kv[:-1], [*image_kv, image_kv[-1]]):
             with pytest.raises(ValueError, match=f"image K/V for {len(wrong)} layers"):
@@ -191,9 +193,9 @@ def test_flex_attention_backbone_matches_eager_for_text_and_occupancy():
     assert flex.language_model.config._attn_implementation == "flex_attention"
     batch = random_driving_batch(config, batch_size=2, seed=3)
     with torch.no_grad():
-        a = eager.joint_forward(batch, with_occupancy=True)
-        b = flex.joint_forward(batch, with_occupancy=True)
-    real = batch.attention_mask_BL[:, config.backbone.num_image_tokens :].bool()
+        a = eager.joint_forward(batch.observation, batch.targets, with_occupancy=True)
+        b = flex.joint_forward(batch.observation, batch.targets, with_occupancy=True)
+    real = batch.targets.attention_mask_BL[:, config.backbone.num_image_tokens :].bool()
     torch.testing.assert_close(b.text_logits_BKV[real], a.text_logits_BKV[real], rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(b.query_hidden_BQD, a.query_hidden_BQD, rtol=1e-4, atol=1e-4)
 
@@ -208,7 +210,7 @@ def test_queries_with_one_learned_vector_in_different_cells_get_different_states
     with torch.no_grad():
         model.stream.queries_QD.copy_(model.stream.queries_QD[:1].expand_as(model.stream.queries_QD))
         initial_QD = model.stream.initial_states(1)[0]
-        states_QD = model.joint_forward(batch, with_occupancy=True).query_hidden_BQD[0]
+        states_QD = model.joint_forward(batch.observation, batch.targets, with_occupancy=True).query_hidden_BQD[0]
     # Cross-attention only (the tiny preset): a query's state depends on its own input alone, so
     # without the cell's encoding every query would end in the same state.
     assert not config.stream.self_attention
@@ -225,15 +227,15 @@ def test_the_bev_encoding_is_added_to_the_learned_queries_and_moves_the_stream_o
     batch = random_driving_batch(config, batch_size=1, seed=5)
     stream = model.stream
     with torch.no_grad():
-        ours = model.joint_forward(batch, with_occupancy=True).query_hidden_BQD
+        ours = model.joint_forward(batch.observation, batch.targets, with_occupancy=True).query_hidden_BQD
         pe_QD = stream.bev_pe_QD.clone()
         # Folding the encoding into the learned queries gives the same initial states, so the same output.
         stream.queries_QD.add_(pe_QD)
         stream.bev_pe_QD.zero_()
-        folded = model.joint_forward(batch, with_occupancy=True).query_hidden_BQD
+        folded = model.joint_forward(batch.observation, batch.targets, with_occupancy=True).query_hidden_BQD
         torch.testing.assert_close(folded, ours, rtol=1e-5, atol=1e-5)
         # Another encoding (the cells' encodings permuted), another output.
         stream.queries_QD.sub_(pe_QD)
         stream.bev_pe_QD.copy_(pe_QD.roll(1, dims=0))
-        moved = model.joint_forward(batch, with_occupancy=True).query_hidden_BQD
+        moved = model.joint_forward(batch.observation, batch.targets, with_occupancy=True).query_hidden_BQD
     assert not torch.allclose(moved, ours, atol=1e-3)

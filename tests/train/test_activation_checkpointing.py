@@ -18,7 +18,7 @@ from .runs import one_thread
 
 
 def _loss_and_grads(model: OccVLA, batch) -> tuple[float, dict[str, torch.Tensor]]:
-    out = model.compute_loss(batch, Stage.JOINT_OCC_LANGUAGE)
+    out = model.compute_loss(batch.observation, batch.targets, Stage.JOINT_OCC_LANGUAGE)
     out.total.backward()
     # CheckpointWrapper inserts `_checkpoint_wrapped_module.` into parameter names; strip it to compare.
     grads = {n.replace("._checkpoint_wrapped_module", ""): p.grad.clone()

@@ -3,8 +3,8 @@ import pytest
 from occvla.models.stage import Stage
 from occvla.train.checkpoint import CheckpointError
 from occvla.train.config import TrainConfig, config_to_dict
-from occvla.train.loop import _check_resume_compatible
 from occvla.train.metrics_log import METRICS_FILE, MetricsLogger, read_metrics
+from occvla.train.resume import check_resume_compatible
 
 
 def test_resuming_drops_log_lines_after_the_checkpoint_and_a_line_torn_by_the_kill(tmp_path):
@@ -35,6 +35,6 @@ def test_resume_refuses_a_checkpoint_from_an_incompatible_run(field, tmp_path):
                "occ_loss_weight": 0.0, "use_ego_history": False}
     current = TrainConfig(**{"stage": Stage.JOINT_OCC_LANGUAGE, field: changed[field]})
     with pytest.raises(CheckpointError, match=f"written with {field}="):
-        _check_resume_compatible(saved, current, tmp_path)
+        check_resume_compatible(saved, current, tmp_path)
     # What may change on resume: e.g. the step budget, logging, the micro-batch split.
-    _check_resume_compatible(saved, TrainConfig(stage=Stage.JOINT_OCC_LANGUAGE, max_steps=500, micro_batch_size=1), tmp_path)
+    check_resume_compatible(saved, TrainConfig(stage=Stage.JOINT_OCC_LANGUAGE, max_steps=500, micro_batch_size=1), tmp_path)

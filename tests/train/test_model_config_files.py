@@ -17,13 +17,13 @@ from occvla.models.config_io import (
     config_to_json,
     read_model_config,
 )
-from occvla.models.presets import PRESETS, preset
+from occvla.models.presets import ModelPreset, preset
 from occvla.models.stage import Stage
 from occvla.train.architecture import checkpoint_model_config, resolve_vqvae_config
 from occvla.train.config import TrainConfig
 
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("name", [p.value for p in ModelPreset])
 def test_every_preset_round_trips_through_json_exactly(name):
     config = preset(name)
     back = config_from_dict(json.loads(config_to_json(config)), "x")
@@ -46,7 +46,7 @@ def test_bad_model_config_files_name_the_file_and_field(tmp_path):
     with pytest.raises(ModelConfigError, match=r"missing field\(s\) \['occ_loss_weight'\]"):
         read_model_config(_written(tmp_path, missing))
     bad_enum = {**good, "adapters": {**good["adapters"], "kind": "houlsby"}}
-    with pytest.raises(ModelConfigError, match=r"config\.json\.adapters\.kind: 'houlsby' is not one of 'none', 'bottleneck', 'lora'"):
+    with pytest.raises(ModelConfigError, match=r"config\.json\.adapters: AdapterConfig\.kind must be one of 'none', 'bottleneck', 'lora', got 'houlsby'"):
         read_model_config(_written(tmp_path, bad_enum))
     bad_value = {**good, "backbone": {**good["backbone"], "text_num_layers": -1}}
     with pytest.raises(ModelConfigError, match=r"config\.json\.backbone: BackboneConfig\.text_num_layers must be a positive int"):
@@ -105,13 +105,13 @@ def test_a_vqvae_stage_takes_its_architecture_from_a_model_config_file(tmp_path)
 
 def test_resume_refuses_a_checkpoint_holding_another_architecture(tmp_path):
     from occvla.train.checkpoint import CheckpointError
-    from occvla.train.loop import _check_same_architecture
+    from occvla.train.resume import check_same_architecture
 
     (tmp_path / MODEL_CONFIG_FILE).write_text(config_to_json(preset("tiny")))
-    _check_same_architecture(tmp_path, preset("tiny"))
+    check_same_architecture(tmp_path, preset("tiny"))
     wider = replace(preset("tiny"), occ_loss_weight=0.5, max_new_tokens=7)
     with pytest.raises(CheckpointError, match=r"another model than the checkpoint holds \(differing: max_new_tokens, occ_loss_weight\)"):
-        _check_same_architecture(tmp_path, wider)
+        check_same_architecture(tmp_path, wider)
 
 
 def test_eval_and_predict_refuse_a_checkpoint_from_before_config_json_naming_it(tmp_path, capsys):

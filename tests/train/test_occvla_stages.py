@@ -131,12 +131,12 @@ def test_stage_3_trains_on_the_cached_predicted_meta_actions(staged_runs, micro_
     dataset: DrivingDataset = task.train_dataset
     batch = task.collate([dataset[i] for i in range(len(dataset))])
     with torch.no_grad(), one_thread():
-        predicted = task.model.eval().predict(batch)
+        predicted = task.model.eval().predict(batch.observation)
     for token, action in zip(batch.sample_tokens, predicted.meta_actions, strict=True):
         assert cache["entries"][token][:2] == [int(action.velocity), int(action.direction)]
     # 2) What the loss sees is the cache, not the labels: give the run a cache (same source weights)
     #    whose actions differ from every label, and record the batches the loss receives.
-    labels = {t: (int(v), int(d)) for t, v, d in zip(batch.sample_tokens, batch.meta_velocity_B, batch.meta_direction_B, strict=True)}
+    labels = {t: (int(v), int(d)) for t, v, d in zip(batch.sample_tokens, batch.targets.meta_velocity_B, batch.targets.meta_direction_B, strict=True)}
     edited = {t: [(v + 1) % 3, (d + 2) % 6, True] for t, (v, d) in labels.items()}
     out = tmp_path / "s3"
     out.mkdir()
@@ -149,7 +149,8 @@ def test_stage_3_trains_on_the_cached_predicted_meta_actions(staged_runs, micro_
 
         def loss_fn(model, b):
             if model.training:
-                for t, v, d in zip(b.sample_tokens, b.meta_velocity_B.tolist(), b.meta_direction_B.tolist(), strict=True):
+                for t, v, d in zip(b.sample_tokens, b.targets.meta_velocity_B.tolist(), b.targets.meta_direction_B.tolist(),
+                                   strict=True):
                     seen[t] = [v, d]
             return real(model, b)
 

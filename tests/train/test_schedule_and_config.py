@@ -3,6 +3,7 @@ from pathlib import Path
 
 import pytest
 
+from occvla.data.dataset import TextTask
 from occvla.models.stage import Stage
 from occvla.train.config import (
     OptimConfig,
@@ -73,16 +74,16 @@ def test_config_round_trips_through_a_dict_and_yaml(tmp_path):
 def test_resolve_config_applies_overrides_and_checks_the_stage(tmp_path):
     config = resolve_config("tiny", Stage.VQVAE, ["max_steps=5", "optim.lr=3e-4"])
     assert config.max_steps == 5 and config.optim.lr == 3e-4
-    with pytest.raises(ValueError, match="unknown TrainConfig field"):
+    with pytest.raises(ValueError, match=r"tiny: TrainConfig has unknown field\(s\) \['max_stepz'\] \(allowed: "):
         resolve_config("tiny", Stage.VQVAE, ["max_stepz=5"])
     mixed = resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={cot: 8}"])
-    assert mixed.text_task_repeats == (("cot", 8),)
+    assert mixed.text_task_repeats == ((TextTask.COT, 8),)
     assert config_from_dict(config_to_dict(mixed)) == mixed
-    with pytest.raises(ValueError, match="text_task_repeats entries must be"):
+    with pytest.raises(ValueError, match=r"tiny: TrainConfig.text_task_repeats\[0\]\[0\] must be one of 'cot', 'qa'.* got 'plan'"):
         resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={plan: 2}"])
     with pytest.raises(ValueError, match=r"text_task_repeats\[cot\] must be a positive int"):
         resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats={cot: 0}"])
-    with pytest.raises(ValueError, match=r"tiny.text_task_repeats: expected a mapping .* got 'cot'"):
+    with pytest.raises(ValueError, match=r"tiny: TrainConfig.text_task_repeats must be a mapping .* got 'cot'"):
         resolve_config("tiny", Stage.DRIVING_FINETUNE, ["text_task_repeats=cot"])
     path = tmp_path / "s2.yaml"
     path.write_text("stage: '2'\n")
@@ -90,7 +91,7 @@ def test_resolve_config_applies_overrides_and_checks_the_stage(tmp_path):
         resolve_config(str(path), Stage.VQVAE)
     unknown = tmp_path / "bad.yaml"
     unknown.write_text("stage: vqvae\noptim: {learning_rate: 1}\n")
-    with pytest.raises(ValueError, match="unknown OptimConfig field"):
+    with pytest.raises(ValueError, match=r"bad.yaml.optim: OptimConfig has unknown field\(s\) \['learning_rate'\]"):
         resolve_config(str(unknown), None)
 
 

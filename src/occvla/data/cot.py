@@ -23,6 +23,7 @@ import math
 import re
 from dataclasses import dataclass
 
+from occvla.config_validation import int_in_range, positive_int, positive_number
 from occvla.data.errors import DataFormatError
 from occvla.data.meta_action import (
     META_ACTION_PREFIX,
@@ -75,15 +76,11 @@ class CoTConfig:
     # Objects of unknown visibility (0) are described.
     min_visibility: int = 2
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("scene_radius_m", "corridor_half_width_m", "lookahead_m"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"CoTConfig.{name} must be a positive finite number, got {value!r}")
-        if self.min_visibility not in (1, 2, 3, 4):
-            raise ValueError(f"CoTConfig.min_visibility must be one of 1, 2, 3, 4, got {self.min_visibility!r}")
-        if not (isinstance(self.max_objects, int) and self.max_objects >= 1):
-            raise ValueError(f"CoTConfig.max_objects must be an int >= 1, got {self.max_objects!r}")
+            positive_number("CoTConfig", name, getattr(self, name))
+        int_in_range("CoTConfig", "min_visibility", self.min_visibility, 1, 4)  # nuScenes' levels 1-4
+        positive_int("CoTConfig", "max_objects", self.max_objects)
 
 
 @dataclass(frozen=True)

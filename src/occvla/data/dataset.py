@@ -1,4 +1,6 @@
-"""A prepared split as a torch Dataset of typed samples, and the collate that makes a DrivingBatch.
+"""A prepared split as a torch Dataset of typed samples, and the collate that makes a DrivingBatch
+(an `Observation` of the model's inputs and the `Targets` it is trained and scored against). Images and
+text go through `occvla.data.processor`, the one processor `occvla.eval.predict` uses too.
 
 Shape legend: V camera views (6, order constants.CAMERA_NAMES), C=3, H=W=image_size, X/Y/Z the
 model's occupancy grid, T horizon, L text length.
@@ -28,17 +30,15 @@ import torch
 from torch.utils.data import Dataset
 
 from occvla.constants import NUM_VIEWS, OCC_GRID_SHAPE
-from occvla.data.batch import DrivingBatch
+from occvla.data.batch import DrivingBatch, Observation, Targets
 from occvla.data.errors import DataFormatError
-from occvla.data.images import read_rgb
 from occvla.data.meta_action import FALLBACK_META_ACTION
 from occvla.data.occ3d import load_occ3d_label
 from occvla.data.occ_pool import block_factors, pool_mask, pool_semantics
+from occvla.data.processor import DrivingProcessor, normalize_views, pad_prompts, pad_training_texts
 from occvla.data.records import FrameRecord, SplitIndex, read_index, read_record
-from occvla.data.tokenizer import IGNORE_INDEX, TextLayout
+from occvla.data.tokenizer import TokenizedText
 
-# SigLIP's preprocessing: (x / 255 - 0.5) / 0.5 -> [-1, 1].
-IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
 RECORD_CACHE_SIZE = 256  # frames kept parsed per worker (QA items revisit their frame)
 BYTES_PER_MIB = 1 << 20
 
@@ -188,12 +188,6 @@ class _Item:
     qa: int  # pair index within the frame's pairs of the task (QA and OmniDrive items; else 0)
 
 
-def load_image(path: Path, size: int, where: str, expected_wh: tuple[int, int] | None = None) -> np.ndarray:
-    """RGB uint8 (size, size, 3); the image is squashed to a square as PaliGemma's processor does.
-    Its header size is checked (against `expected_wh`, the record's, when given) before decoding."""
-    return read_rgb(path, f"{where}: camera image {path}", resize_wh=(size, size), expected_wh=expected_wh)
-
-
 class DrivingDataset(Dataset):
     def __init__(self, split_dir: Path, config: DatasetConfig, tokenizer,
                  nuscenes_dataroot: Path | None = None, occ3d_root: Path | None = None):
@@ -204,7 +198,8 @@ class DrivingDataset(Dataset):
         self.index: SplitIndex = read_index(self.split_dir)
         self.nuscenes_dataroot = Path(nuscenes_dataroot or self.index.nuscenes_dataroot)
         self.occ3d_root = Path(occ3d_root or self.index.occ3d_root)
-        self.layout = TextLayout(tokenizer, config.image_tokens_per_view * NUM_VIEWS, config.max_text_length)
+        self.processor = DrivingProcessor(tokenizer, config.image_size, config.image_tokens_per_view * NUM_VIEWS,
+                                          config.max_text_length)
         self.pad_token_id = tokenizer.pad_token_id
         self.items: list[_Item] = []
         repeats = dict(config.task_repeats)
@@ -244,9 +239,8 @@ class DrivingDataset(Dataset):
         if arrays is None:
             record = self.record(frame)
             where = f"{self.split_dir} frame {record.sample_token}"
-            size = self.config.image_size
-            images = np.stack([load_image(self.nuscenes_dataroot / c.path, size, where, (c.width, c.height))
-                               for c in record.cameras])
+            images = self.processor.load_views([self.nuscenes_dataroot / c.path for c in record.cameras], where,
+                                               [(c.width, c.height) for c in record.cameras])
             try:
                 semantics, mask = self._load_occupancy(record)
             except DataFormatError as exc:
@@ -289,11 +283,10 @@ class DrivingDataset(Dataset):
         where = f"{self.split_dir} frame {record.sample_token}"
         arrays = self.frame_arrays(item.frame)
         # One copy to contiguous float VCHW; the cached (read-only) uint8 views are never touched.
-        images_VCHW = torch.from_numpy(arrays.images_VHWC.transpose(0, 3, 1, 2).astype(np.float32, order="C"))
-        images_VCHW = images_VCHW.div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
+        images_VCHW = normalize_views(arrays.images_VHWC)
         prompt, target = self._text(record, item)
         label = record.meta_action if record.meta_action is not None else FALLBACK_META_ACTION
-        text = self.layout.encode(prompt, target, where=f"{where} task {item.task.value}")
+        text = self.processor.encode_training(prompt, target, where=f"{where} task {item.task.value}")
         return DrivingSample(
             images_VCHW=images_VCHW,
             occ_labels_XYZ=torch.from_numpy(arrays.semantics_XYZ.astype(np.int64)),
@@ -320,35 +313,25 @@ class DrivingDataset(Dataset):
 
 
 def collate_driving(samples: list[DrivingSample], pad_token_id: int) -> DrivingBatch:
-    """Stack samples; text right-padded for training, prompts left-padded for generation."""
-    b = len(samples)
-    length = max(len(s.input_ids) for s in samples)
-    input_ids = torch.full((b, length), pad_token_id, dtype=torch.long)
-    attention = torch.zeros(b, length, dtype=torch.long)
-    token_types = torch.zeros(b, length, dtype=torch.long)  # pads are masked out by attention anyway
-    labels = torch.full((b, length), IGNORE_INDEX, dtype=torch.long)
-    p_len = max(len(s.prompt_ids) for s in samples)
-    prompt_ids = torch.full((b, p_len), pad_token_id, dtype=torch.long)
-    prompt_mask = torch.zeros(b, p_len, dtype=torch.long)
-    for row, s in enumerate(samples):
-        n = len(s.input_ids)
-        input_ids[row, :n] = torch.tensor(s.input_ids)
-        attention[row, :n] = 1
-        token_types[row, :n] = torch.tensor(s.token_type_ids)
-        labels[row, :n] = torch.tensor(s.labels)
-        p = len(s.prompt_ids)
-        prompt_ids[row, p_len - p :] = torch.tensor(s.prompt_ids)
-        prompt_mask[row, p_len - p :] = 1
-    return DrivingBatch(
+    """Stack samples; text right-padded for training (Targets), prompts left-padded for generation
+    (Observation)."""
+    prompt_ids, prompt_mask = pad_prompts([s.prompt_ids for s in samples], pad_token_id)
+    texts = [TokenizedText(s.input_ids, s.token_type_ids, s.labels, s.prompt_ids) for s in samples]
+    input_ids, attention, token_types, labels = pad_training_texts(texts, pad_token_id)
+    observation = Observation(
         images_BVCHW=torch.stack([s.images_VCHW for s in samples]),
-        occ_labels_BXYZ=torch.stack([s.occ_labels_XYZ for s in samples]),
-        occ_mask_BXYZ=torch.stack([s.occ_mask_XYZ for s in samples]),
+        prompt_ids_BP=prompt_ids,
+        prompt_mask_BP=prompt_mask,
         ego_history_BT2=torch.stack([s.ego_history_T2 for s in samples]),
         history_valid_BT=torch.stack([s.history_valid_T for s in samples]),
-        ego_future_BT2=torch.stack([s.ego_future_T2 for s in samples]),
-        future_valid_BT=torch.stack([s.future_valid_T for s in samples]),
         velocity_B2=torch.stack([s.velocity_2 for s in samples]),
         acceleration_B2=torch.stack([s.acceleration_2 for s in samples]),
+    )
+    targets = Targets(
+        occ_labels_BXYZ=torch.stack([s.occ_labels_XYZ for s in samples]),
+        occ_mask_BXYZ=torch.stack([s.occ_mask_XYZ for s in samples]),
+        ego_future_BT2=torch.stack([s.ego_future_T2 for s in samples]),
+        future_valid_BT=torch.stack([s.future_valid_T for s in samples]),
         meta_velocity_B=torch.tensor([s.meta_velocity for s in samples], dtype=torch.long),
         meta_direction_B=torch.tensor([s.meta_direction for s in samples], dtype=torch.long),
         meta_action_valid_B=torch.tensor([s.meta_action_valid for s in samples], dtype=torch.bool),
@@ -356,8 +339,10 @@ def collate_driving(samples: list[DrivingSample], pad_token_id: int) -> DrivingB
         attention_mask_BL=attention,
         token_type_ids_BL=token_types,
         labels_BL=labels,
-        prompt_ids_BP=prompt_ids,
-        prompt_mask_BP=prompt_mask,
+    )
+    return DrivingBatch(
+        observation=observation,
+        targets=targets,
         sample_tokens=[s.sample_token for s in samples],
         prompt_texts=[s.prompt_text for s in samples],
         target_texts=[s.target_text for s in samples],

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from occvla.config_validation import positive_number
 from occvla.constants import KEYFRAME_DT_S
 from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
 
@@ -57,9 +58,7 @@ class LabellerConfig:
     def __post_init__(self) -> None:
         for name in ("accelerate_mps2", "decelerate_mps2", "turn_heading_deg", "lane_change_offset_m",
                      "stop_distance_m", "lane_change_max_heading_deg", "aligned_tolerance_deg", "dt_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"LabellerConfig.{name} must be a finite number > 0, got {value!r}")
+            positive_number("LabellerConfig", name, getattr(self, name))
         if self.turn_heading_deg >= 180:
             raise ValueError(f"LabellerConfig.turn_heading_deg must be < 180, got {self.turn_heading_deg}")
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from occvla.config_validation import fraction, positive_int, positive_number
 from occvla.data.errors import DataFormatError
 from occvla.data.meta_action import DirectionAction, MetaAction
 
@@ -59,16 +60,12 @@ class LaneMatchConfig:
     resolution_m: float = 0.5  # centre-line discretisation
 
     def __post_init__(self) -> None:
+        owner = "LaneMatchConfig"
         for name in ("match_radius_m", "match_heading_deg", "connector_turn_deg", "neighbour_heading_deg",
                      "max_neighbour_offset_m", "resolution_m"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"LaneMatchConfig.{name} must be a finite number > 0, got {value!r}")
-        if not (isinstance(self.turn_judged_before_end_steps, (int, float)) and 0 <= self.turn_judged_before_end_steps < 1):
-            raise ValueError("LaneMatchConfig.turn_judged_before_end_steps must be in [0, 1), got "
-                             f"{self.turn_judged_before_end_steps!r}")
-        if not (isinstance(self.max_hops, int) and self.max_hops >= 1):
-            raise ValueError(f"LaneMatchConfig.max_hops must be an int >= 1, got {self.max_hops!r}")
+            positive_number(owner, name, getattr(self, name))
+        fraction(owner, "turn_judged_before_end_steps", self.turn_judged_before_end_steps)
+        positive_int(owner, "max_hops", self.max_hops)
 
 
 def _wrap(angle):

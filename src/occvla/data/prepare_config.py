@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from occvla.config_validation import check_bool_fields, int_in_range, positive_int, positive_number
 from occvla.constants import FUTURE_STEPS
 from occvla.data.cot import CoTConfig
 from occvla.data.errors import DataFormatError
@@ -62,10 +62,9 @@ class PrepareConfig:
     lane_match: LaneMatchConfig = field(default_factory=LaneMatchConfig)
 
     def __post_init__(self):
-        if not (isinstance(self.min_future_steps, int) and 1 <= self.min_future_steps <= FUTURE_STEPS):
-            raise ValueError(f"PrepareConfig.min_future_steps must be an int in [1, {FUTURE_STEPS}], "
-                             f"got {self.min_future_steps!r}")
-        if not (math.isfinite(self.future_agent_radius_m) and self.future_agent_radius_m > 0):
-            raise ValueError(f"PrepareConfig.future_agent_radius_m must be positive, got {self.future_agent_radius_m!r}")
-        if not (isinstance(self.workers, int) and self.workers >= 1):
-            raise ValueError(f"PrepareConfig.workers must be an int >= 1, got {self.workers!r}")
+        owner = "PrepareConfig"
+        check_bool_fields(self)
+        int_in_range(owner, "min_future_steps", self.min_future_steps, 1, FUTURE_STEPS)
+        positive_number(owner, "future_agent_radius_m", self.future_agent_radius_m)
+        positive_int(owner, "tokenizer_vocab_size", self.tokenizer_vocab_size)
+        positive_int(owner, "workers", self.workers)

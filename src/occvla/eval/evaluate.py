@@ -210,22 +210,23 @@ def _evaluate_driving(trained, split_dir, config, out_dir, predictions_file):
         batch = collate_driving([dataset[i] for i in chunk], dataset.pad_token_id).to(device)
         records = [dataset.record(dataset.items[i].frame) for i in chunk]
         t0 = time.perf_counter()
-        pred = model.predict(batch, with_occupancy=config.with_occupancy)
+        pred = model.predict(batch.observation, with_occupancy=config.with_occupancy)
         predict_seconds += time.perf_counter() - t0
-        l2.update(pred.waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT)
+        targets = batch.targets
+        l2.update(pred.waypoints_BT2, targets.ego_future_BT2, targets.future_valid_BT)
         agents = collision_inputs(records, config.collision_convention, config.collision_exclude)
-        collision.update(pred.waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT, *agents.to(device))
-        labelled = batch.meta_action_valid_B.tolist()
+        collision.update(pred.waypoints_BT2, targets.ego_future_BT2, targets.future_valid_BT, *agents.to(device))
+        labelled = targets.meta_action_valid_B.tolist()
         if any(labelled):
             rows = [r for r, keep in enumerate(labelled) if keep]
-            meta.update_from_actions([pred.meta_actions[r] for r in rows], batch.meta_velocity_B[rows],
-                                     batch.meta_direction_B[rows], [pred.meta_action_parsed[r] for r in rows])
+            meta.update_from_actions([pred.meta_actions[r] for r in rows], targets.meta_velocity_B[rows],
+                                     targets.meta_direction_B[rows], [pred.meta_action_parsed[r] for r in rows])
         # Full-resolution labels: for the official score and the pictures only.
         need_labels = pred.occupancy_BXYZ is not None or any(i in pictured for i in chunk)
         labels = [load_occ3d_label(dataset.occ3d_root / r.occ_path, ("semantics", "mask_camera"))
                   for r in records] if need_labels else []
         if pred.occupancy_BXYZ is not None:
-            occ_grid.update(pred.occupancy_BXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
+            occ_grid.update(pred.occupancy_BXYZ, targets.occ_labels_BXYZ, targets.occ_mask_BXYZ)
             full_BXYZ = upsample_to_grid(pred.occupancy_BXYZ, OCC_GRID_SHAPE)
             gt_BXYZ = torch.from_numpy(np.stack([lab.semantics_XYZ for lab in labels]).astype(np.int64)).to(device)
             mask_BXYZ = torch.from_numpy(np.stack([lab.mask_camera_XYZ for lab in labels]).astype(bool)).to(device)
@@ -278,7 +279,7 @@ def _evaluate_qa(trained: TrainedModel, split_dir: Path, config: EvalConfig) -> 
                       dynamic_ncols=True):
         batch = collate_driving([dataset[i] for i in chunk], dataset.pad_token_id).to(device)
         pairs = [dataset.record(dataset.items[i].frame).qa[dataset.items[i].qa] for i in chunk]
-        answers = model.predict(batch, with_occupancy=False, max_new_tokens=config.qa_max_new_tokens).texts
+        answers = model.predict(batch.observation, with_occupancy=False, max_new_tokens=config.qa_max_new_tokens).texts
         metric.update_from_pairs([a.strip() for a in answers], pairs)
     return metric.compute(), len(questions), len({dataset.items[i].frame for i in questions})
 

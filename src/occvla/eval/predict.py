@@ -33,20 +33,13 @@ from occvla.constants import (
     OCC_FREE_CLASS,
     OCC_GRID_SHAPE,
 )
+from occvla.data.batch import Observation
 from occvla.data.cot import cot_prompt
-from occvla.data.dataset import (
-    IMAGE_MEAN,
-    IMAGE_STD,
-    DrivingDataset,
-    DrivingSample,
-    TextTask,
-    collate_driving,
-    load_image,
-)
+from occvla.data.dataset import DrivingDataset, TextTask, collate_driving
 from occvla.data.errors import DataFormatError
 from occvla.data.labeller import LabellerConfig, label_past_meta_action
-from occvla.data.meta_action import FALLBACK_META_ACTION, DirectionAction, MetaAction, VelocityAction
-from occvla.data.tokenizer import TextLayout
+from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.data.processor import DrivingProcessor, normalize_views, pad_prompts
 from occvla.eval.metrics import upsample_to_grid
 from occvla.eval.trained_model import TrainedModel, dataset_config_for
 from occvla.viz.prediction import FramePrediction, render_prediction_bev
@@ -128,36 +121,48 @@ def read_ego_state(path: Path) -> EgoState:
     return EgoState(history_T2, velocity, acceleration, action)
 
 
-def sample_from_images(trained: TrainedModel, images: dict[str, Path], ego: EgoState) -> DrivingSample:
-    """A DrivingSample with no labels (occupancy all free and masked out, no future) for predict()."""
+@dataclass(frozen=True)
+class FrameQuery:
+    """What `predict_frame` runs: the model's inputs for one frame (no label of any kind) and the
+    prompt text they encode (reported in the prediction JSON)."""
+
+    observation: Observation  # batch of 1, on the CPU
+    prompt: str
+
+
+def processor_for(trained: TrainedModel) -> DrivingProcessor:
+    """The processor of the trained model's geometry: the one the dataset of `dataset_config_for` uses."""
+    backbone = trained.config.backbone
+    return DrivingProcessor(trained.tokenizer, backbone.image_size, backbone.num_image_tokens,
+                            backbone.max_sequence_length)
+
+
+def query_from_images(trained: TrainedModel, images: dict[str, Path], ego: EgoState) -> FrameQuery:
+    """The Observation of 6 camera images and an ego state; the prompt is the CoT prompt of its past action."""
     if sorted(images) != sorted(CAMERA_NAMES):
         raise ValueError(f"need one image per camera {CAMERA_NAMES}, got {sorted(images)}")
-    config = trained.config
-    size = config.backbone.image_size
-    views = np.stack([load_image(Path(images[name]), size, f"--images {name}") for name in CAMERA_NAMES])
-    images_VCHW = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).sub_(IMAGE_MEAN).div_(IMAGE_STD)
-    layout = TextLayout(trained.tokenizer, config.backbone.num_image_tokens, config.backbone.max_sequence_length)
+    processor = processor_for(trained)
+    views_VHWC = np.concatenate([processor.load_views([images[name]], f"--images {name}") for name in CAMERA_NAMES])
+    images_VCHW = normalize_views(views_VHWC)  # as DrivingDataset does: the same JPEG gives the same tensor
     prompt = cot_prompt(ego.past_meta_action)
-    # The target is only there to satisfy the training layout; predict() reads the prompt ids alone.
-    text = layout.encode(prompt, FALLBACK_META_ACTION.to_text(), where="--ego-state prompt")
-    grid = config.grid_xyz
-    return DrivingSample(
-        images_VCHW=images_VCHW,
-        occ_labels_XYZ=torch.full(grid, OCC_FREE_CLASS, dtype=torch.long),
-        occ_mask_XYZ=torch.zeros(grid, dtype=torch.bool),
-        ego_history_T2=torch.tensor(ego.history_T2, dtype=torch.float32),
-        history_valid_T=torch.ones(HISTORY_STEPS, dtype=torch.bool),  # the ego state gives all 4 points
-        ego_future_T2=torch.zeros(FUTURE_STEPS, 2),
-        future_valid_T=torch.zeros(FUTURE_STEPS, dtype=torch.bool),
-        velocity_2=torch.tensor(ego.velocity, dtype=torch.float32),
-        acceleration_2=torch.tensor(ego.acceleration, dtype=torch.float32),
-        meta_velocity=int(FALLBACK_META_ACTION.velocity),
-        meta_direction=int(FALLBACK_META_ACTION.direction),
-        meta_action_valid=False,  # no label: inference builds inputs only
-        input_ids=text.input_ids, token_type_ids=text.token_type_ids, labels=text.labels,
-        prompt_ids=text.prompt_ids, sample_token="images", prompt_text=prompt,
-        target_text="", task=TextTask.COT.value,
+    prompt_ids_BP, prompt_mask_BP = pad_prompts([processor.encode_prompt(prompt, where="--ego-state prompt")],
+                                                processor.pad_token_id)
+    observation = Observation(
+        images_BVCHW=images_VCHW[None],
+        prompt_ids_BP=prompt_ids_BP,
+        prompt_mask_BP=prompt_mask_BP,
+        ego_history_BT2=torch.tensor([ego.history_T2], dtype=torch.float32),
+        history_valid_BT=torch.ones(1, HISTORY_STEPS, dtype=torch.bool),  # the ego state gives all 4 points
+        velocity_B2=torch.tensor([ego.velocity], dtype=torch.float32),
+        acceleration_B2=torch.tensor([ego.acceleration], dtype=torch.float32),
     )
+    return FrameQuery(observation, prompt)
+
+
+def query_from_split(dataset: DrivingDataset, index: int) -> FrameQuery:
+    """Item `index` of a prepared split's dataset, its labels left out."""
+    sample = dataset[index]
+    return FrameQuery(collate_driving([sample], dataset.pad_token_id).observation, sample.prompt_text)
 
 
 def frame_dataset(trained: TrainedModel, split_dir: Path) -> DrivingDataset:
@@ -182,15 +187,16 @@ def write_occ3d_npz(path: Path, semantics_XYZ: np.ndarray) -> Path:
     return path
 
 
-def predict_frame(trained: TrainedModel, sample: DrivingSample, with_occupancy: bool, out_dir: Path | None,
+def predict_frame(trained: TrainedModel, query: FrameQuery, with_occupancy: bool, out_dir: Path | None,
                   source: dict, gt: dict | None = None) -> dict:
-    """Run the model on one sample; returns the prediction JSON (and writes occupancy files to `out_dir`).
-    `gt` (prepared frames only): occupancy label/mask, future and meta action drawn beside the prediction."""
+    """Run the model on one frame's inputs; returns the prediction JSON (and writes occupancy files to
+    `out_dir`). `gt` (prepared frames only): occupancy label/mask, future and meta action drawn beside
+    the prediction (pictures only: the model never sees them)."""
     device = next(trained.model.parameters()).device
-    batch = collate_driving([sample], trained.tokenizer.pad_token_id).to(device)
+    observation = query.observation.to(device)
     t0 = time.perf_counter()
     with torch.inference_mode():
-        pred = trained.model.predict(batch, with_occupancy=with_occupancy)
+        pred = trained.model.predict(observation, with_occupancy=with_occupancy)
     predict_s = time.perf_counter() - t0
     action, waypoints = pred.meta_actions[0], pred.waypoints_BT2[0].cpu().tolist()
     if not np.all(np.isfinite(waypoints)):
@@ -201,7 +207,7 @@ def predict_frame(trained: TrainedModel, sample: DrivingSample, with_occupancy: 
         "source": source,
         "checkpoint": str(trained.checkpoint),
         "step": trained.step,
-        "prompt": sample.prompt_text,
+        "prompt": query.prompt,
         "text": pred.texts[0],
         "meta_action": {"velocity": action.velocity.text, "direction": action.direction.text,
                         "parsed": bool(pred.meta_action_parsed[0])},
@@ -220,7 +226,7 @@ def predict_frame(trained: TrainedModel, sample: DrivingSample, with_occupancy: 
         bev = render_prediction_bev(FramePrediction(
             title=f"prediction ({source.get('sample_token', 'images')})",
             gt_occ_XYZ=gt.get("occ_XYZ"), gt_mask_XYZ=gt.get("mask_XYZ"), pred_occ_XYZ=occ_XYZ.numpy(),
-            history_T2=np.asarray(sample.ego_history_T2)[np.asarray(sample.history_valid_T)],
+            history_T2=np.asarray(query.observation.ego_history_BT2[0])[np.asarray(query.observation.history_valid_BT[0])],
             future_T2=gt.get("future_T2"),
             future_valid_T=gt.get("future_valid_T"), predicted_T2=np.asarray(waypoints),
             gt_action=gt.get("action"), predicted_action=action, generated_text=pred.texts[0],

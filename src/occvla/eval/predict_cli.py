@@ -63,7 +63,14 @@ def predict_from_args(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from occvla.data.occ3d import load_occ3d_label
-    from occvla.eval.predict import EgoState, frame_dataset, predict_frame, read_ego_state, sample_from_images
+    from occvla.eval.predict import (
+        EgoState,
+        frame_dataset,
+        predict_frame,
+        query_from_images,
+        query_from_split,
+        read_ego_state,
+    )
     from occvla.eval.trained_model import load_trained_model
     from occvla.viz.viz_cli import resolve_frame
 
@@ -77,7 +84,7 @@ def predict_from_args(args: argparse.Namespace) -> dict:
         dataset = frame_dataset(trained, args.split)
         token = resolve_frame(dataset.index, args.frame)
         frame = [e.sample_token for e in dataset.index.entries].index(token)
-        sample = dataset[frame]
+        query = query_from_split(dataset, frame)
         record = dataset.record(frame)
         source = {"kind": "split", "split": str(args.split), "sample_token": token}
         if args.occupancy:
@@ -88,9 +95,9 @@ def predict_from_args(args: argparse.Namespace) -> dict:
     else:
         ego: EgoState = read_ego_state(args.ego_state)
         images = dict(zip(CAMERA_NAMES, args.images, strict=True))
-        sample = sample_from_images(trained, images, ego)
+        query = query_from_images(trained, images, ego)
         source = {"kind": "images", "images": {k: str(v) for k, v in images.items()}, "ego_state": str(args.ego_state)}
-    result = predict_frame(trained, sample, args.occupancy, args.out, source, gt)
+    result = predict_frame(trained, query, args.occupancy, args.out, source, gt)
     result["timing"]["load_s"] = load_s
     result["timing"]["total_s"] = time.perf_counter() - t0
     return result

@@ -43,202 +43,57 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
-from occvla.models.stage import Stage
+from occvla.eval.evaluate import METRICS_FILE
+from occvla.experiments import pipeline
+from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
+from occvla.experiments.ablation_plan import RunSpec, eval_dir, plan_runs, seed_dir
+from occvla.experiments.ablation_report import render_ablation
+from occvla.experiments.pipeline_config import EvalSettings, WorldConfig
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
-from occvla.train.config import MODEL_PRESETS, TrainConfig, config_to_dict
+from occvla.train.checkpoint import CHECKPOINTS_DIR, list_checkpoints, load_trainer_state
+from occvla.train.config import config_to_dict
+from occvla.train.loop import RESOLVED_CONFIG_FILE
+from occvla.train.plan_cache import PLAN_CACHE_FILE
+from occvla.train.run_stage import train_stage
 
 COMMAND = "ablation"  # the name in the output folder's marker and lock (occvla/output_dir.py)
 CONFIG_FILE = "ablation_config.json"
 REPORT_FILE = "ablation.md"
 JSON_FILE = "ablation.json"
-WORLD_DIR = "world"
-PREPARED_DIR = "prepared"
-EVAL_DIR = "eval"
-
-
-@dataclass(frozen=True)
-class AblationConfig:
-    scenes: int = 60
-    # Every key frame is prepared; frames_per_scene - 6 of a scene have the 3 s future that planning
-    # L2 and a meta-action label need.
-    frames_per_scene: int = 16
-    image_size: int = 112  # the tiny preset's view size
-    world_seed: int = 0  # one synthetic world for every seed and variant
-    seeds: tuple[int, ...] = (0, 1, 2)  # training seeds (weights init and data order)
-    model_preset: str = "tiny"
-    vqvae_steps: int = 40
-    stage1_steps: int = 300
-    stage2_steps: int = 100
-    stage3_steps: int = 100
-    # Peak learning rates of the text stages (0: the named stage config's) and the CoT repeats of
-    # stages 1-2: the demo's recipe for the random-initialised presets, spelled out so a run can vary it.
-    stage1_lr: float = 1e-3
-    stage2_lr: float = 1e-3
-    cot_repeats: int = 8
-    global_batch_size: int = 4
-    micro_batch_size: int = 2
-    occ_loss_weight: float = 1.0  # lambda of the "with occupancy" variants (the paper's)
-    eval_max_frames: int = 0  # 0: the whole val split
-    eval_max_questions: int = 64
-    workers: int = 1  # synth processes (the output does not depend on it)
-
-    def __post_init__(self) -> None:
-        owner = "AblationConfig"
-        for name in ("scenes", "frames_per_scene", "image_size", "vqvae_steps", "stage1_steps", "stage2_steps",
-                     "stage3_steps", "global_batch_size", "micro_batch_size", "workers", "cot_repeats"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
-        for name in ("stage1_lr", "stage2_lr"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
-                raise ValueError(f"{owner}.{name} must be a number in [0, 1) (0: the stage's default), got {value!r}")
-        for name in ("world_seed", "eval_max_frames", "eval_max_questions"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"{owner}.{name} must be a non-negative int, got {value!r}")
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
-                not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in self.seeds):
-            raise ValueError(f"{owner}.seeds must be distinct non-negative ints (at least one), got {self.seeds!r}")
-        if self.model_preset not in MODEL_PRESETS:
-            raise ValueError(f"{owner}.model_preset must be one of {', '.join(MODEL_PRESETS)}, got {self.model_preset!r}")
-        if not isinstance(self.occ_loss_weight, (int, float)) or not 0 < self.occ_loss_weight < float("inf"):
-            raise ValueError(f"{owner}.occ_loss_weight must be a positive finite number (the 'on' lambda), "
-                             f"got {self.occ_loss_weight!r}")
-        if self.global_batch_size % self.micro_batch_size:
-            raise ValueError(f"{owner}.global_batch_size ({self.global_batch_size}) must be a multiple of "
-                             f"micro_batch_size ({self.micro_batch_size})")
-
-
-@dataclass(frozen=True)
-class Variant:
-    occupancy: bool  # stage 2 with lambda > 0
-    ego_history: bool  # the planning head reads the ego history
-
-    @property
-    def key(self) -> str:
-        return f"{'occ' if self.occupancy else 'no_occ'}_{'hist' if self.ego_history else 'no_hist'}"
-
-    @property
-    def stage2_run(self) -> str:
-        return f"stage2_{'occ' if self.occupancy else 'no_occ'}"
-
-    @property
-    def stage3_run(self) -> str:
-        return f"stage3_{self.key}"
-
-
-# The paper's full model first, then what each switch removes.
-VARIANTS: tuple[Variant, ...] = (Variant(True, True), Variant(True, False), Variant(False, True), Variant(False, False))
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """One training run of the plan: `overrides` are `occvla train --set` items on the preset's stage config."""
-
-    seed: int
-    name: str  # its folder under OUT/seed_S/
-    stage: Stage
-    data: Path
-    overrides: tuple[str, ...]
-    label: str  # what the progress line says
-    # A stage-3 sibling from the same stage 2 whose cache of predicted meta actions this run may start
-    # from: the VLM (and so the cache) is the same, only the planning head differs. The trainer still
-    # checks the cache's source fingerprint against this run's init_from, so it can never go stale.
-    plan_cache_from: str | None = None
-
-
-def seed_dir(out: Path, seed: int) -> Path:
-    return Path(out) / f"seed_{seed}"
-
-
-def eval_dir(out: Path, seed: int, variant: Variant) -> Path:
-    return seed_dir(out, seed) / EVAL_DIR / variant.key
-
-
-def _common_overrides(config: AblationConfig, seed: int, steps: int) -> tuple[str, ...]:
-    """The budget every run of a seed shares; one checkpoint at the end, validation once at the end."""
-    return (f"max_steps={steps}", f"global_batch_size={config.global_batch_size}",
-            f"micro_batch_size={config.micro_batch_size}", f"seed={seed}", f"checkpoint_every={steps}",
-            "keep_last=1", "val_every=0", "val_batches=1", f"optim.warmup_steps={max(1, steps // 10)}")
-
-
-def _text_stage_overrides(config: AblationConfig, lr: float) -> tuple[str, ...]:
-    return (f"text_task_repeats={{cot: {config.cot_repeats}}}",) + ((f"optim.lr={lr}",) if lr else ())
-
-
-def plan_runs(out: Path, config: AblationConfig) -> list[RunSpec]:
-    """Every training run, in dependency order; init_from / vqvae_from are absolute so each run's
-    lineage (the report's occupancy column) reads the same from anywhere."""
-    out = Path(out).resolve()
-    prepared, occ3d = out / PREPARED_DIR, out / WORLD_DIR / "occ3d"
-    runs: list[RunSpec] = []
-    for seed in config.seeds:
-        base = seed_dir(out, seed)
-        common = functools.partial(_common_overrides, config, seed)
-        runs.append(RunSpec(seed, "vqvae", Stage.VQVAE, occ3d, common(config.vqvae_steps), "VQ-VAE (shared)"))
-        runs.append(RunSpec(seed, "stage1", Stage.DRIVING_FINETUNE, prepared, common(config.stage1_steps)
-                            + _text_stage_overrides(config, config.stage1_lr), "stage 1 (shared)"))
-        for occupancy in (True, False):
-            weight = config.occ_loss_weight if occupancy else 0.0
-            name = Variant(occupancy, True).stage2_run
-            overrides = common(config.stage2_steps) + _text_stage_overrides(config, config.stage2_lr) + (
-                f"init_from={base / 'stage1'}", f"vqvae_from={base / 'vqvae'}", f"occ_loss_weight={weight}")
-            runs.append(RunSpec(seed, name, Stage.JOINT_OCC_LANGUAGE, prepared, overrides, f"stage 2, lambda {weight:g}"))
-        for variant in VARIANTS:
-            sibling = None if variant.ego_history else Variant(variant.occupancy, True).stage3_run
-            runs.append(RunSpec(seed, variant.stage3_run, Stage.PLANNING_HEAD, prepared, common(config.stage3_steps) + (
-                f"init_from={base / variant.stage2_run}", f"use_ego_history={str(variant.ego_history).lower()}"),
-                f"stage 3, {'with' if variant.occupancy else 'without'} occupancy, "
-                f"{'with' if variant.ego_history else 'without'} ego history", plan_cache_from=sibling))
-    return runs
-
-
-def resolved_run_config(config: AblationConfig, spec: RunSpec) -> TrainConfig:
-    from occvla.train.stages import resolve_config
-
-    return resolve_config(config.model_preset, spec.stage, list(spec.overrides))
+_EVAL_SHOWN = (("L2 avg ST-P3", "l2_mean_upto_avg_m"), ("meta overall %", "meta_overall_acc_pct"),
+               ("mIoU %", "occ_miou_pct"))
 
 
 def _finished(run_dir: Path, resolved: dict) -> bool:
     """The run's newest checkpoint is at max_steps and was written with exactly this config."""
-    from occvla.train import checkpoint as ckpt
-
-    checkpoints = ckpt.list_checkpoints(run_dir / ckpt.CHECKPOINTS_DIR)
+    checkpoints = list_checkpoints(run_dir / CHECKPOINTS_DIR)
     if not checkpoints or checkpoints[-1][0] != resolved["max_steps"]:
         return False
-    return ckpt.load_trainer_state(checkpoints[-1][1]).config == resolved
+    return load_trainer_state(checkpoints[-1][1]).config == resolved
 
 
 def _seed_plan_cache(run_dir: Path, sibling_dir: Path) -> bool:
-    from occvla.train.plan_cache import PLAN_CACHE_FILE
-
     source, target = sibling_dir / PLAN_CACHE_FILE, run_dir / PLAN_CACHE_FILE
     if not source.is_file() or target.is_file():
         return False
     run_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(target, source.read_text())
+    pipeline.write_atomic(target, source.read_text())
     return True
 
 
-def train_run(out: Path, config: AblationConfig, spec: RunSpec, timings: list[dict],
+def train_run(out: Path, spec: RunSpec, timings: list[dict],
               previous: dict[tuple[int, str], dict] | None = None) -> str:
     """Train one planned run (or reuse it when finished); -> a one-line summary. A run trained now
     appends its mean wall seconds per optimizer step (data + forward + backward + update) to `timings`;
     a reused one appends the timing an earlier invocation recorded for it (`previous`), if any."""
-    from occvla.train.loop import RESOLVED_CONFIG_FILE, train
-    from occvla.train.stages import build_task
-
     run_dir = seed_dir(out, spec.seed) / spec.name
-    train_config = resolved_run_config(config, spec)
-    resolved = config_to_dict(train_config)
+    resolved = config_to_dict(spec.config)
     if _finished(run_dir, resolved):
         if previous and (spec.seed, spec.name) in previous:
             timings.append(previous[(spec.seed, spec.name)])
@@ -248,38 +103,27 @@ def train_run(out: Path, config: AblationConfig, spec: RunSpec, timings: list[di
         raise ValueError(f"{run_dir}: holds a run with another config (pass overwrite to start the ablation afresh)")
     shared = spec.plan_cache_from is not None and _seed_plan_cache(run_dir, seed_dir(out, spec.seed) / spec.plan_cache_from)
     t0 = time.perf_counter()
-    result = train(train_config, functools.partial(build_task, data=spec.data), run_dir, resume="latest",
-                   progress=False)
-    t = result.times
-    steps = len(t.forward)
-    per_step = (sum(t.data_wait) + sum(t.forward) + sum(t.backward) + sum(t.optimizer)) / steps if steps else 0.0
-    timings.append({"seed": spec.seed, "run": spec.name, "stage": spec.stage.value, "steps": steps,
+    result = train_stage(spec.config, spec.data, run_dir, resume="latest", progress=False)
+    per_step = pipeline.seconds_per_step(result)
+    timings.append({"seed": spec.seed, "run": spec.name, "stage": spec.stage.value, "steps": len(result.times.forward),
                     "seconds_per_step": per_step, "seconds": time.perf_counter() - t0})
-    losses = result.train_losses
     text = f"{result.final_step} steps ({per_step:.2f} s / step)"
-    if losses:
-        text += f", loss {losses[min(losses)]:.4g} -> {losses[max(losses)]:.4g}"
+    if result.train_losses:
+        text += f", {pipeline.loss_change(result)}"
     return text + (f"; meta-action cache from {spec.plan_cache_from}" if shared else "")
 
 
 def evaluate_variant(out: Path, config: AblationConfig, seed: int, variant: Variant) -> str:
-    from occvla.eval.evaluate import METRICS_FILE, EvalConfig, evaluate
-    from occvla.eval.trained_model import load_trained_model
-
-    val = Path(out) / PREPARED_DIR / "val"
+    val = Path(out) / pipeline.PREPARED_DIR / "val"
     target = eval_dir(out, seed, variant)
-    trained = load_trained_model(seed_dir(out, seed) / variant.stage3_run, split_dir=val)
+    trained = pipeline.load_for_eval(seed_dir(out, seed) / variant.stage3_run, val)
     metrics = target / METRICS_FILE
     if metrics.is_file() and json.loads(metrics.read_text()).get("checkpoint") == str(trained.checkpoint):
         return "reused (evaluated this checkpoint)"
-    eval_config = EvalConfig(max_frames=config.eval_max_frames, max_questions=config.eval_max_questions,
-                             num_pictures=0, progress=False)
-    results = evaluate(trained, val, target, eval_config, title=f"Ablation variant {variant.key}, seed {seed}",
-                       overwrite=True)
-    s = results.scalars()
-    shown = (("L2 avg ST-P3", "l2_mean_upto_avg_m"), ("meta overall %", "meta_overall_acc_pct"),
-             ("mIoU %", "occ_miou_pct"))
-    return ", ".join(f"{name} {s[key]:.3g}" for name, key in shown if key in s)
+    settings = EvalSettings(max_frames=config.eval_max_frames, max_questions=config.eval_max_questions, pictures=0)
+    results = pipeline.evaluate_trained(trained, val, target, settings,
+                                        title=f"Ablation variant {variant.key}, seed {seed}", overwrite=True)
+    return pipeline.scalar_line(results, _EVAL_SHOWN)
 
 
 def _previous_timings(report_json: Path) -> dict[tuple[int, str], dict]:
@@ -292,31 +136,11 @@ def _previous_timings(report_json: Path) -> dict[tuple[int, str], dict]:
         return {}  # an unreadable old report only loses its timings
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _prepare_world(out: Path, config: AblationConfig) -> str:
-    from occvla.data.prepare import PrepareSources, prepare_split
-    from occvla.sim.synth import SynthConfig, synthesize
-
-    world, root = out / WORLD_DIR, out / PREPARED_DIR
-    if not (world / "occ3d").is_dir():
-        shutil.rmtree(world, ignore_errors=True)  # synthesize writes atomically; a leftover is partial
-        synthesize(SynthConfig(out=world, scenes=config.scenes, frames_per_scene=config.frames_per_scene,
-                               image_size=config.image_size, seed=config.world_seed, workers=config.workers),
-                   progress=False)
-    frames = {}
-    sources = PrepareSources.synthetic(world)
-    for split in ("train", "val"):
-        if (root / split).is_dir():  # prepare_split writes atomically: a present split is complete
-            frames[split] = "reused"
-            continue
-        tokenizer_from = root / "train" / "tokenizer" if split == "val" else None
-        frames[split] = prepare_split(sources, split, root / split, tokenizer_from=tokenizer_from)["num_frames"]
-    return f"train {frames['train']} frames, val {frames['val']} frames"
+    world = WorldConfig(scenes=config.scenes, frames_per_scene=config.frames_per_scene,
+                        image_size=config.image_size, seed=config.world_seed, workers=config.workers)
+    pipeline.synth_world(out / pipeline.WORLD_DIR, world)
+    return pipeline.prepare_world(out / pipeline.WORLD_DIR, out / pipeline.PREPARED_DIR)
 
 
 def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
@@ -339,13 +163,11 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
                                       f"(pass --overwrite to replace it)")
         out.mkdir(parents=True, exist_ok=True)
         write_marker(out, COMMAND)
-        write_atomic(config_path, wanted)
+        pipeline.write_atomic(config_path, wanted)
         return _run_steps(out, config, echo)
 
 
 def _run_steps(out: Path, config: AblationConfig, echo: Callable[[str], None]) -> dict:
-    from occvla.experiments.ablation_report import render_ablation
-
     previous = _previous_timings(out / JSON_FILE)
     for stale in (out / JSON_FILE, out / REPORT_FILE):
         stale.unlink(missing_ok=True)  # a re-run's report is written anew at the end
@@ -354,7 +176,7 @@ def _run_steps(out: Path, config: AblationConfig, echo: Callable[[str], None]) -
     steps: list[tuple[str, Callable[[], str]]] = [("world: synth + prepare", lambda: _prepare_world(out, config))]
     timings: list[dict] = []
     steps += [(f"seed {r.seed}: {r.label} -> seed_{r.seed}/{r.name}",
-               functools.partial(train_run, out, config, r, timings, previous)) for r in runs]
+               functools.partial(train_run, out, r, timings, previous)) for r in runs]
     steps += [(f"seed {s}: eval {v.key}", functools.partial(evaluate_variant, out, config, s, v))
               for s in config.seeds for v in VARIANTS]
     t_all = time.perf_counter()
@@ -365,7 +187,7 @@ def _run_steps(out: Path, config: AblationConfig, echo: Callable[[str], None]) -
         echo(f"[{number}/{len(steps)}] {label} done in {time.perf_counter() - t0:.1f} s: {summary}")
     content, markdown = render_ablation(out, config, runs)
     content["timings"] = timings  # per run: when it was trained (by this or an earlier invocation)
-    write_atomic(out / JSON_FILE, json.dumps(content, indent=1, allow_nan=False))
-    write_atomic(out / REPORT_FILE, markdown)
+    pipeline.write_atomic(out / JSON_FILE, json.dumps(content, indent=1, allow_nan=False))
+    pipeline.write_atomic(out / REPORT_FILE, markdown)
     echo(f"ablation finished in {time.perf_counter() - t_all:.1f} s; report: {out / REPORT_FILE}")
     return content

@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from occvla.experiments.ablation import AblationConfig
+from occvla.experiments.ablation_config import AblationConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Imported here, not above: `occvla ablation --help` should not load torch.
     from occvla.data.errors import OutOfSpaceError
     from occvla.experiments.ablation import run_ablation
 

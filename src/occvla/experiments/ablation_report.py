@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import json
 import statistics
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.eval.compare import ComparedRun, comparison_report
 from occvla.eval.evaluate import METRICS_FILE, PREDICTIONS_FILE
-from occvla.experiments.ablation import VARIANTS, AblationConfig, RunSpec, Variant, eval_dir, seed_dir
+from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
+from occvla.experiments.ablation_plan import RunSpec, eval_dir, seed_dir
+from occvla.experiments.pipeline import PREPARED_DIR, eval_frame_baselines
+from occvla.models.presets import preset
 from occvla.train.loop import RESOLVED_CONFIG_FILE
 
 TITLE = "OccVLA ablation: occupancy supervision (Table 4) x ego history (Table 5)"
@@ -151,29 +155,19 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
               + "; ".join(f"{b['name']} planning L2 avg (ST-P3) {b['l2_mean_upto_avg_m']:.3f} m, "
                           f"(UniAD) {b['l2_at_avg_m']:.3f} m" for b in baselines) + "."]
     lines += ["", "## Runs", "", "| seed | run | stage | overrides |", "| ---: | --- | --- | --- |"]
-    lines += [f"| {r.seed} | `seed_{r.seed}/{r.name}/` | {r.stage.value} | "
-              f"{' '.join(f'`{o}`' for o in r.overrides if o.startswith(('occ_loss_weight', 'use_ego_history')))} |"
+    lines += [f"| {r.seed} | `seed_{r.seed}/{r.name}/` | {r.stage.value} | {' '.join(f'`{o}`' for o in r.switches)} |"
               for r in runs]
     return content, "\n".join(lines) + "\n"
 
 
 def kinematic_baselines(out: Path, config: AblationConfig) -> list[dict]:
     """Constant velocity and standing still, scored like the variants on the frames they were evaluated on."""
-    from occvla.data.dataset import DrivingDataset, TextTask
-    from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
-    from occvla.demo_baselines import planning_baselines
-    from occvla.eval.trained_model import dataset_config_for
-    from occvla.experiments.ablation import PREPARED_DIR
-    from occvla.models.presets import preset
-
     prepared = Path(out) / PREPARED_DIR
     tokenizer = load_tokenizer(prepared / "train" / TOKENIZER_DIRNAME)
-    # The frames the evaluation predicted: every key frame (cot_on_every_frame), up to eval_max_frames.
-    driving = replace(dataset_config_for(preset(config.model_preset), (TextTask.COT,)), cot_on_every_frame=True)
-    dataset = DrivingDataset(prepared / "val", driving, tokenizer)
     return [{"name": b.name, "num_frames": b.result.num_frames,
              "l2_mean_upto_avg_m": b.result.l2_mean_upto_horizon_m.avg, "l2_at_avg_m": b.result.l2_at_horizon_m.avg}
-            for b in planning_baselines(dataset, config.eval_max_frames)]
+            for b in eval_frame_baselines(prepared / "val", preset(config.model_preset), tokenizer,
+                                          config.eval_max_frames)]
 
 
 def constant_meta_actions(out: Path, config: AblationConfig) -> list[dict]:

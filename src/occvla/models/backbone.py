@@ -13,11 +13,8 @@ from pathlib import Path
 import torch
 from transformers import PaliGemmaConfig, PaliGemmaForConditionalGeneration
 
+from occvla.models.checkpoint import CheckpointKeyError
 from occvla.models.config import BackboneConfig
-
-
-class CheckpointKeyError(ValueError):
-    """A checkpoint whose keys do not match the model exactly (names the offending keys)."""
 
 
 def build_backbone(config: BackboneConfig) -> PaliGemmaForConditionalGeneration:

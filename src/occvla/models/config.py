@@ -12,6 +12,7 @@ from typing import Any, Protocol
 
 from transformers import Gemma2Config, PaliGemmaConfig, SiglipVisionConfig
 
+from occvla.config_validation import check_bool_fields, positive_int, positive_number, require_enum
 from occvla.constants import NUM_VIEWS
 from occvla.models.occupancy_head_config import OccupancyHeadConfig
 from occvla.models.planning_head_config import PlanningHeadConfig
@@ -49,19 +50,6 @@ class TokenizerLike(Protocol):
     def __len__(self) -> int: ...
 
     def convert_tokens_to_ids(self, token: str) -> int: ...
-
-
-def _require_positive_int(owner: str, obj: Any, names: tuple[str, ...]) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-            raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
-
-
-def _require_enum(owner: str, name: str, value: Any, enum_cls: type[enum.Enum]) -> None:
-    if not isinstance(value, enum_cls):
-        allowed = ", ".join(m.value for m in enum_cls)
-        raise ValueError(f"{owner}.{name} must be a {enum_cls.__name__} ({allowed}), got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -102,29 +90,11 @@ class BackboneConfig:
 
     def __post_init__(self) -> None:
         owner = "BackboneConfig"
-        _require_positive_int(
-            owner,
-            self,
-            (
-                "vocab_size",
-                "text_hidden_size",
-                "text_intermediate_size",
-                "text_num_layers",
-                "text_num_heads",
-                "text_num_kv_heads",
-                "text_head_dim",
-                "query_pre_attn_scalar",
-                "sliding_window",
-                "max_position_embeddings",
-                "vision_hidden_size",
-                "vision_intermediate_size",
-                "vision_num_layers",
-                "vision_num_heads",
-                "patch_size",
-                "image_size",
-                "num_views",
-            ),
-        )
+        for name in ("vocab_size", "text_hidden_size", "text_intermediate_size", "text_num_layers", "text_num_heads",
+                     "text_num_kv_heads", "text_head_dim", "query_pre_attn_scalar", "sliding_window",
+                     "max_position_embeddings", "vision_hidden_size", "vision_intermediate_size",
+                     "vision_num_layers", "vision_num_heads", "patch_size", "image_size", "num_views"):
+            positive_int(owner, name, getattr(self, name))
         for name in ("image_token_id", "pad_token_id", "bos_token_id", "eos_token_id"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < self.vocab_size:
@@ -142,10 +112,8 @@ class BackboneConfig:
         if self.image_size % self.patch_size:
             raise ValueError(f"{owner}.patch_size={self.patch_size} must divide image_size={self.image_size}")
         for name in ("attn_logit_softcapping", "final_logit_softcapping", "rms_norm_eps", "rope_theta"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or value <= 0:
-                raise ValueError(f"{owner}.{name} must be a positive number, got {value!r}")
-        _require_enum(owner, "attn_implementation", self.attn_implementation, AttentionImpl)
+            positive_number(owner, name, getattr(self, name))
+        require_enum(owner, "attn_implementation", self.attn_implementation, AttentionImpl)
         # The occupancy queries attend to every image token of a layer; on Gemma2's local layers that is
         # only the same computation as the dense joint sequence if all image tokens lie in one window.
         if self.num_image_tokens >= self.sliding_window:
@@ -310,14 +278,9 @@ class OccupancyStreamConfig:
     pe_temperature: float = 10000.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.self_attention, bool):
-            raise ValueError(
-                f"OccupancyStreamConfig.self_attention must be True or False, got {self.self_attention!r}"
-            )
+        check_bool_fields(self)
         for name in ("query_init_std", "pe_temperature"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or value <= 0:
-                raise ValueError(f"OccupancyStreamConfig.{name} must be a positive number, got {value!r}")
+            positive_number("OccupancyStreamConfig", name, getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -338,8 +301,9 @@ class AdapterConfig:
     )
 
     def __post_init__(self) -> None:
-        _require_enum("AdapterConfig", "kind", self.kind, AdapterKind)
-        _require_positive_int("AdapterConfig", self, ("bottleneck_dim", "lora_rank", "lora_alpha"))
+        require_enum("AdapterConfig", "kind", self.kind, AdapterKind)
+        for name in ("bottleneck_dim", "lora_rank", "lora_alpha"):
+            positive_int("AdapterConfig", name, getattr(self, name))
         if not isinstance(self.lora_dropout, (int, float)) or not 0 <= self.lora_dropout < 1:
             raise ValueError(f"AdapterConfig.lora_dropout must be in [0, 1), got {self.lora_dropout!r}")
         allowed = {"q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"}
@@ -410,11 +374,9 @@ class OccVLAConfig:
             raise ValueError(
                 f"{owner}.occ_loss_weight must be a non-negative number, got {self.occ_loss_weight!r}"
             )
-        _require_enum(owner, "planning_meta_source", self.planning_meta_source, PlanningMetaSource)
-        for name in ("train_vision_tower", "train_text_base"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{owner}.{name} must be True or False, got {getattr(self, name)!r}")
-        _require_positive_int(owner, self, ("max_new_tokens",))
+        require_enum(owner, "planning_meta_source", self.planning_meta_source, PlanningMetaSource)
+        check_bool_fields(self)
+        positive_int(owner, "max_new_tokens", self.max_new_tokens)
 
     @property
     def grid_xyz(self) -> tuple[int, int, int]:

@@ -4,7 +4,8 @@ In the spirit of `save_pretrained`: a checkpoint describes its own architecture,
 re-derives the model from a preset name (presets may change; a checkpoint must not). The file is the
 config dataclass tree written field by field (enums as their values, tuples as lists) under a
 `model_type` tag; reading it back is strict: an unknown or a missing field is an error naming the file
-and the field's path, and every value goes through the dataclass's own validation.
+and the field's path, and every value goes through the dataclass's own validation. The reading is
+`occvla.config_validation.parse_config` (pydantic), the same as a training YAML's.
 """
 
 from __future__ import annotations
@@ -12,11 +13,10 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
-import types
-import typing
 from pathlib import Path
 from typing import Any
 
+from occvla.config_validation import parse_config
 from occvla.models.config import OccVLAConfig
 from occvla.models.vqvae_config import VQVAEConfig
 
@@ -45,58 +45,12 @@ def config_to_dict(config: OccVLAConfig | VQVAEConfig) -> dict[str, Any]:
     return {_TYPE_KEY: tag, **_plain(config)}
 
 
-def _convert(value: Any, hint: Any, where: str) -> Any:
-    """`value` from JSON as the Python value of type `hint` (dataclass, enum, tuple, Optional, scalar)."""
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        options = typing.get_args(hint)
-        if value is None and type(None) in options:
-            return None
-        (inner,) = [o for o in options if o is not type(None)]  # the configs use only `X | None`
-        return _convert(value, inner, where)
-    if dataclasses.is_dataclass(hint):
-        return _build(hint, value, where)
-    if isinstance(hint, type) and issubclass(hint, enum.Enum):
-        try:
-            return hint(value)
-        except ValueError:
-            allowed = ", ".join(repr(m.value) for m in hint)
-            raise ModelConfigError(f"{where}: {value!r} is not one of {allowed}") from None
-    if origin is tuple:
-        if not isinstance(value, list):
-            raise ModelConfigError(f"{where}: expected a list, got {value!r}")
-        args = typing.get_args(hint)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
-        if len(args) != len(value):
-            raise ModelConfigError(f"{where}: expected {len(args)} values, got {value!r}")
-        return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
-    return value  # scalars: the dataclass's own __post_init__ checks type and range
-
-
-def _build(cls: type, data: Any, where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ModelConfigError(f"{where}: expected a mapping of {cls.__name__} fields, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(data) - set(names))
-    missing = [n for n in names if n not in data]
-    if unknown or missing:
-        parts = ([f"unknown field(s) {unknown}"] if unknown else []) + ([f"missing field(s) {missing}"] if missing else [])
-        raise ModelConfigError(f"{where}: {cls.__name__} has " + "; ".join(parts))
-    values = {n: _convert(data[n], hints[n], f"{where}.{n}") for n in names}
-    try:
-        return cls(**values)
-    except (TypeError, ValueError) as exc:
-        raise ModelConfigError(f"{where}: {exc}") from None
-
-
 def config_from_dict(data: dict[str, Any], where: str) -> OccVLAConfig | VQVAEConfig:
     if not isinstance(data, dict) or data.get(_TYPE_KEY) not in _MODEL_TYPES:
         found = data.get(_TYPE_KEY) if isinstance(data, dict) else data
         raise ModelConfigError(f"{where}: {_TYPE_KEY} must be one of {', '.join(_MODEL_TYPES)}, got {found!r}")
     fields = {k: v for k, v in data.items() if k != _TYPE_KEY}
-    return _build(_MODEL_TYPES[data[_TYPE_KEY]], fields, where)
+    return parse_config(_MODEL_TYPES[data[_TYPE_KEY]], fields, where, ModelConfigError, every_field=True)
 
 
 def config_to_json(config: OccVLAConfig | VQVAEConfig) -> str:

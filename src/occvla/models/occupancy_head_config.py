@@ -10,6 +10,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+from occvla.config_validation import non_negative_number, positive_int, require_enum
 from occvla.constants import NUM_OCC_CLASSES
 from occvla.models.vqvae_config import VQVAEConfig
 
@@ -44,27 +45,24 @@ class OccupancyHeadConfig:
     class_weights: tuple[float, ...] | None = None  # per-class CE weights, None = uniform
 
     def __post_init__(self) -> None:
+        owner = "OccupancyHeadConfig"
         for name in ("hidden_size", "patch_size", "latent_dim", "num_classes"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"OccupancyHeadConfig.{name} must be a positive int, got {value!r}")
-        if len(self.query_grid) != 2 or not all(isinstance(n, int) and n > 0 for n in self.query_grid):
+            positive_int(owner, name, getattr(self, name))
+        if len(self.query_grid) != 2:
             raise ValueError(
                 f"OccupancyHeadConfig.query_grid must be two positive ints (qx, qy), got {self.query_grid!r}"
             )
-        if not isinstance(self.loss_mask, OccLossMask):
-            raise ValueError(
-                f"OccupancyHeadConfig.loss_mask must be an OccLossMask "
-                f"({', '.join(m.value for m in OccLossMask)}), got {self.loss_mask!r}"
-            )
+        for i, n in enumerate(self.query_grid):
+            positive_int(owner, f"query_grid[{i}]", n)
+        require_enum(owner, "loss_mask", self.loss_mask, OccLossMask)
         if self.class_weights is not None:
-            if len(self.class_weights) != self.num_classes or not all(
-                isinstance(w, (int, float)) and w >= 0 for w in self.class_weights
-            ):
+            if len(self.class_weights) != self.num_classes:
                 raise ValueError(
                     f"OccupancyHeadConfig.class_weights must be None or {self.num_classes} non-negative "
                     f"numbers, got {self.class_weights!r}"
                 )
+            for i, w in enumerate(self.class_weights):
+                non_negative_number(owner, f"class_weights[{i}]", w)
 
     @property
     def num_queries(self) -> int:

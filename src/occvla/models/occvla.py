@@ -7,7 +7,8 @@ C occupancy classes, X/Y/Z the model's occupancy grid.
 The text path is the stock Hugging Face forward (`PaliGemmaForConditionalGeneration`), untouched: the
 occupancy stream reads the image K/V from that forward's cache afterwards, so text logits are bit
 for bit those of stock PaliGemma with the same weights, whether the stream runs or not, and skipping
-it at inference costs nothing. The only verbs are `compute_loss` and `predict`.
+it at inference costs nothing. The only verbs are `compute_loss(observation, targets, stage)` and
+`predict(observation)`: inference takes the inputs alone (`occvla.data.batch.Observation`), never a label.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from torch.nn import functional as F
 from transformers import PaliGemmaForConditionalGeneration
 from transformers.cache_utils import Cache
 
-from occvla.data.batch import DrivingBatch
+from occvla.data.batch import Observation, Targets
 from occvla.data.meta_action import MetaAction, parse_meta_action
 from occvla.models.adapters import ResidualAdapters, inject_lora
 from occvla.models.backbone import build_backbone, count_parameters, load_backbone
@@ -120,9 +121,9 @@ class OccVLA(nn.Module):
 
     # ---- the text forward and the stream on its cache -------------------------------------------
 
-    def _pixel_values(self, batch: DrivingBatch) -> torch.Tensor:
+    def _pixel_values(self, observation: Observation) -> torch.Tensor:
         dtype = self.backbone.model.vision_tower.dtype
-        return batch.images_BVCHW.flatten(0, 1).to(dtype)  # (B*V, 3, H, W): V images per sample
+        return observation.images_BVCHW.flatten(0, 1).to(dtype)  # (B*V, 3, H, W): V images per sample
 
     def text_forward(
         self,
@@ -165,24 +166,24 @@ class OccVLA(nn.Module):
             result.occ_logits_BCXYZ = self.occ_head(result.query_hidden_BQD)
         return result
 
-    def joint_forward(self, batch: DrivingBatch, with_occupancy: bool) -> JointOutput:
-        """The training layout (right-padded prompt + target)."""
+    def joint_forward(self, observation: Observation, targets: Targets, with_occupancy: bool) -> JointOutput:
+        """The training layout (right-padded prompt + target, the targets' text) on the observation's images."""
         return self.text_forward(
-            batch.input_ids_BL,
-            batch.attention_mask_BL,
-            batch.token_type_ids_BL,
-            self._pixel_values(batch),
-            labels_BL=batch.labels_BL,
+            targets.input_ids_BL,
+            targets.attention_mask_BL,
+            targets.token_type_ids_BL,
+            self._pixel_values(observation),
+            labels_BL=targets.labels_BL,
             with_occupancy=with_occupancy,
         )
 
-    def prefill(self, batch: DrivingBatch, with_occupancy: bool = False) -> JointOutput:
+    def prefill(self, observation: Observation, with_occupancy: bool = False) -> JointOutput:
         """The generation layout (left-padded prompt), computed as generate's prefill computes it."""
         return self.text_forward(
-            batch.prompt_ids_BP,
-            batch.prompt_mask_BP,
-            torch.zeros_like(batch.prompt_ids_BP),  # the whole prompt is the bidirectional prefix
-            self._pixel_values(batch),
+            observation.prompt_ids_BP,
+            observation.prompt_mask_BP,
+            torch.zeros_like(observation.prompt_ids_BP),  # the whole prompt is the bidirectional prefix
+            self._pixel_values(observation),
             with_occupancy=with_occupancy,
         )
 
@@ -210,48 +211,49 @@ class OccVLA(nn.Module):
 
     # ---- the two verbs --------------------------------------------------------------------------
 
-    def forward(self, batch: DrivingBatch, stage: Stage) -> LossOutput:
+    def forward(self, observation: Observation, targets: Targets, stage: Stage) -> LossOutput:
         """= compute_loss, so DDP/FSDP wrappers that need a forward() call see the training step."""
-        return self.compute_loss(batch, stage)
+        return self.compute_loss(observation, targets, stage)
 
-    def compute_loss(self, batch: DrivingBatch, stage: Stage) -> LossOutput:
+    def compute_loss(self, observation: Observation, targets: Targets, stage: Stage) -> LossOutput:
         if stage is Stage.DRIVING_FINETUNE:
-            text_loss = self.joint_forward(batch, with_occupancy=False).text_loss
+            text_loss = self.joint_forward(observation, targets, with_occupancy=False).text_loss
             return LossOutput(total=text_loss, terms={"text": text_loss.detach()})
         if stage is Stage.JOINT_OCC_LANGUAGE:
-            out = self.joint_forward(batch, with_occupancy=True)
-            occ_loss = self.occ_head.loss(out.occ_logits_BCXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
+            out = self.joint_forward(observation, targets, with_occupancy=True)
+            occ_loss = self.occ_head.loss(out.occ_logits_BCXYZ, targets.occ_labels_BXYZ, targets.occ_mask_BXYZ)
             total = out.text_loss + self.config.occ_loss_weight * occ_loss
             return LossOutput(total=total, terms={"text": out.text_loss.detach(), "occ": occ_loss.detach()})
         if stage is Stage.PLANNING_HEAD:
-            return self._planning_loss(batch)
+            return self._planning_loss(observation, targets)
         raise ValueError(f"OccVLA.compute_loss does not train {stage!r} (the VQ-VAE trains standalone)")
 
-    def _planning_loss(self, batch: DrivingBatch) -> LossOutput:
+    def _planning_loss(self, observation: Observation, targets: Targets) -> LossOutput:
         # Stage 3 trains the planning head only: the VLM side runs without a graph.
         with torch.no_grad():
             if self.config.planning_meta_source is PlanningMetaSource.PREDICTED:
-                generated = self._generate(batch, self.config.max_new_tokens)
+                generated = self._generate(observation, self.config.max_new_tokens)
                 velocity_B, direction_B, _, _ = self._parse(generated.texts)
                 velocity_B, direction_B = (
-                    velocity_B.to(batch.velocity_B2.device),
-                    direction_B.to(batch.velocity_B2.device),
+                    velocity_B.to(observation.velocity_B2.device),
+                    direction_B.to(observation.velocity_B2.device),
                 )
                 pooled_BD = generated.pooled_BD
             else:
-                out = self.prefill(batch)
-                pooled_BD = self.pooled_visual(out.final_hidden_BLD, batch.prompt_ids_BP)
-                velocity_B, direction_B = batch.meta_velocity_B, batch.meta_direction_B
-        waypoints_BT2 = self._plan(batch, velocity_B, direction_B, pooled_BD)
+                out = self.prefill(observation)
+                pooled_BD = self.pooled_visual(out.final_hidden_BLD, observation.prompt_ids_BP)
+                # Teacher forcing: the labelled meta action (or stage 3's cached prediction of it).
+                velocity_B, direction_B = targets.meta_velocity_B, targets.meta_direction_B
+        waypoints_BT2 = self._plan(observation, velocity_B, direction_B, pooled_BD)
         # Frames without a meta-action label (too little future, see PrepareConfig.min_future_steps)
         # are not planner training frames; the missing waypoints of the others are masked.
-        valid_BT = batch.future_valid_BT & batch.meta_action_valid_B[:, None]
-        loss = self.planning_head.loss(waypoints_BT2, batch.ego_future_BT2, valid_BT)
+        valid_BT = targets.future_valid_BT & targets.meta_action_valid_B[:, None]
+        loss = self.planning_head.loss(waypoints_BT2, targets.ego_future_BT2, valid_BT)
         return LossOutput(total=loss, terms={"plan": loss.detach()})
 
     def _plan(
         self,
-        batch: DrivingBatch,
+        observation: Observation,
         velocity_B: torch.Tensor,
         direction_B: torch.Tensor,
         pooled_BD: torch.Tensor,
@@ -261,28 +263,30 @@ class OccVLA(nn.Module):
         return self.planning_head(
             velocity_B,
             direction_B,
-            batch.velocity_B2.to(dtype),
+            observation.velocity_B2.to(dtype),
             pooled_BD.to(dtype),
-            batch.ego_history_BT2.to(dtype),
-            batch.history_valid_BT,
+            observation.ego_history_BT2.to(dtype),
+            observation.history_valid_BT,
         )
 
     @torch.no_grad()
     def predict(
         self,
-        batch: DrivingBatch,
+        observation: Observation,
         with_occupancy: bool = False,
         max_new_tokens: int | None = None,
     ) -> Prediction:
         """Greedy CoT -> parsed meta action -> waypoints; occupancy (class ids) only when asked, from the
         prefill's cached image K/V. Text and waypoints do not depend on `with_occupancy`."""
-        generated = self._generate(batch, max_new_tokens or self.config.max_new_tokens)
+        generated = self._generate(observation, max_new_tokens or self.config.max_new_tokens)
         velocity_B, direction_B, actions, parsed = self._parse(generated.texts)
-        device = batch.velocity_B2.device
-        waypoints_BT2 = self._plan(batch, velocity_B.to(device), direction_B.to(device), generated.pooled_BD)
+        device = observation.velocity_B2.device
+        waypoints_BT2 = self._plan(observation, velocity_B.to(device), direction_B.to(device), generated.pooled_BD)
         occupancy_BXYZ = None
         if with_occupancy:
-            hidden_BQD = self.occupancy_from_cache(generated.cache, batch.prompt_ids_BP, batch.prompt_mask_BP)
+            hidden_BQD = self.occupancy_from_cache(
+                generated.cache, observation.prompt_ids_BP, observation.prompt_mask_BP
+            )
             occupancy_BXYZ = self.occ_head(hidden_BQD).argmax(dim=1)
         return Prediction(
             texts=generated.texts,
@@ -294,7 +298,7 @@ class OccVLA(nn.Module):
 
     # ---- generation helpers ---------------------------------------------------------------------
 
-    def _generate(self, batch: DrivingBatch, max_new_tokens: int) -> _Generated:
+    def _generate(self, observation: Observation, max_new_tokens: int) -> _Generated:
         if self.tokenizer is None:
             raise ValueError(
                 "OccVLA has no tokenizer to decode generated text: call attach_tokenizer(tok) first"
@@ -304,27 +308,27 @@ class OccVLA(nn.Module):
         handle = self.language_model.norm.register_forward_hook(capture)
         try:
             out = self.backbone.generate(
-                **self.generate_inputs(batch, max_new_tokens), return_dict_in_generate=True
+                **self.generate_inputs(observation, max_new_tokens), return_dict_in_generate=True
             )
         finally:
             handle.remove()
-        new_ids_BT = out.sequences[:, batch.prompt_ids_BP.shape[1] :].tolist()
+        new_ids_BT = out.sequences[:, observation.prompt_ids_BP.shape[1] :].tolist()
         texts = []
         for row in new_ids_BT:
             if bb.eos_token_id in row:
                 row = row[: row.index(bb.eos_token_id)]
             texts.append(self.tokenizer.decode(row, skip_special_tokens=True))
-        pooled_BD = self.pooled_visual(capture.value, batch.prompt_ids_BP)
+        pooled_BD = self.pooled_visual(capture.value, observation.prompt_ids_BP)
         return _Generated(texts=texts, pooled_BD=pooled_BD, cache=out.cache)
 
-    def generate_inputs(self, batch: DrivingBatch, max_new_tokens: int) -> dict:
+    def generate_inputs(self, observation: Observation, max_new_tokens: int) -> dict:
         """The exact `generate` arguments predict() uses (the benchmark's stock baseline uses them too)."""
         bb = self.config.backbone
         return dict(
-            input_ids=batch.prompt_ids_BP,
-            attention_mask=batch.prompt_mask_BP,
-            pixel_values=self._pixel_values(batch),
-            token_type_ids=torch.zeros_like(batch.prompt_ids_BP),
+            input_ids=observation.prompt_ids_BP,
+            attention_mask=observation.prompt_mask_BP,
+            pixel_values=self._pixel_values(observation),
+            token_type_ids=torch.zeros_like(observation.prompt_ids_BP),
             max_new_tokens=max_new_tokens,
             do_sample=False,
             pad_token_id=bb.pad_token_id,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from occvla.config_validation import check_bool_fields, positive_int, positive_number
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS
 
 
@@ -29,6 +30,7 @@ class PlanningHeadConfig:
     constant_velocity_prior: bool = True
 
     def __post_init__(self) -> None:
+        owner = "PlanningHeadConfig"
         for name in (
             "visual_dim",
             "hidden_dim",
@@ -38,13 +40,7 @@ class PlanningHeadConfig:
             "velocity_embed_dim",
             "direction_embed_dim",
         ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"PlanningHeadConfig.{name} must be a positive int, got {value!r}")
-        for name in ("use_ego_history", "constant_velocity_prior"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"PlanningHeadConfig.{name} must be True or False, got {getattr(self, name)!r}")
+            positive_int(owner, name, getattr(self, name))
+        check_bool_fields(self)  # use_ego_history, constant_velocity_prior
         for name in ("position_scale_m", "velocity_scale_mps"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or value <= 0:
-                raise ValueError(f"PlanningHeadConfig.{name} must be a positive number, got {value!r}")
+            positive_number(owner, name, getattr(self, name))

@@ -1,11 +1,11 @@
 """The three model sizes: `tiny` (CPU tests, demo), `small` (CPU benchmark), `paligemma2-3b-224` (paper).
 
-Plain functions; `PRESETS` maps the CLI's names to them.
+Plain functions; `ModelPreset` names them (the only spelling of a preset's name) and `preset` builds one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import enum
 
 from occvla.models.config import BackboneConfig, OccVLAConfig
 from occvla.models.occupancy_head_config import OccupancyHeadConfig
@@ -104,14 +104,27 @@ def paligemma2_3b_224() -> OccVLAConfig:
     )
 
 
-PRESETS: dict[str, Callable[[], OccVLAConfig]] = {
-    "tiny": tiny,
-    "small": small,
-    "paligemma2-3b-224": paligemma2_3b_224,
-}
+class ModelPreset(enum.StrEnum):
+    """The presets by name. A StrEnum: `--config tiny`, a YAML's `model_preset: tiny` and a saved
+    trainer.json's "tiny" compare equal to (and format as) their member."""
+
+    TINY = "tiny"
+    SMALL = "small"
+    PALIGEMMA2_3B_224 = "paligemma2-3b-224"
+
+    @classmethod
+    def parse(cls, name: str) -> ModelPreset:
+        try:
+            return cls(name)
+        except ValueError:
+            raise ValueError(f"unknown model preset {name!r}; allowed: {', '.join(cls)}") from None
 
 
-def preset(name: str) -> OccVLAConfig:
-    if name not in PRESETS:
-        raise ValueError(f"unknown model preset {name!r}; allowed: {', '.join(PRESETS)}")
-    return PRESETS[name]()
+def preset(name: ModelPreset | str) -> OccVLAConfig:
+    """The model config of a preset (a member, or its name as the CLI spells it)."""
+    member = ModelPreset.parse(name)
+    if member is ModelPreset.TINY:
+        return tiny()
+    if member is ModelPreset.SMALL:
+        return small()
+    return paligemma2_3b_224()

@@ -1,4 +1,4 @@
-"""Random DrivingBatches of the right shapes and text layout, for model tests and benchmarks (the data
+"""Random DrivingBatches (an Observation + its Targets) of the right shapes and text layout, for model tests and benchmarks (the data
 layer builds the real ones). Layout as `occvla.data.tokenizer` writes it:
 
   training   (right-padded): [<image> x N][<bos> prompt][target <eos>][<pad> ...]
@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS
-from occvla.data.batch import DrivingBatch
+from occvla.data.batch import DrivingBatch, Observation, Targets
 from occvla.data.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.models.config import OccVLAConfig
 
@@ -62,27 +62,41 @@ def random_driving_batch(
         prompt_mask[i, p_len - len(prefix) :] = 1
 
     x, y, z = config.grid_xyz
+    # Drawn in this order (the generator's stream): tests and benchmarks rely on the same values per seed.
     occ_labels = torch.randint(0, config.occ_head.num_classes, (batch_size, x, y, z), generator=gen)
-    return DrivingBatch(
-        images_BVCHW=torch.rand(batch_size, bb.num_views, 3, bb.image_size, bb.image_size, generator=gen) * 2
-        - 1,
-        occ_labels_BXYZ=occ_labels,
-        occ_mask_BXYZ=torch.rand(batch_size, x, y, z, generator=gen) < 0.7,
-        ego_history_BT2=torch.randn(batch_size, HISTORY_STEPS, 2, generator=gen) * 3,
+    images = torch.rand(batch_size, bb.num_views, 3, bb.image_size, bb.image_size, generator=gen) * 2 - 1
+    occ_mask = torch.rand(batch_size, x, y, z, generator=gen) < 0.7
+    ego_history = torch.randn(batch_size, HISTORY_STEPS, 2, generator=gen) * 3
+    ego_future = torch.randn(batch_size, FUTURE_STEPS, 2, generator=gen) * 5
+    velocity = torch.randn(batch_size, 2, generator=gen) * 4
+    acceleration = torch.randn(batch_size, 2, generator=gen)
+    meta_velocity = torch.randint(0, NUM_VELOCITY_ACTIONS, (batch_size,), generator=gen)
+    meta_direction = torch.randint(0, NUM_DIRECTION_ACTIONS, (batch_size,), generator=gen)
+    observation = Observation(
+        images_BVCHW=images,
+        prompt_ids_BP=prompt_ids,
+        prompt_mask_BP=prompt_mask,
+        ego_history_BT2=ego_history,
         history_valid_BT=torch.ones(batch_size, HISTORY_STEPS, dtype=torch.bool),
-        ego_future_BT2=torch.randn(batch_size, FUTURE_STEPS, 2, generator=gen) * 5,
+        velocity_B2=velocity,
+        acceleration_B2=acceleration,
+    )
+    targets = Targets(
+        occ_labels_BXYZ=occ_labels,
+        occ_mask_BXYZ=occ_mask,
+        ego_future_BT2=ego_future,
         future_valid_BT=torch.ones(batch_size, FUTURE_STEPS, dtype=torch.bool),
-        velocity_B2=torch.randn(batch_size, 2, generator=gen) * 4,
-        acceleration_B2=torch.randn(batch_size, 2, generator=gen),
-        meta_velocity_B=torch.randint(0, NUM_VELOCITY_ACTIONS, (batch_size,), generator=gen),
-        meta_direction_B=torch.randint(0, NUM_DIRECTION_ACTIONS, (batch_size,), generator=gen),
+        meta_velocity_B=meta_velocity,
+        meta_direction_B=meta_direction,
         meta_action_valid_B=torch.ones(batch_size, dtype=torch.bool),
         input_ids_BL=input_ids,
         attention_mask_BL=attention,
         token_type_ids_BL=token_types,
         labels_BL=labels,
-        prompt_ids_BP=prompt_ids,
-        prompt_mask_BP=prompt_mask,
+    )
+    return DrivingBatch(
+        observation=observation,
+        targets=targets,
         sample_tokens=[f"random-{seed}-{i}" for i in range(batch_size)],
         prompt_texts=["" for _ in range(batch_size)],
         target_texts=["" for _ in range(batch_size)],

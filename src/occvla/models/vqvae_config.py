@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from occvla.config_validation import non_negative_number, positive_int
 from occvla.constants import NUM_OCC_CLASSES, OCC_GRID_SHAPE
 
 # The tiny grid is the Occ3D range at 0.8 m (every axis pooled by 2): 100 x 100 x 8.
@@ -32,11 +33,7 @@ class VQVAEConfig:
     vq_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        def positive_int(name: str) -> None:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"VQVAEConfig.{name} must be a positive int, got {value!r}")
-
+        owner = "VQVAEConfig"
         for name in (
             "num_classes",
             "class_embed_dim",
@@ -46,15 +43,19 @@ class VQVAEConfig:
             "latent_dim",
             "codebook_size",
         ):
-            positive_int(name)
-        if len(self.grid_xyz) != 3 or not all(isinstance(n, int) and n > 0 for n in self.grid_xyz):
+            positive_int(owner, name, getattr(self, name))
+        if len(self.grid_xyz) != 3:
             raise ValueError(
                 f"VQVAEConfig.grid_xyz must be three positive ints (X, Y, Z), got {self.grid_xyz!r}"
             )
-        if len(self.channel_mults) < 1 or not all(isinstance(m, int) and m > 0 for m in self.channel_mults):
+        for i, n in enumerate(self.grid_xyz):
+            positive_int(owner, f"grid_xyz[{i}]", n)
+        if len(self.channel_mults) < 1:
             raise ValueError(
                 f"VQVAEConfig.channel_mults must be a non-empty tuple of positive ints, got {self.channel_mults!r}"
             )
+        for i, m in enumerate(self.channel_mults):
+            positive_int(owner, f"channel_mults[{i}]", m)
         factor = self.downsample_factor
         x, y, _ = self.grid_xyz
         if x % factor or y % factor:
@@ -69,9 +70,7 @@ class VQVAEConfig:
                 f"{self.level_channels}"
             )
         for name in ("beta", "ce_weight", "lovasz_weight", "vq_weight"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or value < 0:
-                raise ValueError(f"VQVAEConfig.{name} must be a non-negative number, got {value!r}")
+            non_negative_number(owner, name, getattr(self, name))
 
     @property
     def downsample_factor(self) -> int:

@@ -22,6 +22,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from occvla.config_validation import fraction, int_at_least, int_in_range, non_negative_int, positive_int
 from occvla.constants import CAMERA_NAMES, OCC_GRID_SHAPE
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps, write_marker
 from occvla.sim import capture_timeline as ct
@@ -59,22 +60,19 @@ class SynthConfig:
     overwrite: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.scenes, int) or self.scenes < 1:
-            raise ValueError(f"scenes must be an integer >= 1, got {self.scenes!r}")
-        if not isinstance(self.frames_per_scene, int) or self.frames_per_scene < MIN_FRAMES_PER_SCENE:
-            raise ValueError(f"frames_per_scene must be an integer >= {MIN_FRAMES_PER_SCENE}, got {self.frames_per_scene!r}")
+        owner = "SynthConfig"
+        positive_int(owner, "scenes", self.scenes)
+        int_at_least(owner, "frames_per_scene", self.frames_per_scene, MIN_FRAMES_PER_SCENE)
         sides = (self.image_size,) if isinstance(self.image_size, int) else self.image_size
-        if not (isinstance(sides, tuple) and len(sides) in (1, 2)
-                and all(isinstance(v, int) and not isinstance(v, bool) and MIN_IMAGE_SIZE <= v <= MAX_IMAGE_SIZE
-                        for v in sides)):
-            raise ValueError(f"image_size must be an integer or a (width, height) pair of integers in "
-                             f"[{MIN_IMAGE_SIZE}, {MAX_IMAGE_SIZE}], got {self.image_size!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
-        if not isinstance(self.workers, int) or self.workers < 1:
-            raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
-        if not (isinstance(self.val_fraction, (int, float)) and 0.0 <= self.val_fraction < 1.0):
-            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if not (isinstance(sides, tuple) and len(sides) in (1, 2)):
+            raise ValueError(f"{owner}.image_size must be an int or a (width, height) pair of ints, "
+                             f"got {self.image_size!r}")
+        for i, side in enumerate(sides):
+            name = "image_size" if isinstance(self.image_size, int) else f"image_size[{i}]"
+            int_in_range(owner, name, side, MIN_IMAGE_SIZE, MAX_IMAGE_SIZE)
+        non_negative_int(owner, "seed", self.seed)
+        positive_int(owner, "workers", self.workers)
+        fraction(owner, "val_fraction", self.val_fraction)
 
     @property
     def image_wh(self) -> tuple[int, int]:

@@ -8,7 +8,8 @@
   overrides      the run's occ_loss_weight / use_ego_history (the paper's ablation switches)
 
 A tokenizer is accepted by fixed-vocabulary weights when it is no longer than the embedding and its
-pad / bos / eos / <image> ids are the model's; otherwise the error names both sides.
+pad / bos / eos / <image> ids are the model's; otherwise the error names both sides. The architecture a
+checkpoint holds is read by the checkpoint format's `checkpoint_model_config` (re-exported here).
 """
 
 from __future__ import annotations
@@ -18,35 +19,18 @@ from pathlib import Path
 
 from transformers import PaliGemmaConfig
 
+from occvla.models.checkpoint import checkpoint_model_config, resolve_checkpoint
 from occvla.models.config import BackboneConfig, OccVLAConfig
-from occvla.models.config_io import MODEL_CONFIG_FILE, ModelConfigError, read_model_config, read_occvla_config
+from occvla.models.config_io import read_model_config, read_occvla_config
 from occvla.models.presets import preset
 from occvla.models.vqvae_config import VQVAEConfig
-from occvla.train import checkpoint as ckpt
 from occvla.train.config import TrainConfig
-
-
-def checkpoint_model_config(checkpoint: Path) -> OccVLAConfig:
-    """The OccVLA architecture a (resolved) checkpoint directory holds, from its config.json."""
-    path = Path(checkpoint) / MODEL_CONFIG_FILE
-    if not path.is_file():
-        raise ModelConfigError(
-            f"{path} is missing: checkpoint {checkpoint} was written before checkpoints recorded their model "
-            "config, so its architecture is unknown (retrain it; occvla never guesses it from a preset name)"
-        )
-    config = read_model_config(path)
-    if isinstance(config, VQVAEConfig):
-        raise ModelConfigError(
-            f"checkpoint {checkpoint}: this is a VQ-VAE run, not an OccVLA checkpoint ({path} holds a scene "
-            "VQ-VAE); give the run of an OccVLA stage (1, 2 or 3); a VQ-VAE run is what vqvae_from takes"
-        )
-    return config
 
 
 def architecture_of(config: TrainConfig) -> OccVLAConfig:
     """The run's architecture before the vocabulary is settled and the run's overrides applied."""
     if config.init_from is not None:
-        return checkpoint_model_config(ckpt.resolve_checkpoint(Path(config.init_from)))
+        return checkpoint_model_config(resolve_checkpoint(Path(config.init_from)))
     if config.model_config is not None:
         return read_occvla_config(Path(config.model_config))
     return preset(config.model_preset)

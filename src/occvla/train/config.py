@@ -8,18 +8,38 @@ plus the two model switches the paper ablates (Tables 4 and 5), which a run may 
 input). `ModelOverrides.apply(model_config)` is the one place they reach a model config: on the
 training side via `TrainConfig.model_overrides`, on the evaluation side via
 `ModelOverrides.from_train_dict` on a checkpoint's trainer.json.
+
+A YAML file and its `--set` overrides become a TrainConfig through `occvla.config_validation.parse_config`
+(pydantic, strict: an unknown or ill-typed field is refused by its dotted path); the values are checked by
+each dataclass's `__post_init__`, so a config built in Python meets the same rules.
 """
 
 from __future__ import annotations
 
 import enum
-import math
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import yaml
+from pydantic import PlainValidator
 
+from occvla.config_validation import (
+    Float,
+    NamedPairs,
+    Number,
+    OptionalPath,
+    check_bool_fields,
+    enum_member,
+    finite_number,
+    non_negative_int,
+    optional_path,
+    parse_config,
+    positive_int,
+    require_enum,
+)
+from occvla.data.dataset import OccMaskMode, TextTask
+from occvla.models.presets import ModelPreset
 from occvla.models.stage import Stage
 
 if TYPE_CHECKING:
@@ -38,74 +58,62 @@ class MetaActionSource(enum.Enum):
     GROUND_TRUTH = "ground_truth"  # the labeller's meta action from the prepared split
 
 
-MODEL_PRESETS: tuple[str, ...] = ("tiny", "small", "paligemma2-3b-224")
-# occvla.data.dataset.TextTask values; the omni_* ones need a split prepared with --omnidrive.
-TEXT_TASKS: tuple[str, ...] = ("cot", "qa", "description", "omni_desc", "omni_vqa", "omni_conv")
+# The preset names, for callers that still check a name against a tuple (experiments/ablation*.py):
+# derived from the enum, so ModelPreset stays the only spelling.
+MODEL_PRESETS: tuple[ModelPreset, ...] = tuple(ModelPreset)
 
 
-def _positive_int(owner: str, name: str, value: Any) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-        raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+def _stage(value: Any) -> Stage:
+    """A YAML's `stage: 2` (an int), `'2'`, `vqvae` or a Stage."""
+    if isinstance(value, Stage):
+        return value
+    try:
+        return Stage.parse(str(value))
+    except ValueError:
+        raise ValueError(f"must be one of {', '.join(repr(s.value) for s in Stage)}, got {value!r}") from None
 
 
-def _non_negative_int(owner: str, name: str, value: Any) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise ValueError(f"{owner}.{name} must be a non-negative int, got {value!r}")
+StageField = Annotated[Stage, PlainValidator(_stage)]
 
 
-def _finite_number(owner: str, name: str, value: Any, low: float, high: float) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or not low <= value <= high:
-        raise ValueError(f"{owner}.{name} must be a number in [{low}, {high}], got {value!r}")
-
-
-def _optional_path(owner: str, name: str, value: Any) -> None:
-    if value is not None and not (isinstance(value, str) and value):
-        raise ValueError(f"{owner}.{name} must be a path (a non-empty string) or null, got {value!r}")
-
-
-def _check_bool_fields(config: Any) -> None:
-    """Every field annotated `bool` holds true or false: YAML's `maybe` or `1` is refused by name, never
-    taken for its truthiness."""
-    for f in fields(config):
-        value = getattr(config, f.name)
-        if f.type == "bool" and not isinstance(value, bool):
-            raise ValueError(f"{type(config).__name__}.{f.name} must be true or false, got {value!r}")
+def _set(config: Any, name: str, value: Any) -> None:
+    """Normalise a field of a frozen config in __post_init__ (e.g. an enum given by its value)."""
+    object.__setattr__(config, name, value)
 
 
 @dataclass(frozen=True)
 class OptimConfig:
     """AdamW with linear warm-up then cosine decay to `min_lr_ratio * lr`."""
 
-    lr: float = 1e-4
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.9, 0.999)
-    eps: float = 1e-8
-    grad_clip_norm: float = 1.0  # 0 disables clipping
+    lr: Number = 1e-4
+    weight_decay: Number = 0.01
+    betas: tuple[Float, Float] = (0.9, 0.999)
+    eps: Number = 1e-8
+    grad_clip_norm: Number = 1.0  # 0 disables clipping
     warmup_steps: int = 10
-    min_lr_ratio: float = 0.1
+    min_lr_ratio: Number = 0.1
     # Learning-rate multipliers per parameter group, by the group names the model's trainable-
     # parameter policy returns (e.g. ("planning_head", 2.0)). Unlisted groups keep the policy's
     # own scale (the VQ-VAE decoder's 0 in stage 2 is the policy's, not a config choice).
-    group_lr_scale: tuple[tuple[str, float], ...] = ()
+    group_lr_scale: Annotated[tuple[tuple[str, Float], ...], NamedPairs] = ()
 
     def __post_init__(self) -> None:
         owner = "OptimConfig"
-        _check_bool_fields(self)
-        _finite_number(owner, "lr", self.lr, 0.0, 1.0)
-        _finite_number(owner, "weight_decay", self.weight_decay, 0.0, 10.0)
+        check_bool_fields(self)
+        finite_number(owner, "lr", self.lr, 0.0, 1.0)
+        finite_number(owner, "weight_decay", self.weight_decay, 0.0, 10.0)
         if len(self.betas) != 2:
             raise ValueError(f"{owner}.betas must be two numbers, got {self.betas!r}")
         for b in self.betas:
-            _finite_number(owner, "betas", b, 0.0, 1.0 - 1e-12)
-        _finite_number(owner, "eps", self.eps, 1e-20, 1.0)
-        _finite_number(owner, "grad_clip_norm", self.grad_clip_norm, 0.0, 1e6)
-        _non_negative_int(owner, "warmup_steps", self.warmup_steps)
-        _finite_number(owner, "min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
+            finite_number(owner, "betas", b, 0.0, 1.0 - 1e-12)
+        finite_number(owner, "eps", self.eps, 1e-20, 1.0)
+        finite_number(owner, "grad_clip_norm", self.grad_clip_norm, 0.0, 1e6)
+        non_negative_int(owner, "warmup_steps", self.warmup_steps)
+        finite_number(owner, "min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         for entry in self.group_lr_scale:
             if len(entry) != 2 or not isinstance(entry[0], str):
                 raise ValueError(f"{owner}.group_lr_scale entries must be (group name, scale), got {entry!r}")
-            _finite_number(owner, f"group_lr_scale[{entry[0]}]", entry[1], 0.0, 1e3)
+            finite_number(owner, f"group_lr_scale[{entry[0]}]", entry[1], 0.0, 1e3)
 
     def lr_scale_for(self, group: str, default: float) -> float:
         for name, scale in self.group_lr_scale:
@@ -124,10 +132,8 @@ class ParallelConfig:
     find_unused_parameters: bool = False
 
     def __post_init__(self) -> None:
-        _check_bool_fields(self)
-        if not isinstance(self.strategy, ParallelStrategy):
-            allowed = ", ".join(s.value for s in ParallelStrategy)
-            raise ValueError(f"ParallelConfig.strategy must be one of {allowed}, got {self.strategy!r}")
+        check_bool_fields(self)
+        require_enum("ParallelConfig", "strategy", self.strategy, ParallelStrategy)
 
 
 # The largest lambda accepted: L_occ is O(1) per voxel; beyond this the text loss would not matter.
@@ -138,13 +144,13 @@ MAX_OCC_LOSS_WEIGHT = 1e3
 class ModelOverrides:
     """The per-run model switches of the paper's ablations; None keeps the preset's value."""
 
-    occ_loss_weight: float | None = None  # lambda in L = L_text + lambda * L_occ
+    occ_loss_weight: Number | None = None  # lambda in L = L_text + lambda * L_occ
     use_ego_history: bool | None = None  # the planning head reads the 2 s ego history
 
     def __post_init__(self) -> None:
         owner = "TrainConfig"  # the fields are TrainConfig's (and trainer.json's config)
         if self.occ_loss_weight is not None:
-            _finite_number(owner, "occ_loss_weight", self.occ_loss_weight, 0.0, MAX_OCC_LOSS_WEIGHT)
+            finite_number(owner, "occ_loss_weight", self.occ_loss_weight, 0.0, MAX_OCC_LOSS_WEIGHT)
         if self.use_ego_history is not None and not isinstance(self.use_ego_history, bool):
             raise ValueError(f"{owner}.use_ego_history must be true, false or null, got {self.use_ego_history!r}")
 
@@ -169,8 +175,8 @@ class ModelOverrides:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    stage: Stage
-    model_preset: str = "tiny"
+    stage: StageField
+    model_preset: ModelPreset = ModelPreset.TINY  # a name ("tiny") is taken for its member
     global_batch_size: int = 8  # samples per optimizer step, whatever the process count
     micro_batch_size: int = 2  # samples per forward on one process
     max_steps: int = 100
@@ -183,63 +189,59 @@ class TrainConfig:
     checkpoint_every: int = 50
     keep_last: int = 3
     num_workers: int = 0  # DataLoader worker processes
-    occ_mask: str = "camera"  # which Occ3D mask the occupancy loss sees: camera | lidar | none
+    occ_mask: OccMaskMode = OccMaskMode.CAMERA  # which Occ3D mask the occupancy loss sees (or its value)
     # The architecture, when not the preset's: a model config JSON (any checkpoint's config.json, or a
     # file in that form, e.g. a preset with other widths). A run with init_from takes its source's own
     # config.json instead, so this and init_from are exclusive.
-    model_config: str | None = None
+    model_config: OptionalPath = None
     # Weights to start from: a checkpoint directory (or a run directory: its newest checkpoint).
-    backbone_dir: str | None = None  # a local Hugging Face PaliGemma2 directory (stage 1's start)
-    init_from: str | None = None  # the previous OccVLA stage (stages 2 and 3)
-    vqvae_from: str | None = None  # the trained scene VQ-VAE, whose decoder the occupancy head uses
+    backbone_dir: OptionalPath = None  # a local Hugging Face PaliGemma2 directory (stage 1's start)
+    init_from: OptionalPath = None  # the previous OccVLA stage (stages 2 and 3)
+    vqvae_from: OptionalPath = None  # the trained scene VQ-VAE, whose decoder the occupancy head uses
     meta_action_source: MetaActionSource = MetaActionSource.PREDICTED  # stage 3 only
     plan_cache_batch_size: int = 4  # frames per predict() call when filling the stage-3 cache
-    # Text items per frame (cot, qa, description, omni_desc, omni_vqa, omni_conv); empty = the stage's
-    # default (occvla_task.py).
-    text_tasks: tuple[str, ...] = ()
+    # Text items per frame (TextTask members, or their values); empty = the stage's default (occvla_task.py).
+    text_tasks: tuple[TextTask, ...] = ()
     # Training mixture: (task, times each of its items is listed per epoch), e.g. (("cot", 8),) to see a
     # frame's one chain of thought as often as its 8 questions together. Validation lists each item once.
-    text_task_repeats: tuple[tuple[str, int], ...] = ()
+    text_task_repeats: Annotated[tuple[tuple[TextTask, int], ...], NamedPairs] = ()
     max_text_length: int | None = None  # tokens incl. image tokens; None = the backbone's positions
     # Model overrides (None = the preset's value); see ModelOverrides. Part of the model, so a run
     # initialised from another must agree on use_ego_history unless it trains a fresh planning head.
-    occ_loss_weight: float | None = None
+    occ_loss_weight: Number | None = None
     use_ego_history: bool | None = None
 
     def __post_init__(self) -> None:
         owner = "TrainConfig"
-        _check_bool_fields(self)
-        if not isinstance(self.stage, Stage):
-            raise ValueError(f"{owner}.stage must be a Stage, got {self.stage!r}")
+        check_bool_fields(self)
+        require_enum(owner, "stage", self.stage, Stage)
         for name in ("model_config", "backbone_dir", "init_from", "vqvae_from"):
-            _optional_path(owner, name, getattr(self, name))
-        if self.model_preset not in MODEL_PRESETS:
-            raise ValueError(f"{owner}.model_preset must be one of {', '.join(MODEL_PRESETS)}, got {self.model_preset!r}")
+            optional_path(owner, name, getattr(self, name))
+        _set(self, "model_preset", enum_member(owner, "model_preset", self.model_preset, ModelPreset))
         for name in ("global_batch_size", "micro_batch_size", "max_steps", "log_every",
                      "checkpoint_every", "keep_last", "plan_cache_batch_size"):
-            _positive_int(owner, name, getattr(self, name))
+            positive_int(owner, name, getattr(self, name))
         for name in ("seed", "val_every", "val_batches", "num_workers"):
-            _non_negative_int(owner, name, getattr(self, name))
+            non_negative_int(owner, name, getattr(self, name))
         if self.global_batch_size % self.micro_batch_size:
             raise ValueError(
                 f"{owner}.global_batch_size ({self.global_batch_size}) must be a multiple of "
                 f"micro_batch_size ({self.micro_batch_size})"
             )
-        if self.occ_mask not in ("camera", "lidar", "none"):
-            raise ValueError(f"{owner}.occ_mask must be one of camera, lidar, none, got {self.occ_mask!r}")
-        for task in self.text_tasks:
-            if task not in TEXT_TASKS:
-                raise ValueError(f"{owner}.text_tasks entries must be among {', '.join(TEXT_TASKS)}, got {task!r}")
-        for entry in self.text_task_repeats:
-            if len(entry) != 2 or entry[0] not in TEXT_TASKS:
-                raise ValueError(f"{owner}.text_task_repeats entries must be (one of {', '.join(TEXT_TASKS)}, "
-                                 f"times), got {entry!r}")
-            _positive_int(owner, f"text_task_repeats[{entry[0]}]", entry[1])
+        _set(self, "occ_mask", enum_member(owner, "occ_mask", self.occ_mask, OccMaskMode))
+        _set(self, "text_tasks", tuple(enum_member(owner, f"text_tasks[{i}]", task, TextTask)
+                                       for i, task in enumerate(self.text_tasks)))
+        repeats = []
+        for i, entry in enumerate(self.text_task_repeats):
+            if len(entry) != 2:
+                raise ValueError(f"{owner}.text_task_repeats[{i}] must be (task, times), got {entry!r}")
+            task = enum_member(owner, f"text_task_repeats[{i}][0]", entry[0], TextTask)
+            positive_int(owner, f"text_task_repeats[{task.value}]", entry[1])
+            repeats.append((task, entry[1]))
+        _set(self, "text_task_repeats", tuple(repeats))
         if self.max_text_length is not None:
-            _positive_int(owner, "max_text_length", self.max_text_length)
-        if not isinstance(self.meta_action_source, MetaActionSource):
-            allowed = ", ".join(s.value for s in MetaActionSource)
-            raise ValueError(f"{owner}.meta_action_source must be one of {allowed}, got {self.meta_action_source!r}")
+            positive_int(owner, "max_text_length", self.max_text_length)
+        require_enum(owner, "meta_action_source", self.meta_action_source, MetaActionSource)
         ModelOverrides(self.occ_loss_weight, self.use_ego_history)  # validates both
         if self.model_config is not None and self.init_from is not None:
             raise ValueError(f"{owner}.model_config and init_from are exclusive: a run initialised from "
@@ -261,14 +263,7 @@ class TrainConfig:
 
 
 # --- YAML / dict round trip --------------------------------------------------------------------
-# Enums are written as their values, tuples as lists; reading converts back by the field's type.
-
-_ENUM_FIELDS: dict[str, type[enum.Enum]] = {
-    "stage": Stage,
-    "strategy": ParallelStrategy,
-    "meta_action_source": MetaActionSource,
-}
-_NESTED: dict[str, type] = {"optim": OptimConfig, "parallel": ParallelConfig}
+# Enums are written as their values, tuples as lists; reading is `parse_config` (pydantic) by the field types.
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
@@ -285,57 +280,9 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return plain(asdict(config))
 
 
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a mapping for {cls.__name__}, got {type(data).__name__}")
-    field_types = {f.name: f.type for f in fields(cls)}
-    known = set(field_types)
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown {cls.__name__} field(s) {unknown}; allowed: {sorted(known)}")
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        if name in _NESTED:
-            value = _build(_NESTED[name], value, f"{where}.{name}")
-        elif name in _ENUM_FIELDS:
-            enum_cls = _ENUM_FIELDS[name]
-            if enum_cls is Stage:
-                value = Stage.parse(str(value))
-            else:
-                try:
-                    value = enum_cls(value)
-                except ValueError:
-                    allowed = ", ".join(str(e.value) for e in enum_cls)
-                    raise ValueError(f"{where}.{name}: {value!r} is not one of {allowed}") from None
-        elif name == "betas":
-            value = tuple(float(v) for v in value)
-        elif field_types[name] in ("float", "float | None") and isinstance(value, str):
-            # PyYAML reads "1e-3" (no dot) as a string; a float field takes it as the number it is.
-            try:
-                value = float(value)
-            except ValueError:
-                raise ValueError(f"{where}.{name}: {value!r} is not a number") from None
-        elif name == "text_tasks":
-            value = tuple(str(v) for v in value)
-        elif name == "group_lr_scale":
-            value = tuple((k, float(v)) for k, v in _named_pairs(value, f"{where}.{name}"))
-        elif name == "text_task_repeats":
-            value = _named_pairs(value, f"{where}.{name}")
-        kwargs[name] = value
-    return cls(**kwargs)
-
-
-def _named_pairs(value: Any, where: str) -> tuple[tuple[str, Any], ...]:
-    """A `{name: value}` mapping or a list of [name, value] pairs (how YAML writes the tuples back)."""
-    items = value.items() if isinstance(value, dict) else value
-    if not isinstance(items, (list, tuple, type({}.items()))) or not all(
-            isinstance(item, (list, tuple)) and len(item) == 2 for item in items):
-        raise ValueError(f"{where}: expected a mapping {{name: value}} or a list of [name, value] pairs, got {value!r}")
-    return tuple((str(k), v) for k, v in items)
-
-
 def config_from_dict(data: dict[str, Any], where: str = "config") -> TrainConfig:
-    return _build(TrainConfig, data, where)
+    """A TrainConfig from its dict form (a YAML file with its `--set` overrides, a run's config.json)."""
+    return parse_config(TrainConfig, data, where)
 
 
 def read_yaml_mapping(path: Path) -> dict[str, Any]:

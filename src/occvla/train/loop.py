@@ -14,7 +14,6 @@ import json
 import math
 import os
 import random
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,9 +28,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from occvla.models.config_io import config_to_dict as config_to_dict_of_model
 from occvla.models.config_io import config_to_json
-from occvla.output_dir import OutputBusyError, output_lock, remove_stale_temps_within
+from occvla.models.policy import training_policy_files
 from occvla.train import checkpoint as ckpt
 from occvla.train.config import ParallelStrategy, TrainConfig, config_to_dict
 from occvla.train.data_source import check_resume_data, record_data
@@ -39,23 +37,24 @@ from occvla.train.distributed import (
     DistInfo,
     all_reduce_mean,
     apply_activation_checkpoint,
-    comm_device,
     gathered_for_inference,
     init_distributed,
     teardown_distributed,
     wrap_for_training,
 )
 from occvla.train.metrics_log import MetricsLogger
+from occvla.train.resume import (
+    check_resume_compatible,
+    check_same_architecture,
+    find_resume_point,
+    sole_writer,
+)
 from occvla.train.sampler import GlobalBatchSampler
 from occvla.train.schedule import PEAK_LR_KEY, WarmupCosineSchedule
 from occvla.train.task import LossModule, StageTask
 from occvla.train.validation import run_validation
 
 RESOLVED_CONFIG_FILE = "config.json"
-TRAIN_COMMAND = "train"  # the name in the run directory's lock (occvla/output_dir.py)
-# Config fields a resumed run must share with the checkpoint, or its numbers mean nothing.
-# occ_loss_weight and use_ego_history change what the model is (the ablation switches).
-_RESUME_MUST_MATCH = ("stage", "model_preset", "global_batch_size", "seed", "occ_loss_weight", "use_ego_history")
 # Per-rank RNG streams are offset so that processes draw different random numbers.
 _RANK_SEED_STRIDE = 7919
 _FRAMES_NAMED = 16  # sample tokens quoted in a non-finite-loss error (a global batch may hold thousands)
@@ -164,73 +163,9 @@ def _grad_sync(module: nn.Module, enabled: bool):
         yield
 
 
-def _check_resume_compatible(saved: dict, config: TrainConfig, where: Path) -> None:
-    current = config_to_dict(config)
-    for key in _RESUME_MUST_MATCH:
-        if saved.get(key) != current[key]:
-            raise ckpt.CheckpointError(
-                f"checkpoint {where} was written with {key}={saved.get(key)!r}, this run has {current[key]!r}"
-            )
-
-
-def _check_same_architecture(checkpoint: Path, model_config) -> None:
-    """The run being resumed must rebuild the architecture its checkpoint holds (its config.json)."""
-    path = checkpoint / ckpt.MODEL_CONFIG_FILE
-    if not path.is_file():
-        return  # written before checkpoints held their config; the weights still load strictly
-    saved, current = json.loads(path.read_text()), config_to_dict_of_model(model_config)
-    differing = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
-    if differing:
-        raise ckpt.CheckpointError(f"{path}: this run builds another model than the checkpoint holds "
-                                   f"(differing: {', '.join(differing)})")
-
-
 def _named(frames: list[str]) -> str:
     shown = ", ".join(frames[:_FRAMES_NAMED])
     return shown if len(frames) <= _FRAMES_NAMED else f"{shown}, ... ({len(frames)} in all)"
-
-
-def _find_resume_point(run_dir: Path, resume: str | None) -> Path | None:
-    root = run_dir / ckpt.CHECKPOINTS_DIR
-    if resume is None:
-        if ckpt.list_checkpoints(root):
-            raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints; pass --resume to continue it")
-        return None
-    if resume == "latest":
-        return ckpt.resolve_checkpoint(root) if ckpt.list_checkpoints(root) else None
-    return ckpt.resolve_checkpoint(Path(resume))
-
-
-@contextlib.contextmanager
-def _sole_writer(run_dir: Path, info: DistInfo):
-    """Hold the run directory's lock (occvla/output_dir.py) for the whole run. Only rank 0 takes it: the
-    other ranks write into the directory under rank 0's lead (their RNG files in its checkpoints), and
-    each learns whether rank 0 got it, so a refused run stops on every rank at once."""
-    with contextlib.ExitStack() as held:
-        refusal = None
-        if info.is_main:
-            try:
-                held.enter_context(output_lock(run_dir, TRAIN_COMMAND))
-            except OutputBusyError as exc:
-                refusal = exc
-            else:
-                _remove_dead_writers_temps(run_dir)
-        if info.world_size > 1:
-            refused = torch.tensor([refusal is not None], dtype=torch.int32, device=comm_device())
-            torch.distributed.broadcast(refused, src=0)
-            if refused.item() and refusal is None:
-                refusal = OutputBusyError(f"{run_dir}: another writer holds it (rank 0's message names its PID)")
-        if refusal is not None:
-            raise refusal
-        yield
-
-
-def _remove_dead_writers_temps(run_dir: Path) -> None:
-    remove_stale_temps_within(run_dir)  # e.g. .tokenizer.tmp-<pid>
-    # A save killed midway leaves checkpoints/.tmp-step_N (checkpoint.py's name, no PID in it); with the
-    # lock held no live writer of this run can own one.
-    for tmp in sorted((run_dir / ckpt.CHECKPOINTS_DIR).glob(".tmp-*")):
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def train(
@@ -248,7 +183,7 @@ def train(
     info = init_distributed()
     failed = True
     try:
-        with _sole_writer(Path(run_dir), info):
+        with sole_writer(Path(run_dir), info):
             result = _train(config, build_task, Path(run_dir), resume, info, on_step_end, progress, time_phases, data)
         failed = False
         return result
@@ -262,7 +197,7 @@ def train(
 
 
 def _train(config, build_task, run_dir, resume, info, on_step_end, progress, time_phases, data) -> TrainResult:
-    resume_from = _find_resume_point(run_dir, resume)
+    resume_from = find_resume_point(run_dir, resume)
     if resume_from is not None and data is not None:
         check_resume_data(run_dir, data)
     _seed_everything(config.seed)  # identical initial weights on every rank
@@ -286,9 +221,9 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
     accum = config.accumulation_steps(info.world_size)
     start_step = 0
     if resume_from is not None:
-        _check_same_architecture(resume_from, task.model_config)
+        check_same_architecture(resume_from, task.model_config)
         state = ckpt.load_training_state(resume_from, model, optimizer)
-        _check_resume_compatible(state.config, config, resume_from)
+        check_resume_compatible(state.config, config, resume_from)
         start_step = state.step
         if state.world_size != info.world_size:
             _seed_everything(config.seed + _RANK_SEED_STRIDE * (info.rank + 1) + start_step)
@@ -325,6 +260,8 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
     logger = MetricsLogger(run_dir, enabled=info.is_main, start_step=start_step)
     bar = tqdm(total=config.max_steps, initial=start_step, disable=not (progress and info.is_main),
                desc=f"stage {task.name}", dynamic_ncols=True)
+    # What a report needs (stage, lambda, occupancy in its history, lineage), fixed before the first save.
+    policy_files = training_policy_files(config.stage.value, task.model_config, config.init_from)
     result = TrainResult(run_dir=run_dir, final_step=start_step, last_checkpoint=resume_from)
     times = result.times
     sync = torch.cuda.synchronize if (on_cuda and time_phases) else (lambda: None)
@@ -413,7 +350,7 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
                 )
                 result.last_checkpoint = ckpt.save_checkpoint(
                     run_dir / ckpt.CHECKPOINTS_DIR, model, optimizer, state, config.keep_last,
-                    model_config_json=config_to_json(task.model_config),
+                    model_config_json=config_to_json(task.model_config), extra_files=policy_files,
                 )
             if on_step_end is not None:
                 on_step_end(done, scalars)

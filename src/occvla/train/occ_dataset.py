@@ -15,12 +15,12 @@ from pathlib import Path
 import torch
 from torch.utils.data import Dataset
 
+from occvla.config_validation import require_enum
+from occvla.data.dataset import OccMaskMode
 from occvla.data.errors import DataFormatError
 from occvla.data.occ3d import LABEL_FILENAME, load_occ3d_label, load_scene_split
 from occvla.data.occ_pool import pool_mask, pool_semantics
 from occvla.data.records import read_index, read_record
-
-MASK_MODES = ("camera", "lidar", "none")
 
 
 @dataclass(frozen=True)
@@ -81,9 +81,9 @@ def frames_in_prepared_split(split_dir: Path) -> list[OccupancyFrame]:
 
 
 class OccupancyDataset(Dataset):
-    def __init__(self, frames: list[OccupancyFrame], grid_xyz: tuple[int, int, int], mask_mode: str = "camera"):
-        if mask_mode not in MASK_MODES:
-            raise ValueError(f"mask_mode must be one of {', '.join(MASK_MODES)}, got {mask_mode!r}")
+    def __init__(self, frames: list[OccupancyFrame], grid_xyz: tuple[int, int, int],
+                 mask_mode: OccMaskMode = OccMaskMode.CAMERA):
+        require_enum("OccupancyDataset", "mask_mode", mask_mode, OccMaskMode)
         self.frames = list(frames)
         self.grid_xyz = tuple(grid_xyz)
         self.mask_mode = mask_mode
@@ -98,10 +98,10 @@ class OccupancyDataset(Dataset):
         frame = self.frames[index]
         label = load_occ3d_label(frame.label_path)
         labels_XYZ = torch.from_numpy(pool_semantics(label.semantics_XYZ, self.grid_xyz).astype("int64"))
-        if self.mask_mode == "none":
+        if self.mask_mode is OccMaskMode.NONE:
             mask_XYZ = torch.ones(self.grid_xyz, dtype=torch.bool)
         else:
-            full = label.mask_camera_XYZ if self.mask_mode == "camera" else label.mask_lidar_XYZ
+            full = label.mask_camera_XYZ if self.mask_mode is OccMaskMode.CAMERA else label.mask_lidar_XYZ
             mask_XYZ = torch.from_numpy(pool_mask(full, self.grid_xyz).copy())
         return labels_XYZ, mask_XYZ, frame.sample_token
 

@@ -136,20 +136,21 @@ class PredictionMetrics:
         self.planning = PlanningL2Metric() if stage is Stage.PLANNING_HEAD else None
 
     def update(self, batch: DrivingBatch, model: nn.Module) -> None:
-        prediction = model.predict(batch, with_occupancy=self.occupancy is not None)
-        cot = torch.tensor([t == TextTask.COT.value for t in batch.tasks], device=batch.meta_velocity_B.device)
+        prediction = model.predict(batch.observation, with_occupancy=self.occupancy is not None)
+        targets = batch.targets
+        cot = torch.tensor([t == TextTask.COT.value for t in batch.tasks], device=targets.meta_velocity_B.device)
         if bool(cot.any()):
             rows = cot.nonzero()[:, 0].tolist()
             self.meta.update_from_actions(
                 [prediction.meta_actions[r] for r in rows],
-                batch.meta_velocity_B[cot],
-                batch.meta_direction_B[cot],
+                targets.meta_velocity_B[cot],
+                targets.meta_direction_B[cot],
                 [prediction.meta_action_parsed[r] for r in rows],
             )
         if self.occupancy is not None:
-            self.occupancy.update(prediction.occupancy_BXYZ, batch.occ_labels_BXYZ, batch.occ_mask_BXYZ)
+            self.occupancy.update(prediction.occupancy_BXYZ, targets.occ_labels_BXYZ, targets.occ_mask_BXYZ)
         if self.planning is not None:
-            self.planning.update(prediction.waypoints_BT2, batch.ego_future_BT2, batch.future_valid_BT)
+            self.planning.update(prediction.waypoints_BT2, targets.ego_future_BT2, targets.future_valid_BT)
 
     def compute(self) -> dict[str, float]:
         out = dict(to_scalars(self.meta.compute()))
@@ -216,7 +217,7 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
         name=stage.value,
         model=model,
         model_config=saved_config,
-        loss_fn=lambda m, batch: m.compute_loss(batch, stage),
+        loss_fn=lambda m, batch: m.compute_loss(batch.observation, batch.targets, stage),
         train_dataset=train_set,
         val_dataset=val_set,
         collate=train_set.collate_fn,

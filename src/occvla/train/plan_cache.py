@@ -70,7 +70,7 @@ class PlanCache:
         for start in range(0, len(mine), batch_size):
             chunk = mine[start : start + batch_size]
             batch: DrivingBatch = collate([dataset[i] for i in chunk]).to(device)
-            prediction = model.predict(batch)
+            prediction = model.predict(batch.observation)
             for i, action, parsed in zip(chunk, prediction.meta_actions, prediction.meta_action_parsed, strict=True):
                 rows.append([i, int(action.velocity), int(action.direction), int(parsed)])
         rows_N4 = torch.tensor(rows, dtype=torch.long).reshape(-1, _FIELDS)
@@ -106,17 +106,19 @@ class PlanCache:
         return sum(a.parsed for a in self.entries.values()) / max(len(self.entries), 1)
 
     def apply(self, batch: DrivingBatch) -> DrivingBatch:
-        """The batch with its meta-action ids replaced by the cached predictions."""
+        """The batch with its target meta-action ids replaced by the cached predictions (the planner
+        is taught from what the VLM says, not from the label; the observation is unchanged)."""
         missing = [t for t in batch.sample_tokens if t not in self.entries]
         if missing:
             raise DataFormatError(f"plan cache has no prediction for frame(s) {missing[:3]}")
-        device = batch.meta_velocity_B.device
+        device = batch.targets.meta_velocity_B.device
         actions = [self.entries[t] for t in batch.sample_tokens]
-        return replace(
-            batch,
+        targets = replace(
+            batch.targets,
             meta_velocity_B=torch.tensor([a.velocity for a in actions], dtype=torch.long, device=device),
             meta_direction_B=torch.tensor([a.direction for a in actions], dtype=torch.long, device=device),
         )
+        return replace(batch, targets=targets)
 
 
 def load_or_build(

@@ -12,7 +12,6 @@ checkpoint, a frame that cannot be loaded, a non-finite loss).
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import sys
 from pathlib import Path
@@ -37,15 +36,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from occvla.train.checkpoint import CheckpointError
-    from occvla.train.loop import DataError, NonFiniteLossError, train
-    from occvla.train.stages import build_task, resolve_config
+    from occvla.train.loop import DataError, NonFiniteLossError
+    from occvla.train.run_stage import train_stage
+    from occvla.train.stages import resolve_config
 
     try:
         stage = Stage.parse(args.stage) if args.stage is not None else None
         config = resolve_config(args.config, stage, args.overrides)
-        builder = functools.partial(build_task, data=args.data)
-        result = train(config, builder, args.out, resume=args.resume, progress=not args.no_progress,
-                       data=args.data)
+        result = train_stage(config, args.data, args.out, resume=args.resume, progress=not args.no_progress,
+                             record_data=True)
     except (CheckpointError, DataError, NonFiniteLossError, ValueError, FileNotFoundError) as exc:
         print(f"occvla train: error: {exc}", file=sys.stderr)
         return 1

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
-from occvla.demo_baselines import BaselineL2, constant_velocity_BT2, render_baselines_table, stand_still_BT2
+from occvla.eval.baselines import BaselineL2, constant_velocity_BT2, render_baselines_table, stand_still_BT2
 from occvla.eval.metrics.planning import PlanningL2Metric
 
 

@@ -1,5 +1,5 @@
-"""Kinematic planning baselines for the demo report, scored by the same metric on the same frames as
-the model: a planner that has learned nothing useful should not look good next to them.
+"""Kinematic planning baselines for the demo and ablation reports, scored by the same metric on the
+same frames as the model: a planner that has learned nothing useful should not look good next to them.
 
 * constant velocity: keep the current velocity (ego frame) for 3 s, waypoint t = velocity x t;
 * stand still: every waypoint at the origin (the current position).
@@ -48,7 +48,8 @@ def planning_baselines(dataset: DrivingDataset, max_frames: int = 0) -> list[Bas
     for start in range(0, len(frames), _BATCH_FRAMES):
         batch = collate_driving([dataset[i] for i in frames[start : start + _BATCH_FRAMES]], dataset.pad_token_id)
         for name, plan in BASELINES:
-            metrics[name].update(plan(batch.velocity_B2), batch.ego_future_BT2, batch.future_valid_BT)
+            metrics[name].update(plan(batch.observation.velocity_B2), batch.targets.ego_future_BT2,
+                                 batch.targets.future_valid_BT)
     return [BaselineL2(name, metrics[name].compute()) for name, _ in BASELINES]
 
 

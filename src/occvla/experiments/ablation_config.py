@@ -1,0 +1,85 @@
+"""The ablation's settings (`occvla ablation`; see `ablation.py`) and its four variants. No heavy
+imports: `occvla ablation --help` reads the defaults from here. The fields stay flat: they are the
+CLI's flags, and `ablation_config.json` (a re-run reuses a folder whose file is the same) spells them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from occvla.train.config import MODEL_PRESETS
+
+
+@dataclass(frozen=True)
+class AblationConfig:
+    scenes: int = 60
+    # Every key frame is prepared; frames_per_scene - 6 of a scene have the 3 s future that planning
+    # L2 and a meta-action label need.
+    frames_per_scene: int = 16
+    image_size: int = 112  # the tiny preset's view size
+    world_seed: int = 0  # one synthetic world for every seed and variant
+    seeds: tuple[int, ...] = (0, 1, 2)  # training seeds (weights init and data order)
+    model_preset: str = "tiny"
+    vqvae_steps: int = 40
+    stage1_steps: int = 300
+    stage2_steps: int = 100
+    stage3_steps: int = 100
+    # Peak learning rates of the text stages (0: the named stage config's) and the CoT repeats of
+    # stages 1-2: the demo's recipe for the random-initialised presets, spelled out so a run can vary it.
+    stage1_lr: float = 1e-3
+    stage2_lr: float = 1e-3
+    cot_repeats: int = 8
+    global_batch_size: int = 4
+    micro_batch_size: int = 2
+    occ_loss_weight: float = 1.0  # lambda of the "with occupancy" variants (the paper's)
+    eval_max_frames: int = 0  # 0: the whole val split
+    eval_max_questions: int = 64
+    workers: int = 1  # synth processes (the output does not depend on it)
+
+    def __post_init__(self) -> None:
+        owner = "AblationConfig"
+        for name in ("scenes", "frames_per_scene", "image_size", "vqvae_steps", "stage1_steps", "stage2_steps",
+                     "stage3_steps", "global_batch_size", "micro_batch_size", "workers", "cot_repeats"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+        for name in ("stage1_lr", "stage2_lr"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
+                raise ValueError(f"{owner}.{name} must be a number in [0, 1) (0: the stage's default), got {value!r}")
+        for name in ("world_seed", "eval_max_frames", "eval_max_questions"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"{owner}.{name} must be a non-negative int, got {value!r}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
+                not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in self.seeds):
+            raise ValueError(f"{owner}.seeds must be distinct non-negative ints (at least one), got {self.seeds!r}")
+        if self.model_preset not in MODEL_PRESETS:
+            raise ValueError(f"{owner}.model_preset must be one of {', '.join(MODEL_PRESETS)}, got {self.model_preset!r}")
+        if not isinstance(self.occ_loss_weight, (int, float)) or not 0 < self.occ_loss_weight < float("inf"):
+            raise ValueError(f"{owner}.occ_loss_weight must be a positive finite number (the 'on' lambda), "
+                             f"got {self.occ_loss_weight!r}")
+        if self.global_batch_size % self.micro_batch_size:
+            raise ValueError(f"{owner}.global_batch_size ({self.global_batch_size}) must be a multiple of "
+                             f"micro_batch_size ({self.micro_batch_size})")
+
+
+@dataclass(frozen=True)
+class Variant:
+    occupancy: bool  # stage 2 with lambda > 0
+    ego_history: bool  # the planning head reads the ego history
+
+    @property
+    def key(self) -> str:
+        return f"{'occ' if self.occupancy else 'no_occ'}_{'hist' if self.ego_history else 'no_hist'}"
+
+    @property
+    def stage2_run(self) -> str:
+        return f"stage2_{'occ' if self.occupancy else 'no_occ'}"
+
+    @property
+    def stage3_run(self) -> str:
+        return f"stage3_{self.key}"
+
+
+# The paper's full model first, then what each switch removes.
+VARIANTS: tuple[Variant, ...] = (Variant(True, True), Variant(True, False), Variant(False, True), Variant(False, False))

@@ -1,0 +1,156 @@
+"""`occvla demo --out RUN`: the whole pipeline on the embedded synthetic default, in one process.
+
+    synth -> prepare (train + val) -> VQ-VAE -> stage 1 -> stage 2 -> stage 3 -> eval -> report.md
+
+Each phase is one step of `pipeline.py` and prints one progress line when it starts and one when it
+ends. The run directory records the resolved demo config first (`demo_config.json`), each training
+stage its own resolved config, and `report.md` last: a run without `report.md` did not finish.
+
+    RUN/demo_config.json   the resolved DemoConfig
+    RUN/world/             the synthetic nuScenes / Occ3D / NuScenes-QA source
+    RUN/prepared/{train,val}/
+    RUN/vqvae/ RUN/stage1/ RUN/stage2/ RUN/stage3/   training runs (checkpoints, logs, config.json)
+    RUN/eval/              metrics.json, predictions.jsonl, report.md, pictures/
+    RUN/report.md          phase timings, training summary, the evaluation's tables and pictures
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+from occvla.experiments import pipeline
+from occvla.experiments.demo_config import STAGE_DIRS, DemoConfig
+from occvla.experiments.demo_report import (
+    DEMO_CONFIG_FILE,
+    REPORT_FILE,
+    DemoState,
+    PhaseRecord,
+    render_demo_report,
+)
+from occvla.models.stage import Stage
+from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
+from occvla.train.run_stage import train_stage
+
+COMMAND = "demo"  # the name in the output folder's marker and lock (occvla/output_dir.py)
+_EVAL_SHOWN = (("L2 avg ST-P3 (m)", "l2_mean_upto_avg_m"), ("L2 avg UniAD (m)", "l2_at_avg_m"),
+               ("meta overall (%)", "meta_overall_acc_pct"), ("Occ3D mIoU (%)", "occ_miou_pct"),
+               ("QA acc (%)", "qa_acc_pct"))
+
+
+class PhaseError(RuntimeError):
+    """A phase failed; the message names the phase, the cause and where the partial run is."""
+
+
+# ---- phases ---------------------------------------------------------------------------------------
+
+def phase_synth(state: DemoState) -> str:
+    return pipeline.world_counts(pipeline.synth_world(state.out / pipeline.WORLD_DIR, state.config.world))
+
+
+def phase_prepare(state: DemoState) -> str:
+    return pipeline.prepare_world(state.out / pipeline.WORLD_DIR, state.out / pipeline.PREPARED_DIR)
+
+
+def _train_stage(state: DemoState, stage_key: str, data: Path, **fields) -> str:
+    c = state.config
+    config = pipeline.stage_config(c.model_preset, Stage.parse(stage_key), c.budget(stage_key), c.batch,
+                                   c.world.seed, **fields)
+    result = train_stage(config, data, state.out / STAGE_DIRS[stage_key], progress=False)
+    state.stage_results[stage_key] = result
+    val = pipeline.validation_summary(result.validation)
+    loss_text = pipeline.loss_change(result) or "no steps"
+    return f"{result.final_step} steps, {loss_text}" + (f"; validation: {val}" if val else "")
+
+
+def _run(state: DemoState, stage_key: str) -> Path:
+    return state.out / STAGE_DIRS[stage_key]
+
+
+def phase_vqvae(state: DemoState) -> str:
+    return _train_stage(state, "vqvae", state.out / pipeline.WORLD_DIR / "occ3d")
+
+
+def phase_stage1(state: DemoState) -> str:
+    return _train_stage(state, "1", state.out / pipeline.PREPARED_DIR,
+                        **pipeline.cot_mixture(state.config.cot_repeats))
+
+
+def phase_stage2(state: DemoState) -> str:
+    return _train_stage(state, "2", state.out / pipeline.PREPARED_DIR,
+                        **pipeline.cot_mixture(state.config.cot_repeats),
+                        **pipeline.lineage(_run(state, "1"), vqvae_from=_run(state, "vqvae")))
+
+
+def phase_stage3(state: DemoState) -> str:
+    return _train_stage(state, "3", state.out / pipeline.PREPARED_DIR, **pipeline.lineage(_run(state, "2")))
+
+
+def phase_eval(state: DemoState) -> str:
+    c = state.config
+    val = state.out / pipeline.PREPARED_DIR / "val"
+    state.trained = pipeline.load_for_eval(_run(state, "3"), val)
+    state.eval_results = pipeline.evaluate_trained(state.trained, val, state.out / pipeline.EVAL_DIR, c.eval,
+                                                   title="Evaluation on the val split")
+    state.baselines = pipeline.eval_frame_baselines(val, state.trained.model.config, state.trained.tokenizer,
+                                                    c.eval.max_frames)
+    return pipeline.scalar_line(state.eval_results, _EVAL_SHOWN)
+
+
+def phase_report(state: DemoState) -> str:
+    path = state.out / REPORT_FILE
+    pipeline.write_atomic(path, render_demo_report(state))
+    return str(path)
+
+
+PHASES: tuple[tuple[str, Callable[[DemoState], str]], ...] = (
+    ("synth", phase_synth),
+    ("prepare", phase_prepare),
+    ("vqvae", phase_vqvae),
+    ("stage 1", phase_stage1),
+    ("stage 2", phase_stage2),
+    ("stage 3", phase_stage3),
+    ("eval", phase_eval),
+    ("report", phase_report),
+)
+
+
+# ---- driver -------------------------------------------------------------------------------------------
+
+def run_demo(out: Path, config: DemoConfig, overwrite: bool = False, echo: Callable[[str], None] = print) -> DemoState:
+    """The whole pipeline into `out`, one writer at a time; `overwrite` replaces only an earlier demo's folder."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with output_lock(out, COMMAND):
+        remove_stale_temps_within(out)
+        if out.exists() and any(out.iterdir()):
+            if not overwrite:
+                raise FileExistsError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
+            check_replaceable(out, COMMAND)
+            shutil.rmtree(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_marker(out, COMMAND)
+        return _run_phases(out, config, echo)
+
+
+def _run_phases(out: Path, config: DemoConfig, echo: Callable[[str], None]) -> DemoState:
+    pipeline.write_json_atomic(out / DEMO_CONFIG_FILE, asdict(config))
+    state = DemoState(out=out, config=config)
+    t_all, c_all = time.perf_counter(), time.process_time()
+    for number, (name, phase) in enumerate(PHASES, start=1):
+        echo(f"[{number}/{len(PHASES)}] {name} ...")
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            summary = phase(state)
+        except Exception as exc:
+            raise PhaseError(f"phase {name} failed ({type(exc).__name__}: {exc}); the unfinished run is in {out} "
+                             f"(no {REPORT_FILE})") from exc
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+        state.phases.append(PhaseRecord(name, seconds, cpu, summary))
+        echo(f"[{number}/{len(PHASES)}] {name} done in {seconds:.1f} s (CPU {cpu:.1f} s): {summary}")
+    echo(f"demo finished in {time.perf_counter() - t_all:.1f} s (CPU {time.process_time() - c_all:.1f} s); "
+         f"report: {out / REPORT_FILE}")
+    return state

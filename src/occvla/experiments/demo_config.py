@@ -1,0 +1,69 @@
+"""The demo's settings (`occvla demo`), grouped: the world, one budget per stage, the batch, the
+evaluation. No heavy imports: `occvla demo --help` reads the defaults from here."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig, check_int
+
+# Stage keys in the order the demo trains them, and each one's run folder under OUT/.
+STAGE_KEYS = ("vqvae", "1", "2", "3")
+STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Defaults sized to finish in < 10 minutes on a 2-core CPU. Steps and learning rates are per stage:
+    the tiny preset is random-initialised, so the text stages get more than the paper's rate for
+    fine-tuning a pretrained VLM (1e-4), and step costs differ several-fold. Measured on a quiet 2-core
+    machine with these defaults (8 scenes: 36 train / 12 val frames; 20/200/40/40 steps; the text base
+    trained, CoT listed 8 times): 188 s in all, wall s/step VQ-VAE 0.7, stage 1 0.5, stage 2 0.8, stage 3
+    0.1; text loss 6.31 -> 0.93 and every generated CoT ends in a parsable meta action (before the
+    text base trained and the CoT was repeated, none did: each began with the commonest QA answer).
+    Planning L2 (UniAD) 1/2/3 s 0.38/1.11/2.18 m vs constant velocity 0.25/0.79/2.04 m on the 12 val
+    frames (the head overfits 36 frames); meta-action both-right 33 %, QA 25 %, Occ3D mIoU 1.9 %.
+
+    One seed, `world.seed`, draws the world and every stage's weights and data order."""
+
+    world: WorldConfig = field(default_factory=WorldConfig)
+    steps_per_stage: int = 0  # 0: each stage's budget below; N > 0: every stage trains N steps
+    # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages: VQ-VAE and stage 3 1e-3).
+    vqvae: StageBudget = field(default_factory=lambda: StageBudget(steps=20))
+    # Text from scratch (the paper's fine-tuning 1e-4 barely moved it; 3e-3 ended higher).
+    stage1: StageBudget = field(default_factory=lambda: StageBudget(steps=200, lr=1e-3))
+    stage2: StageBudget = field(default_factory=lambda: StageBudget(steps=40, lr=1e-3))
+    # An MLP on cached features: cheap, and the planning numbers need it.
+    stage3: StageBudget = field(default_factory=lambda: StageBudget(steps=40))
+    # Stages 1 and 2 list each frame's one CoT this many times beside its 8 questions: at 1 the tiny
+    # model learned the answers but started every CoT with the commonest answer ("no").
+    cot_repeats: int = 8
+    model_preset: str = "tiny"
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    eval: EvalSettings = field(default_factory=EvalSettings)
+
+    def __post_init__(self) -> None:
+        owner = "DemoConfig"
+        self.world.check(f"{owner}.world")
+        for key in STAGE_KEYS:
+            self._budget(key).check(f"{owner}.{STAGE_DIRS[key]}")
+        self.batch.check(f"{owner}.batch")
+        self.eval.check(f"{owner}.eval")
+        check_int(owner, "steps_per_stage", self.steps_per_stage, positive=False)
+        check_int(owner, "cot_repeats", self.cot_repeats, positive=True)
+
+    def _budget(self, stage_key: str) -> StageBudget:
+        return {"vqvae": self.vqvae, "1": self.stage1, "2": self.stage2, "3": self.stage3}[stage_key]
+
+    def budget(self, stage_key: str) -> StageBudget:
+        """A stage's ("vqvae", "1", "2", "3") steps (steps_per_stage when set) and peak learning rate."""
+        own = self._budget(stage_key)
+        return StageBudget(steps=self.steps(stage_key), lr=own.lr) if self.steps_per_stage else own
+
+    def steps(self, stage_key: str) -> int:
+        """Optimizer steps of a stage ("vqvae", "1", "2", "3")."""
+        return self.steps_per_stage or self._budget(stage_key).steps
+
+    def lr(self, stage_key: str) -> float:
+        """Peak learning rate of a stage; 0 = the named stage config's."""
+        return self._budget(stage_key).lr

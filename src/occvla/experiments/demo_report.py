@@ -1,0 +1,86 @@
+"""The demo's `report.md`: phase timings, the training summary, planning beside the kinematic
+baselines, then the evaluation's own report (`occvla.eval.report`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from occvla.eval.baselines import BaselineL2, render_baselines_table
+from occvla.eval.evaluate import EvalResults
+from occvla.eval.report import render_eval_report
+from occvla.eval.trained_model import TrainedModel
+from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
+from occvla.experiments.pipeline import EVAL_DIR, PREPARED_DIR, in_step_seconds, validation_summary
+from occvla.train.loop import TrainResult
+
+DEMO_CONFIG_FILE = "demo_config.json"
+REPORT_FILE = "report.md"
+PHASE_OF_STAGE = {"vqvae": "vqvae", "1": "stage 1", "2": "stage 2", "3": "stage 3"}
+
+
+@dataclass
+class PhaseRecord:
+    name: str
+    seconds: float  # wall clock
+    cpu_seconds: float  # this process's CPU time, all threads: the wall time one free core would need
+    summary: str
+
+
+@dataclass
+class DemoState:
+    out: Path
+    config: DemoConfig
+    phases: list[PhaseRecord] = field(default_factory=list)
+    stage_results: dict[str, TrainResult] = field(default_factory=dict)  # by stage key
+    eval_results: EvalResults | None = None
+    trained: TrainedModel | None = None
+    baselines: list[BaselineL2] = field(default_factory=list)  # on the eval's frames
+
+
+def step_split(result: TrainResult, phase_seconds: float) -> tuple[float, float]:
+    """(mean wall seconds per optimizer step, the phase's other seconds) from the loop's step timings."""
+    steps = len(result.times.forward)
+    in_steps = in_step_seconds(result)
+    return (in_steps / steps if steps else 0.0), phase_seconds - in_steps
+
+
+def render_demo_report(state: DemoState) -> str:
+    c = state.config
+    w = c.world
+    lines = ["# OccVLA demo run", "",
+             f"Synthetic world: {w.scenes} scenes x {w.frames_per_scene} key frames, {w.image_size}-px views, "
+             f"seed {w.seed}; model preset `{c.model_preset}`; optimizer steps per stage "
+             f"{', '.join(f'{k} {c.steps(k)}' for k in STAGE_KEYS)} (global batch {c.batch.global_size}). "
+             f"Resolved config: `{DEMO_CONFIG_FILE}`.", "",
+             "## Phases", "", "Wall seconds, and CPU seconds of this process (all threads; what one free core needs).",
+             "", "| phase | wall (s) | CPU (s) | result |", "| --- | ---: | ---: | --- |"]
+    lines += [f"| {p.name} | {p.seconds:.1f} | {p.cpu_seconds:.1f} | {p.summary} |" for p in state.phases]
+    lines += [f"| total | {sum(p.seconds for p in state.phases):.1f} | "
+              f"{sum(p.cpu_seconds for p in state.phases):.1f} | |",
+              "", "## Training", "",
+              "Wall seconds per optimizer step (data + forward + backward + update), and the rest of the phase "
+              "(model build, stage-3 meta-action cache, validation, checkpoint): phase time at K steps is about "
+              "rest + K x per step.", "",
+              "| stage | run | steps | first loss | last loss | s / step | rest (s) | validation |",
+              "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    phase_seconds = {p.name: p.seconds for p in state.phases}
+    for key, result in state.stage_results.items():
+        losses = result.train_losses
+        first = f"{losses[min(losses)]:.4g}" if losses else "-"
+        last = f"{losses[max(losses)]:.4g}" if losses else "-"
+        val = validation_summary(result.validation) or "-"
+        per_step, rest = step_split(result, phase_seconds[PHASE_OF_STAGE[key]])
+        lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {per_step:.2f} | "
+                     f"{rest:.1f} | {val} |")
+    lines += ["", "A few steps per stage on a tiny random-initialised model: the numbers below show the "
+              "pipeline working end to end, not a trained driver.", ""]
+    if state.baselines:
+        lines += ["## Planning beside kinematic baselines", "",
+                  "L2 at waypoint T (UniAD convention) and the ST-P3 average, on the frames the evaluation scores: "
+                  "the model against keeping the current velocity and against standing still.", "",
+                  render_baselines_table("OccVLA", state.eval_results.planning_l2, state.baselines), ""]
+    lines.append(render_eval_report(state.eval_results, state.trained, state.out / PREPARED_DIR / "val",
+                                    "Evaluation on the val split", picture_prefix=f"{EVAL_DIR}/",
+                                    heading_level_offset=1))
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,78 @@
+"""The typed settings the experiment pipeline (`pipeline.py`) takes: the synthetic world, one stage's
+budget, the evaluation. Plain frozen dataclasses with no heavy imports, so a CLI can read their
+defaults for `--help` without loading torch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+def check_int(owner: str, name: str, value: object, *, positive: bool) -> None:
+    """`value` is an int (not a bool), > 0 when `positive`, else >= 0; the message names owner.name."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < (1 if positive else 0):
+        kind = "a positive" if positive else "a non-negative"
+        raise ValueError(f"{owner}.{name} must be {kind} int, got {value!r}")
+
+
+def check_lr(owner: str, name: str, value: object) -> None:
+    """A peak learning rate in [0, 1); 0 keeps the named stage config's."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
+        raise ValueError(f"{owner}.{name} must be a number in [0, 1) (0: the stage's default), got {value!r}")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The procedural synthetic world (`occvla synth`) the pipeline trains and evaluates on."""
+
+    scenes: int = 8
+    # Every key frame is prepared; frames_per_scene - 6 of a scene have the 3 s future that planning
+    # L2 and a meta-action label need.
+    frames_per_scene: int = 16
+    image_size: int = 112  # the tiny preset's view size
+    seed: int = 0
+    workers: int = 1  # synth processes (the output does not depend on it)
+
+    def check(self, owner: str) -> None:
+        for name in ("scenes", "frames_per_scene", "image_size", "workers"):
+            check_int(owner, name, getattr(self, name), positive=True)
+        check_int(owner, "seed", self.seed, positive=False)
+
+
+@dataclass(frozen=True)
+class StageBudget:
+    """One training stage's optimizer steps and peak learning rate (0: the named stage config's)."""
+
+    steps: int
+    lr: float = 0.0
+
+    def check(self, owner: str) -> None:
+        check_int(owner, "steps", self.steps, positive=True)
+        check_lr(owner, "lr", self.lr)
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    """Samples per optimizer step and per forward; every stage of a pipeline run uses the same."""
+
+    global_size: int = 4
+    micro_size: int = 2
+
+    def check(self, owner: str) -> None:
+        check_int(owner, "global_size", self.global_size, positive=True)
+        check_int(owner, "micro_size", self.micro_size, positive=True)
+        if self.global_size % self.micro_size:
+            raise ValueError(f"{owner}: global_batch_size ({self.global_size}) must be a multiple of "
+                             f"micro_batch_size ({self.micro_size})")
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What the evaluation of a stage-3 checkpoint scores (`occvla.eval.evaluate.EvalConfig`)."""
+
+    max_frames: int = 0  # 0: the whole val split
+    max_questions: int = 64
+    pictures: int = 2
+
+    def check(self, owner: str) -> None:
+        for name in ("max_frames", "max_questions", "pictures"):
+            check_int(owner, name, getattr(self, name), positive=False)
