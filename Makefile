@@ -1,6 +1,6 @@
 # Two set-up commands, each self-contained on a fresh clone:
 #   make demo   -> creates .venv if missing, installs, runs the main job on the embedded synthetic default
-#   make test   -> creates .venv if missing, installs with test extras, runs the whole test suite
+#   make test   -> creates .venv if missing, installs with test extras, checks the import contracts, runs the whole test suite
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -23,6 +23,7 @@ demo: $(STAMP)
 	$(BIN)/occvla demo --out runs/demo --overwrite
 
 test: $(STAMP)
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -n 2 -q
 
 lint: $(STAMP)

@@ -17,7 +17,8 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader, RandomSampler
 
-from occvla.data.dataset import DatasetConfig, DrivingDataset, TextTask
+from occvla.data.dataset import DatasetConfig, DrivingDataset
+from occvla.data.dataset_options import TextTask
 from occvla.data.records import read_index, read_record
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 

@@ -15,7 +15,7 @@ import time
 import torch
 
 from occvla.constants import FUTURE_STEPS, NUM_OCC_CLASSES, OCC_GRID_SHAPE
-from occvla.eval.metrics import CollisionMetric, OccupancyMetric
+from occvla.metrics import CollisionMetric, OccupancyMetric
 
 OCC_BATCH = 2
 OCC_REPEATS = 10

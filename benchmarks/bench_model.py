@@ -6,7 +6,7 @@
   2. occupancy decode from the prefill cache (stream + occupancy head) / the prefill it rides on.
   3. a joint (stage 2) training step / a text-only (stage 1) training step.
   4. our stream (text forward + cross-attention stream on the cache) / the dense single sequence
-     [image + text | queries] under one mask (occvla.models.joint_reference), at paper-shaped token
+     [image + text | queries] under one mask (tests/support/joint_reference.py), at paper-shaped token
      ratios (6 x 256 image tokens, 625 queries, ~200 text tokens), scaled down by each of --scales.
   5. peak memory of one training step (tiny and small), measured in a fresh process as the growth of
      the resident-set high-water mark (VmHWM, reset through /proc/self/clear_refs) over the step.
@@ -36,13 +36,17 @@ from transformers import PaliGemmaForConditionalGeneration
 
 from occvla.data.tokenizer import build_tiny_tokenizer
 from occvla.models.config import AdapterConfig, AdapterKind, OccVLAConfig
-from occvla.models.joint_reference import dense_joint_forward
 from occvla.models.occupancy_head_config import OccupancyHeadConfig
 from occvla.models.occvla import OccVLA, position_ids_from_mask
 from occvla.models.presets import preset, tiny
-from occvla.models.random_batch import random_driving_batch
 from occvla.models.stage import Stage
 from occvla.models.trainable import configure_stage
+
+# The dense reference and the random batch builder are test oracles (tests/support/, kept out of the
+# occvla package): put the repository's tests/ folder on sys.path to import them as `support.*`.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from support.joint_reference import dense_joint_forward  # noqa: E402
+from support.random_batch import random_driving_batch  # noqa: E402
 
 PAPER_VIEWS, PAPER_TOKENS_PER_VIEW, PAPER_QUERIES, PAPER_TEXT = 6, 256, 625, 200
 BATCH = 2

@@ -30,6 +30,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
+
+# The random batch builder is a test helper (tests/support/, kept out of the occvla package): put the
+# repository's tests/ folder on sys.path to import it as `support.random_batch`.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 NO_CUDA_EXIT = 2
 
@@ -65,10 +70,10 @@ def estimate() -> int:
 
 def gpu_step(steps: int, text_tokens: int) -> int:
     import torch
+    from support.random_batch import random_driving_batch
 
     from occvla.models.occvla import OccVLA
     from occvla.models.presets import paligemma2_3b_224
-    from occvla.models.random_batch import random_driving_batch
     from occvla.models.stage import Stage
     from occvla.models.trainable import configure_stage
     from occvla.train.distributed import apply_activation_checkpoint

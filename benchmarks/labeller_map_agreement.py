@@ -18,7 +18,7 @@ from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
-from occvla.data.meta_action import DirectionAction
+from occvla.core.meta_action import DirectionAction
 from occvla.data.prepare import SPLITS, PrepareConfig, PrepareSources, prepare_split
 from occvla.data.records import read_index, read_record
 from occvla.sim.synth import SynthConfig, synthesize

@@ -2,6 +2,7 @@
 source tree, with the test files that should catch it run there (prints a table; not a test).
 
     python benchmarks/planted_mutants.py [--only WORD ...] [--keyword PYTEST_K] [--no-control]
+    python benchmarks/planted_mutants.py --check   # only: is each snippet in its file once, each test file there?
 
 Five of the mutants survived the suite before issue 15 (marked "was survivor"), five were already
 caught. A mutant is caught when its tests fail (pytest -x: the first failure ends the run; the table
@@ -43,8 +44,8 @@ MUTANTS = (
     Mutant("BEV positional encoding multiplied by 0", "models/occupancy_stream.py",
            "h_QD = self.queries_QD + self.bev_pe_QD.to(", "h_QD = self.queries_QD + 0 * self.bev_pe_QD.to(",
            ("tests/models/test_stream.py",), True),
-    Mutant("checkpoint verify hashes only model.safetensors", "train/checkpoint.py",
-           'if _sha256(file) != entry["sha256"]:', 'if name == MODEL_FILE and _sha256(file) != entry["sha256"]:',
+    Mutant("checkpoint verify hashes only model.safetensors", "models/checkpoint.py",
+           'if sha256_of(file) != entry["sha256"]:', 'if name == MODEL_FILE and sha256_of(file) != entry["sha256"]:',
            ("tests/train/test_checkpoint.py",), True),
     Mutant("labeller turn threshold 45 -> 60 deg", "data/labeller.py",
            "turn_heading_deg: float = 45.0", "turn_heading_deg: float = 60.0",
@@ -55,20 +56,32 @@ MUTANTS = (
     Mutant("query RoPE removed", "models/occupancy_stream.py",
            "q_BHQd = q_BHQd * cos + rotate_half(q_BHQd) * sin", "q_BHQd = q_BHQd",
            ("tests/models/test_stream.py",), False),
-    Mutant("confusion matrix transposed", "eval/metrics/occupancy.py",
+    Mutant("confusion matrix transposed", "metrics/occupancy.py",
            "pair_ids = gt.to(torch.int32) * num_classes + pred.to(torch.int32)",
            "pair_ids = pred.to(torch.int32) * num_classes + gt.to(torch.int32)",
            ("tests/eval/test_occupancy_metrics.py", "tests/eval/test_meta_action_metrics.py"), False),
-    Mutant("ST-P3 mean over all 6 waypoints at every horizon", "eval/metrics/planning.py",
+    Mutant("ST-P3 mean over all 6 waypoints at every horizon", "metrics/planning.py",
            "return l2_T[..., :waypoint].mean(dim=-1)", "return l2_T.mean(dim=-1)",
            ("tests/eval/test_planning_metrics.py",), False),
     Mutant("labeller decelerate threshold 0.67 -> 1.0", "data/labeller.py",
            "decelerate_mps2: float = 0.67", "decelerate_mps2: float = 1.0",
            ("tests/data/test_labeller.py",), False),
-    Mutant("checkpoint verify without any SHA-256 check", "train/checkpoint.py",
-           'if _sha256(file) != entry["sha256"]:', 'if False and _sha256(file) != entry["sha256"]:',
+    Mutant("checkpoint verify without any SHA-256 check", "models/checkpoint.py",
+           'if sha256_of(file) != entry["sha256"]:', 'if False and sha256_of(file) != entry["sha256"]:',
            ("tests/train/test_checkpoint.py",), False),
 )
+
+
+def _problems(mutants: list[Mutant]) -> list[str]:
+    """What stops a mutant from applying: its snippet not in its file exactly once, or a test file gone."""
+    problems = []
+    for m in mutants:
+        path = REPO / "src" / "occvla" / m.file
+        found = path.read_text().count(m.old) if path.is_file() else 0
+        if found != 1:
+            problems.append(f"{m.name}: the snippet {m.old!r} is in src/occvla/{m.file} {found} times, not once")
+        problems += [f"{m.name}: no test file {t}" for t in m.tests if not (REPO / t).is_file()]
+    return problems
 
 
 def _copy(dest: Path) -> None:
@@ -96,11 +109,15 @@ def main() -> None:
     parser.add_argument("--only", nargs="+", help="mutants whose name contains one of these words")
     parser.add_argument("--no-control", action="store_true", help="skip the unmutated control runs")
     parser.add_argument("--keyword", "-k", help="run only the tests pytest -k selects (does that test catch it?)")
+    parser.add_argument("--check", action="store_true", help="only check that every mutant applies; run nothing")
     args = parser.parse_args()
     mutants = [m for m in MUTANTS if not args.only or any(w in m.name for w in args.only)]
-    for m in mutants:
-        if (REPO / "src" / "occvla" / m.file).read_text().count(m.old) != 1:
-            raise SystemExit(f"{m.name}: the snippet {m.old!r} is not in src/occvla/{m.file} exactly once")
+    problems = _problems(mutants)
+    if problems:
+        raise SystemExit("\n".join(problems))
+    if args.check:
+        print(f"{len(mutants)} mutants: each snippet is in its file once and every test file exists")
+        return
     rows = []
     with tempfile.TemporaryDirectory(prefix="planted-mutants-") as tmp:
         if not args.no_control:

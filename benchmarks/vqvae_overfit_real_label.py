@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from occvla.data.occ_pool import pool_mask, pool_semantics
-from occvla.eval.metrics.occupancy import OccupancyMetric
+from occvla.metrics.occupancy import OccupancyMetric
 from occvla.models.vqvae import SceneVQVAE, VQVAEConfig, codebook_perplexity
 
 SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "occ3d-sample" / "labels.npz"

@@ -61,10 +61,11 @@ def finite_number(owner: str, name: str, value: Any, low: float, high: float) ->
         raise ValueError(f"{owner}.{name} must be a number in [{low}, {high}], got {value!r}")
 
 
-def fraction(owner: str, name: str, value: Any) -> None:
-    """A number in [0, 1): a share that must leave something over (a validation split, a step offset)."""
+def fraction(owner: str, name: str, value: Any, meaning: str = "") -> None:
+    """A number in [0, 1): a share that must leave something over (a validation split, a step offset).
+    `meaning` follows the range in the message, e.g. " (0: the stage's default)"."""
     if not _finite(value) or not 0 <= value < 1:
-        raise ValueError(f"{owner}.{name} must be a number in [0, 1), got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a number in [0, 1){meaning}, got {value!r}")
 
 
 def positive_number(owner: str, name: str, value: Any) -> None:
@@ -82,13 +83,24 @@ def optional_path(owner: str, name: str, value: Any) -> None:
         raise ValueError(f"{owner}.{name} must be {_PATH}, got {value!r}")
 
 
+def require_bool(owner: str, name: str, value: Any) -> None:
+    """True or False: YAML's `maybe` or `1` is refused by name, never taken for its truthiness."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{owner}.{name} must be true or false, got {value!r}")
+
+
+def optional_bool(owner: str, name: str, value: Any) -> None:
+    """True, False or None (a switch where None keeps another config's value)."""
+    if value is not None and not isinstance(value, bool):
+        raise ValueError(f"{owner}.{name} must be true, false or null, got {value!r}")
+
+
 def check_bool_fields(config: Any) -> None:
-    """Every field annotated `bool` holds true or false: YAML's `maybe` or `1` is refused by name, never
-    taken for its truthiness."""
+    """Every field annotated `bool` holds true or false (`require_bool`); `bool | None` fields are
+    the caller's (`optional_bool`)."""
     for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        if f.type == "bool" and not isinstance(value, bool):
-            raise ValueError(f"{type(config).__name__}.{f.name} must be true or false, got {value!r}")
+        if f.type == "bool":
+            require_bool(type(config).__name__, f.name, getattr(config, f.name))
 
 
 def _allowed(enum_cls: type[enum.Enum]) -> str:

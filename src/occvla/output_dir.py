@@ -27,10 +27,12 @@ import shutil
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
+from occvla.atomic_write import write_text_atomic
+
 MARKER_FILE = ".occvla-output.json"
 MARKER_FORMAT = 1
 LOCK_SUFFIX = ".lock"
-# How the commands name their temporaries (prepare.py, evaluate.py, synth.py, ablation.py, occvla_task.py).
+# How the commands name their temporaries: occvla.atomic_write.hidden_temp (prepare, eval, synth, ablation, a run).
 _TEMP_NAME = re.compile(r"\.(?P<name>.+)\.(?P<kind>partial|old|tmp)-(?P<pid>[0-9]+)")
 
 
@@ -45,9 +47,9 @@ class OutputBusyError(OutputError):
 # --- marker and the overwrite rule ---------------------------------------------------------------
 def write_marker(folder: Path, command: str) -> None:
     """Mark `folder` as written by `occvla <command>` (content fixed, so reruns stay byte-identical)."""
-    tmp = Path(folder) / f"{MARKER_FILE}.partial"
-    tmp.write_text(json.dumps({"command": command, "format": MARKER_FORMAT}) + "\n")
-    os.replace(tmp, Path(folder) / MARKER_FILE)
+    path = Path(folder) / MARKER_FILE
+    write_text_atomic(path, json.dumps({"command": command, "format": MARKER_FORMAT}) + "\n",
+                      tmp=path.with_name(f"{MARKER_FILE}.partial"))
 
 
 def _marker_command(folder: Path) -> str | None:

@@ -4,6 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from occvla.core.meta_action import DirectionAction, MetaAction, VelocityAction, parse_meta_action
 from occvla.data.cot import (
     OBJECT_CLASSES,
     REGIONS,
@@ -18,7 +19,6 @@ from occvla.data.cot import (
     parse_cot,
     region_of,
 )
-from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction, parse_meta_action
 from occvla.data.nuscenes_source import ObjectBox
 
 actions = st.builds(MetaAction, st.sampled_from(list(VelocityAction)), st.sampled_from(list(DirectionAction)))

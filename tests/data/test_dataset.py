@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS, NUM_VIEWS
-from occvla.data.dataset import DatasetConfig, DrivingDataset, OccMaskMode, TextTask
+from occvla.data.dataset import DatasetConfig, DrivingDataset
+from occvla.data.dataset_options import OccMaskMode, TextTask
 from occvla.data.errors import DataFormatError
 from occvla.data.occ3d import load_occ3d_label
 from occvla.data.occ_pool import pool_mask, pool_semantics
@@ -111,7 +112,7 @@ def test_task_repeats_list_each_item_of_a_task_that_many_times(micro_splits, tok
     assert mixed[0].input_ids == mixed[1].input_ids == mixed[2].input_ids == plain[0].input_ids
     with pytest.raises(ValueError, match="task_repeats entries must be"):
         DatasetConfig.tiny(tasks=(TextTask.COT,), task_repeats=((TextTask.QA, 2),))
-    with pytest.raises(ValueError, match="task_repeats entries must be"):
+    with pytest.raises(ValueError, match=r"DatasetConfig\.task_repeats\[cot\] must be a positive int, got 0"):
         DatasetConfig.tiny(task_repeats=((TextTask.COT, 0),))
     with pytest.raises(ValueError, match="names a task twice"):
         DatasetConfig.tiny(task_repeats=((TextTask.COT, 2), (TextTask.COT, 3)))
@@ -152,7 +153,7 @@ def test_history_padding_and_label_flags_reach_the_batch(micro_splits, tokenizer
 def test_dataset_config_is_validated():
     with pytest.raises(ValueError, match="axis 1 size 30 must divide"):
         DatasetConfig.tiny(occ_grid_xyz=(100, 30, 8))
-    with pytest.raises(ValueError, match="occ_mask must be one of"):
+    with pytest.raises(ValueError, match=r"DatasetConfig\.occ_mask must be a OccMaskMode \('camera', 'lidar', 'none'\), got 'camera'"):
         DatasetConfig.tiny(occ_mask="camera")
     with pytest.raises(ValueError, match="tasks must be a non-empty tuple"):
         DatasetConfig.tiny(tasks=())

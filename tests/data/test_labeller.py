@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS, KEYFRAME_DT_S
+from occvla.core.meta_action import DirectionAction as D
+from occvla.core.meta_action import VelocityAction as V
 from occvla.data.labeller import (
     MIN_PAST_STEPS_FOR_PAST_ACTION,
     LabellerConfig,
@@ -18,8 +20,6 @@ from occvla.data.labeller import (
     label_past_meta_action,
     past_meta_action_or_unknown,
 )
-from occvla.data.meta_action import DirectionAction as D
-from occvla.data.meta_action import VelocityAction as V
 from occvla.sim.scenario import simulate_scene
 
 CFG = LabellerConfig()

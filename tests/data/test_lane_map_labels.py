@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from occvla.core.meta_action import DirectionAction
 from occvla.data.devkit import NuScenesMap
 from occvla.data.lane_map import MAP_EXPANSION_DIR, SOURCE_MAP, SOURCE_NO_LANE, LaneGraph
-from occvla.data.meta_action import DirectionAction
 from occvla.sim import hd_map
 from occvla.sim import nuscenes_tables as nt
 from occvla.sim.synth import SynthConfig, synthesize

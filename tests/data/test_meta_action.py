@@ -1,7 +1,7 @@
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from occvla.data.meta_action import (
+from occvla.core.meta_action import (
     FALLBACK_META_ACTION,
     DirectionAction,
     MetaAction,

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from occvla.core.nuscenes_qa_vocabulary import QAPair
 from occvla.data.errors import DataFormatError
-from occvla.data.nuscenes_qa import QAPair, load_qa, read_qa_file
+from occvla.data.nuscenes_qa import load_qa, read_qa_file
 
 
 def _record(**overrides) -> dict:

@@ -16,7 +16,8 @@ import pytest
 import torch
 
 from occvla.cli import main
-from occvla.data.dataset import DatasetConfig, DrivingDataset, TextTask
+from occvla.data.dataset import DatasetConfig, DrivingDataset
+from occvla.data.dataset_options import TextTask
 from occvla.data.errors import DataFormatError
 from occvla.data.omnidrive import DESCRIPTION_PROMPTS, KINDS, parse_file
 from occvla.data.prepare import PrepareConfig, PrepareSources, prepare_split
@@ -139,7 +140,7 @@ def test_an_unsafe_file_name_a_broken_file_or_a_missing_folder_is_refused_by_nam
 
 
 def test_the_paper_preset_stage_1_trains_on_omnidrive_and_a_split_without_it_is_refused(omni, tmp_path):
-    assert named_config("paligemma2-3b-224", Stage.DRIVING_FINETUNE).text_tasks == tuple(t.value for t in OMNI_TASKS)
+    assert named_config("paligemma2-3b-224", Stage.DRIVING_FINETUNE).text_tasks == tuple(OMNI_TASKS)
     assert named_config("tiny", Stage.DRIVING_FINETUNE).text_tasks == ()  # the tiny / demo mixture stays
     plain = tmp_path / "plain"
     prepare_split(PrepareSources.synthetic(omni["world"]), "train", plain / "train", FAST)

@@ -13,7 +13,7 @@ import sys
 
 import torch
 
-from occvla.eval.metrics import (
+from occvla.metrics import (
     QA_TEMPLATE_TYPES,
     CollisionMetric,
     MetaActionAccuracyMetric,

@@ -5,7 +5,7 @@ import torch
 
 from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
 from occvla.eval.baselines import BaselineL2, constant_velocity_BT2, render_baselines_table, stand_still_BT2
-from occvla.eval.metrics.planning import PlanningL2Metric
+from occvla.metrics.planning import PlanningL2Metric
 
 
 def test_constant_velocity_and_stand_still_hand_case():

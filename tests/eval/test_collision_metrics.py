@@ -6,9 +6,9 @@ import math
 import pytest
 import torch
 
-from occvla.eval.metrics import CollisionConfig, CollisionMetric, collate_future_agents
-from occvla.eval.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
-from occvla.eval.metrics.collision import ego_collisions
+from occvla.metrics import CollisionConfig, CollisionMetric, collate_future_agents
+from occvla.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
+from occvla.metrics.collision import ego_collisions
 
 FAR_AWAY = 1000.0
 CAR_LENGTH, CAR_WIDTH = 4.0, 1.8
@@ -125,7 +125,7 @@ def test_invalid_agents_and_incomplete_futures_are_ignored():
 
 
 def test_bad_config_and_bad_boxes_are_clear_errors():
-    with pytest.raises(ValueError, match="CollisionConfig.ego_width_m must be > 0"):
+    with pytest.raises(ValueError, match="CollisionConfig.ego_width_m must be a positive number, got 0.0"):
         CollisionConfig(ego_width_m=0.0)
     boxes, valid = _agents_at({0: (2.0, 0.0, -1.0, CAR_WIDTH, 0.0)})
     traj, full = _straight(2.0)[None], torch.ones(1, 6, dtype=torch.bool)
@@ -242,7 +242,7 @@ def _record(objects, lidar=LIDAR_TOP_XYZ, future=None):
 def _rates(convention, record, pred_T2=None, gt_T2=None):
     """Per-waypoint collision rate (%) of one frame: planned straight at 2 m a step unless given."""
     from occvla.eval.collision_agents import collision_inputs
-    from occvla.eval.metrics import CollisionConvention
+    from occvla.metrics import CollisionConvention
 
     pred = (_straight(2.0) if pred_T2 is None else pred_T2)[None]
     gt = (_straight(2.0, 10.0) if gt_T2 is None else gt_T2)[None]  # a lane far left: never collides
@@ -254,7 +254,7 @@ def _rates(convention, record, pred_T2=None, gt_T2=None):
 
 
 def test_raster_ego_footprint_is_the_reference_32_cells():
-    from occvla.eval.metrics.bev_raster import ego_footprint_offsets
+    from occvla.metrics.bev_raster import ego_footprint_offsets
 
     # skimage polygon of (+-2.042 + 0.5, +-0.925) m on the grid whose cell 0 is centred at -49.75 m.
     assert ego_footprint_offsets(4.084, 1.85) == (list(range(97, 105)), list(range(98, 102)))
@@ -317,7 +317,7 @@ def test_raster_conventions_need_the_lidar_and_refuse_exact_only_options():
     from occvla.data.errors import DataFormatError
     from occvla.eval.collision_agents import collision_inputs
     from occvla.eval.evaluate import EvalConfig
-    from occvla.eval.metrics import CollisionConvention
+    from occvla.metrics import CollisionConvention
 
     old_split = _record([_object("c", "car", (8.0, 0.0), (4.0, 1.8))], lidar=None)
     with pytest.raises(DataFormatError, match="no field 'lidar_top_xyz'.*--collision exact"):
@@ -329,7 +329,7 @@ def test_raster_conventions_need_the_lidar_and_refuse_exact_only_options():
         CollisionMetric(CollisionConfig(CollisionConvention.VAD)).update(traj, traj, full, boxes, valid)
     with pytest.raises(ValueError, match="ego_center_offset_m applies to the exact convention only"):
         CollisionConfig(CollisionConvention.UNIAD, ego_center_offset_m=0.5)
-    with pytest.raises(ValueError, match="CollisionConfig.convention must be one of"):
+    with pytest.raises(ValueError, match="CollisionConfig.convention must be a CollisionConvention"):
         CollisionConfig("uniad ")
     with pytest.raises(ValueError, match="collision_exclude applies to the exact collision convention only"):
         EvalConfig(collision_convention=CollisionConvention.UNIAD, collision_exclude=("pedestrian",))
@@ -361,7 +361,7 @@ def _reference_raster_collides(lidar_fr, corners_fr, rows_from_front, length=4.0
 
 @pytest.mark.parametrize("convention", ["uniad", "vad"])
 def test_raster_check_matches_a_cell_by_cell_rederivation_on_random_scenes(convention):
-    from occvla.eval.metrics import CollisionConvention
+    from occvla.metrics import CollisionConvention
 
     g = torch.Generator().manual_seed(3)
     B, N = 8, 2
@@ -395,7 +395,7 @@ def test_polygon_fill_is_cv2_fillpoly_on_random_boxes():
     cv2 = pytest.importorskip("cv2")
     import numpy as np
 
-    from occvla.eval.metrics.bev_raster import cells_in_polygons
+    from occvla.metrics.bev_raster import cells_in_polygons
 
     rng = np.random.default_rng(0)
     side = 48

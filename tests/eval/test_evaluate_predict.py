@@ -125,17 +125,18 @@ def test_every_metric_family_recomputed_with_the_metric_functions_equals_metrics
     the decoded occupancy nor the QA answers, so those are predicted again from the checkpoint, in the
     same batches, and scored with the metric functions: the occupancy from the prompt's prefill (what
     predict() decodes from its generation cache, without generating), the answers by predict()."""
-    from occvla.data.dataset import DrivingDataset, TextTask, collate_driving
-    from occvla.data.meta_action import DirectionAction, VelocityAction
+    from occvla.core.meta_action import DirectionAction, VelocityAction
+    from occvla.data.dataset import DrivingDataset, collate_driving
+    from occvla.data.dataset_options import TextTask
     from occvla.eval.evaluate import EvalConfig
-    from occvla.eval.metrics import (
+    from occvla.eval.trained_model import dataset_config_for, load_trained_model
+    from occvla.metrics import (
         MetaActionAccuracyMetric,
         OccupancyMetric,
         PlanningL2Metric,
         QAAccuracyMetric,
         upsample_to_grid,
     )
-    from occvla.eval.trained_model import dataset_config_for, load_trained_model
 
     metrics = json.loads((evaluated / "metrics.json").read_text())
     written = metrics["results"]
@@ -311,7 +312,7 @@ def test_ego_state_errors_name_the_file_and_the_field(tmp_path):
 
 def test_comparison_report_reads_evaluations_back_and_shows_the_seed_spread(evaluated, tmp_path):
     from occvla.eval.compare import ComparedRun, comparison_report, load_results
-    from occvla.eval.metrics import to_scalars
+    from occvla.metrics import to_scalars
 
     loaded = load_results(evaluated)
     scalars = json.loads((evaluated / "metrics.json").read_text())["scalars"]

@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from occvla.data.meta_action import DirectionAction as D
-from occvla.data.meta_action import MetaAction
-from occvla.data.meta_action import VelocityAction as V
-from occvla.eval.metrics import MetaActionAccuracyMetric
+from occvla.core.meta_action import DirectionAction as D
+from occvla.core.meta_action import MetaAction
+from occvla.core.meta_action import VelocityAction as V
+from occvla.metrics import MetaActionAccuracyMetric
 
 # (gt velocity, gt direction, pred velocity, pred direction)
 CASES = [

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
-from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.core.meta_action import DirectionAction, MetaAction, VelocityAction
 from occvla.data.records import read_index, read_record
 from occvla.eval.ego_status_planner import EgoStatusPlannerConfig, plan_BT2, train_ego_status_planner
 from occvla.eval.meta_action_classifiers import (

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from occvla.constants import OCC_FREE_CLASS, OCC_GRID_SHAPE
-from occvla.eval.metrics import OccupancyMetric
+from occvla.metrics import OccupancyMetric
 
 SAMPLE_LABEL = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "occ3d-sample" / "labels.npz"
 CAR, BUS, OTHERS, DRIVEABLE, TRUCK, VEGETATION = 4, 3, 0, 11, 10, 16
@@ -142,7 +142,7 @@ def test_real_label_against_a_perturbed_copy_gives_the_hand_computed_miou():
 
 
 def test_upsampling_a_coarse_prediction_to_the_label_grid():
-    from occvla.eval.metrics.occupancy import upsample_to_grid
+    from occvla.metrics.occupancy import upsample_to_grid
 
     coarse = torch.tensor([[[[1, 2]], [[3, 4]]]])  # (1, 2, 1, 2)
     fine = upsample_to_grid(coarse, (4, 2, 4))

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from occvla.eval.metrics import PlanningL2Metric, l2_at_horizon, l2_mean_upto_horizon
+from occvla.metrics import PlanningL2Metric, l2_at_horizon, l2_mean_upto_horizon
 
 # Ground truth: straight ahead at 1 m per 0.5 s step.
 GT_T2 = torch.tensor([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0], [6.0, 0.0]])

@@ -2,7 +2,7 @@
 
 import pytest
 
-from occvla.eval.metrics import QAAccuracyMetric, normalize_answer
+from occvla.metrics import QAAccuracyMetric, normalize_answer
 
 
 def test_normalisation_forgives_case_whitespace_and_one_final_period_only():
@@ -58,7 +58,7 @@ def test_bad_questions_are_named():
 
 
 def test_update_from_the_data_layers_qa_pairs():
-    from occvla.data.nuscenes_qa import QAPair
+    from occvla.core.nuscenes_qa_vocabulary import QAPair
 
     pairs = [
         QAPair("tok-a", "Are there any cars?", "yes", 0, "exist"),

@@ -5,16 +5,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from occvla.data.meta_action import DirectionAction as D
-from occvla.data.meta_action import VelocityAction as V
-from occvla.eval.metrics import (
-    CollisionConvention,
-    CollisionMetric,
-    MetaActionAccuracyMetric,
-    OccupancyMetric,
-    PlanningL2Metric,
-    QAAccuracyMetric,
-)
+from occvla.core.meta_action import DirectionAction as D
+from occvla.core.meta_action import VelocityAction as V
 from occvla.eval.report_tables import (
     PLANNING_LEGEND,
     PlanningEntry,
@@ -25,6 +17,14 @@ from occvla.eval.report_tables import (
     occupancy_table,
     planning_table,
     qa_table,
+)
+from occvla.metrics import (
+    CollisionConvention,
+    CollisionMetric,
+    MetaActionAccuracyMetric,
+    OccupancyMetric,
+    PlanningL2Metric,
+    QAAccuracyMetric,
 )
 
 GT_T2 = torch.tensor([[2.0 * (t + 1), 3.5] for t in range(6)])

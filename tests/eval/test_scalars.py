@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from occvla.eval.metrics import (
+from occvla.metrics import (
     MetaActionAccuracyMetric,
     OccupancyMetric,
     PlanningL2Metric,

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from occvla.cli import main as occvla_main
-from occvla.eval.evaluate import PREDICTIONS_FILE
+from occvla.eval.results import PREDICTIONS_FILE
 from occvla.eval.trained_model import load_trained_model
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig
 from occvla.experiments.ablation_plan import eval_dir, seed_dir

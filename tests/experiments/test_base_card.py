@@ -7,8 +7,10 @@ from dataclasses import replace
 import pytest
 import torch
 
-from occvla.data.tokenizer import TOKENIZER_DIRNAME, build_tiny_tokenizer
+from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.experiments.base_card import VQVAE_DIR, build_base, learning_curve
+from occvla.experiments.base_check import CHECK_FILE, SECTION_TITLE, CheckSlice, read_numbers
+from occvla.models.checkpoint import CHECKPOINTS_DIR, TrainerState, load_model_weights, resolve_checkpoint
 from occvla.models.config import AdapterConfig, AdapterKind
 from occvla.models.config_io import config_to_json
 from occvla.models.occvla import OccVLA
@@ -20,12 +22,15 @@ from occvla.output_dir import OutputError
 from occvla.train import checkpoint as ckpt
 from occvla.train.config import TrainConfig, config_to_dict
 
+# The card's check, on the smallest world synth writes (the shipped base's is tests/experiments/test_base.py's).
+SMALL_CHECK = CheckSlice(seed=8, scenes=2, frames_per_scene=2)
+
 
 def _save(run, model, config_json, train_config, step):
-    state = ckpt.TrainerState(step=step, samples_seen=step * train_config.global_batch_size, world_size=1,
+    state = TrainerState(step=step, samples_seen=step * train_config.global_batch_size, world_size=1,
                               schedule={}, config=config_to_dict(train_config))
     optimizer = torch.optim.SGD(model.parameters(), lr=0.0)
-    ckpt.save_checkpoint(run / ckpt.CHECKPOINTS_DIR, model, optimizer, state, keep_last=1,
+    ckpt.save_checkpoint(run / CHECKPOINTS_DIR, model, optimizer, state, keep_last=1,
                          model_config_json=config_json)
 
 
@@ -34,7 +39,7 @@ def _metrics(run, records):
 
 
 @pytest.fixture
-def root(tmp_path):
+def root(tmp_path, micro_prepared):
     root = tmp_path / "pretrain"
     (root / "world").mkdir(parents=True)
     (root / "world" / "synth_meta.json").write_text(json.dumps({
@@ -43,7 +48,8 @@ def root(tmp_path):
     for split, n in (("train", 8), ("val", 4)):
         (root / "prepared" / split).mkdir(parents=True)
         (root / "prepared" / split / "summary.json").write_text(json.dumps({"num_frames": n}))
-    tokenizer = build_tiny_tokenizer(["go straight", "a car ahead"], vocab_size=300)
+    # A synthetic world's own tokenizer: the card's check tokenizes another world's texts with it.
+    tokenizer = load_tokenizer(micro_prepared / "train" / TOKENIZER_DIRNAME)
     vlm_config = replace(tiny().with_tokenizer(tokenizer), adapters=AdapterConfig(kind=AdapterKind.NONE))
     torch.manual_seed(0)
     _save(root / "vlm", OccVLA(vlm_config), config_to_json(vlm_config),
@@ -69,20 +75,24 @@ def test_learning_curve_pairs_each_validation_with_the_mean_train_loss_before_it
 
 
 def test_base_folder_holds_both_models_and_a_card_with_the_runs_numbers(root, tmp_path):
-    out = build_base(root, tmp_path / "base", command="pretrain", seed=7)
-    for name in ("config.json", "model.safetensors", "tokenizer.json", "vlm_metrics.jsonl", "README.md"):
+    out = build_base(root, tmp_path / "base", command="pretrain", seed=7, check=SMALL_CHECK)
+    for name in ("config.json", "model.safetensors", "tokenizer.json", "vlm_metrics.jsonl", "README.md", CHECK_FILE):
         assert (out / name).is_file(), name
-    vq_ckpt = ckpt.resolve_checkpoint(out / VQVAE_DIR)
-    source = ckpt.load_model_weights(ckpt.resolve_checkpoint(root / "vqvae"))
-    copied = ckpt.load_model_weights(vq_ckpt)
+    vq_ckpt = resolve_checkpoint(out / VQVAE_DIR)
+    source = load_model_weights(resolve_checkpoint(root / "vqvae"))
+    copied = load_model_weights(vq_ckpt)
     assert copied.keys() == source.keys() and all(torch.equal(copied[k], source[k]) for k in source)
     card = (out / "README.md").read_text()
     assert "seed 7, 3 scenes x 4 frames" in card
     assert "step 4 of 6 (NOT finished" in card and "step 4 of 4 (finished)" in card
     assert "meta_overall_acc_pct 12.5" in card and "occ_miou_pct 33.25" in card
     assert f"backbone_dir={out.as_posix()}" in card
+    check = read_numbers(out / CHECK_FILE)
+    assert check.slice == SMALL_CHECK and check.occ_frames == 4 and check.text_tokens > 0
+    assert SECTION_TITLE in card and "--seed 8 --scenes 2 --frames-per-scene 2 " in card
+    assert f"text loss {check.text_loss:.4f}" in card and f"mIoU {check.occ_miou_pct:.2f} %" in card
 
-    rebuilt = build_base(root, out, command="pretrain")  # a folder it wrote is replaced whole
+    rebuilt = build_base(root, out, command="pretrain", check=SMALL_CHECK)  # a folder it wrote is replaced whole
     assert (rebuilt / "README.md").read_text() == card
 
 
@@ -91,7 +101,9 @@ def test_a_folder_it_did_not_write_or_another_worlds_seed_is_refused(root, tmp_p
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
     with pytest.raises(OutputError, match="no .occvla-output.json"):
-        build_base(root, foreign, command="pretrain")
+        build_base(root, foreign, command="pretrain", check=SMALL_CHECK)
     assert (foreign / "notes.txt").read_text() == "keep me"
     with pytest.raises(ValueError, match="seed 7, not --seed 8"):
-        build_base(root, tmp_path / "base", command="pretrain", seed=8)
+        build_base(root, tmp_path / "base", command="pretrain", seed=8, check=SMALL_CHECK)
+    with pytest.raises(ValueError, match="seed 7 is the training world's"):
+        build_base(root, tmp_path / "base", command="pretrain", check=CheckSlice(seed=7, frames_per_scene=2))

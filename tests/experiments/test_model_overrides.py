@@ -10,7 +10,13 @@ import torch
 
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.eval.trained_model import load_trained_model
-from occvla.models.checkpoint import CheckpointKeyError
+from occvla.models.checkpoint import (
+    CHECKPOINTS_DIR,
+    CheckpointKeyError,
+    TrainerState,
+    load_model_weights,
+    resolve_checkpoint,
+)
 from occvla.models.config import PlanningMetaSource
 from occvla.models.config_io import config_to_json
 from occvla.models.presets import preset
@@ -87,8 +93,8 @@ def test_use_ego_history_false_makes_the_planning_head_ignore_history(micro_prep
 
 
 def _save(run_dir, model, config: TrainConfig, model_config=None) -> None:
-    state = ckpt.TrainerState(step=1, samples_seen=1, world_size=1, schedule={}, config=config_to_dict(config))
-    ckpt.save_checkpoint(run_dir / ckpt.CHECKPOINTS_DIR, model, torch.optim.SGD(model.parameters(), lr=0.0),
+    state = TrainerState(step=1, samples_seen=1, world_size=1, schedule={}, config=config_to_dict(config))
+    ckpt.save_checkpoint(run_dir / CHECKPOINTS_DIR, model, torch.optim.SGD(model.parameters(), lr=0.0),
                          state, keep_last=1, model_config_json=config_to_json(model_config or model.config))
 
 
@@ -101,7 +107,7 @@ def test_eval_reloads_an_overridden_checkpoint_strictly_and_stage3_may_flip_hist
     # loaded strictly from stage 2.
     stage3 = resolve_config("tiny", Stage.PLANNING_HEAD, ["use_ego_history=false", f"init_from={tmp_path / 's2'}"])
     model, saved_config = build_model(stage3, tokenizer)
-    source = ckpt.load_model_weights(ckpt.resolve_checkpoint(tmp_path / "s2"))
+    source = load_model_weights(resolve_checkpoint(tmp_path / "s2"))
     for name, tensor in model.state_dict().items():
         if name in source and not name.startswith("planning_head."):
             assert torch.equal(tensor, source[name]), name
@@ -122,4 +128,4 @@ def test_eval_reloads_an_overridden_checkpoint_strictly_and_stage3_may_flip_hist
     from occvla.models.occvla import OccVLA
 
     with pytest.raises(CheckpointKeyError, match="planning_head"):
-        load_state_strict(OccVLA(plain), ckpt.load_model_weights(trained.checkpoint), source="s3")
+        load_state_strict(OccVLA(plain), load_model_weights(trained.checkpoint), source="s3")

@@ -107,10 +107,11 @@ def test_a_manifest_without_files_is_refused_naming_it(tmp_path, capsys, manifes
 
 
 def test_predict_and_eval_on_a_vqvae_run_say_what_it_is(tmp_path, capsys):
+    from occvla.models.checkpoint import TrainerState
     from occvla.models.config_io import config_to_json
     from occvla.models.presets import preset
     from occvla.models.vqvae import SceneVQVAE
-    from occvla.train.checkpoint import TrainerState, save_checkpoint
+    from occvla.train.checkpoint import save_checkpoint
 
     config = preset("tiny").vqvae
     model = SceneVQVAE(config)

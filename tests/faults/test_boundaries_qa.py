@@ -13,8 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from occvla.cli import main
+from occvla.core.nuscenes_qa_vocabulary import QAPair
 from occvla.data.errors import DataFormatError
-from occvla.data.nuscenes_qa import QAPair, parse_qa_record, read_qa_file
+from occvla.data.nuscenes_qa import parse_qa_record, read_qa_file
 
 from .boundaries_world import copy_world
 

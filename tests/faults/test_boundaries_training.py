@@ -18,6 +18,15 @@ from safetensors import SafetensorError
 from torch import nn
 
 from occvla.cli import main
+from occvla.models.checkpoint import (
+    CHECKPOINTS_DIR,
+    FORMAT,
+    MANIFEST_FILE,
+    CheckpointError,
+    TrainerState,
+    list_checkpoints,
+    resolve_checkpoint,
+)
 from occvla.models.stage import Stage
 from occvla.train import checkpoint as ckpt
 from occvla.train.config import OptimConfig, ParallelConfig, TrainConfig
@@ -70,8 +79,8 @@ def _small_model():
     return model, optimizer
 
 
-def _state(step: int) -> ckpt.TrainerState:
-    return ckpt.TrainerState(step=step, samples_seen=step, world_size=1, schedule={}, config={"stage": "vqvae"})
+def _state(step: int) -> TrainerState:
+    return TrainerState(step=step, samples_seen=step, world_size=1, schedule={}, config={"stage": "vqvae"})
 
 
 def _snapshot(folder: Path) -> dict[str, bytes]:
@@ -99,26 +108,26 @@ def test_a_save_that_runs_out_of_disk_leaves_nothing_and_says_what_it_needed(tmp
 
         monkeypatch.setattr(ckpt, "save_file", full_disk)
     needed_mib = 3 * (64 * 64 + 64) * 4 / 2**20  # weights + AdamW's two moments, float32
-    with pytest.raises(ckpt.CheckpointError, match=re.escape(
+    with pytest.raises(CheckpointError, match=re.escape(
             f"checkpoint {tmp_path / 'step_00000004'}: no space left on the device: the checkpoint needs about "
             f"{needed_mib:.1f} MiB and ")) as error:
         ckpt.save_checkpoint(tmp_path, model, optimizer, _state(4), keep_last=3)
     assert "MiB are free in" in str(error.value) and "the checkpoints before it are intact" in str(error.value)
     assert _snapshot(tmp_path) == before  # no .tmp- folder; the previous checkpoint byte for byte
-    assert ckpt.resolve_checkpoint(tmp_path) == good
+    assert resolve_checkpoint(tmp_path) == good
 
 
 def _fake_run(run: Path, data: Path) -> Path:
     model, optimizer = _small_model()
-    checkpoint = ckpt.save_checkpoint(run / ckpt.CHECKPOINTS_DIR, model, optimizer, _state(1), keep_last=1)
+    checkpoint = ckpt.save_checkpoint(run / CHECKPOINTS_DIR, model, optimizer, _state(1), keep_last=1)
     record_data(run, data)
     return checkpoint
 
 
-@pytest.mark.parametrize("manifest", [{"format": ckpt.FORMAT}, ["model.safetensors"]])
+@pytest.mark.parametrize("manifest", [{"format": FORMAT}, ["model.safetensors"]])
 def test_resume_refuses_a_manifest_without_files_naming_it(tmp_path, capsys, manifest):
     checkpoint = _fake_run(tmp_path / "run", tmp_path)
-    (checkpoint / ckpt.MANIFEST_FILE).write_text(json.dumps(manifest))
+    (checkpoint / MANIFEST_FILE).write_text(json.dumps(manifest))
     assert _train_cli(tmp_path / "run", tmp_path, "--resume") == 1
     assert f"checkpoint {checkpoint} is corrupt: manifest.json" in capsys.readouterr().err
 
@@ -161,6 +170,6 @@ def test_a_non_finite_loss_names_the_frames_of_the_step(tmp_path):
     named = re.search(r"the step's frames \(process 0\): (.*)$", message).group(1).split(", ")
     known = {p.name for p in (occ3d / "gts").glob("*/*")}
     assert len(named) == 2 and set(named) <= known, (named, known)
-    assert ckpt.list_checkpoints(tmp_path / "run" / ckpt.CHECKPOINTS_DIR) == []
+    assert list_checkpoints(tmp_path / "run" / CHECKPOINTS_DIR) == []
     assert json.loads((tmp_path / "run" / DATA_SOURCE_FILE).read_text()) == {"data": str(occ3d.resolve())}
 

@@ -12,8 +12,8 @@ import sys
 import pytest
 
 from occvla.cli import main
+from occvla.models.checkpoint import CHECKPOINTS_DIR, list_checkpoints
 from occvla.output_dir import OutputBusyError, lock_path, output_lock
-from occvla.train.checkpoint import CHECKPOINTS_DIR, list_checkpoints
 from occvla.train.metrics_log import read_metrics
 
 from .outputs_faults import changes, lock_holder, tree_state, wait_for

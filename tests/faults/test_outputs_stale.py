@@ -61,7 +61,7 @@ def test_a_run_directory_loses_dead_writers_temporaries_only(tmp_path, pids):
 
 
 def test_training_start_deletes_a_checkpoint_save_that_was_killed(fault_world, tmp_path, pids):
-    from occvla.train.checkpoint import CHECKPOINTS_DIR
+    from occvla.models.checkpoint import CHECKPOINTS_DIR
 
     run = tmp_path / "run"
     killed_save = _leftover(run / CHECKPOINTS_DIR / ".tmp-step_00000009")

@@ -10,9 +10,10 @@ from occvla.models.adapters import BottleneckAdapter
 from occvla.models.config import AdapterConfig, AdapterKind
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import tiny
-from occvla.models.random_batch import random_driving_batch
 from occvla.models.stage import Stage
 from occvla.models.trainable import ParamKind, configure_stage, param_kind
+
+from ..support.random_batch import random_driving_batch
 
 
 def _with_adapters(kind: AdapterKind):

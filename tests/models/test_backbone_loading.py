@@ -7,12 +7,18 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from occvla.models.backbone import CheckpointKeyError, build_backbone, count_parameters
-from occvla.models.checkpoint import load_vqvae_decoder, load_weights_file, save_weights_file
+from occvla.models.backbone import build_backbone, count_parameters
+from occvla.models.checkpoint import (
+    CheckpointKeyError,
+    load_vqvae_decoder,
+    load_weights_file,
+    save_weights_file,
+)
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import paligemma2_3b_224, tiny
-from occvla.models.random_batch import random_driving_batch
 from occvla.models.vqvae import SceneVQVAE
+
+from ..support.random_batch import random_driving_batch
 
 PALIGEMMA2_3B_224_PARAMETERS = 3_032_242_416  # google/paligemma2-3b-pt-224, lm_head tied
 

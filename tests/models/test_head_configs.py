@@ -2,9 +2,10 @@
 
 import pytest
 
-from occvla.models.occupancy_head import OccLossMask, OccupancyHeadConfig
-from occvla.models.planning_head import PlanningHeadConfig
-from occvla.models.vqvae import VQVAEConfig
+from occvla.config_validation import enum_member
+from occvla.models.occupancy_head_config import OccLossMask, OccupancyHeadConfig
+from occvla.models.planning_head_config import PlanningHeadConfig
+from occvla.models.vqvae_config import VQVAEConfig
 
 
 def test_full_vqvae_config_gives_occworld_latent():
@@ -60,10 +61,10 @@ def test_occupancy_head_config_rejects_bad_fields_by_name(kwargs, field):
         OccupancyHeadConfig(**{**base, **kwargs})
 
 
-def test_occ_loss_mask_parse():
-    assert OccLossMask.parse("none") is OccLossMask.NONE
-    with pytest.raises(ValueError, match="lidar"):
-        OccLossMask.parse("lidar")
+def test_occ_loss_mask_is_read_from_its_value():
+    assert enum_member("OccupancyHeadConfig", "loss_mask", "none", OccLossMask) is OccLossMask.NONE
+    with pytest.raises(ValueError, match=r"OccupancyHeadConfig\.loss_mask must be one of 'camera', 'none', got 'lidar'"):
+        enum_member("OccupancyHeadConfig", "loss_mask", "lidar", OccLossMask)
 
 
 @pytest.mark.parametrize(

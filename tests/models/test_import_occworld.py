@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from occvla.cli import main
-from occvla.models.backbone import CheckpointKeyError
+from occvla.models.checkpoint import TRAINER_FILE, CheckpointKeyError, load_model_weights, resolve_checkpoint
 from occvla.models.config_io import MODEL_CONFIG_FILE, config_to_json, read_model_config
 from occvla.models.occupancy_head_config import OccupancyHeadConfig
 from occvla.models.occworld_vqvae import (
@@ -34,7 +34,6 @@ from occvla.models.occworld_vqvae import (
 from occvla.models.presets import preset
 from occvla.models.stage import Stage
 from occvla.models.vqvae import SceneVQVAE, VQVAEConfig
-from occvla.train import checkpoint as ckpt
 from occvla.train.import_occworld_cli import import_occworld
 
 # config/train_vqvae.py
@@ -293,15 +292,15 @@ def test_cli_import_writes_a_vqvae_run_that_fits_the_paper_preset(occworld_sd, t
     run = tmp_path / "occworld_vqvae"
     assert main(["import-occworld", str(path), "--out", str(run)]) == 0
     assert "it is the paligemma2-3b-224 preset's VQ-VAE" in capsys.readouterr().out
-    source = ckpt.resolve_checkpoint(run)  # manifest verified
+    source = resolve_checkpoint(run)  # manifest verified
     assert source == run / "checkpoints" / "step_00000000"
     assert read_model_config(source / MODEL_CONFIG_FILE) == VQVAEConfig.full()
     _check_vqvae_matches(source, preset("paligemma2-3b-224").vqvae)  # what vqvae_from checks first
-    weights = ckpt.load_model_weights(run)
+    weights = load_model_weights(run)
     expected = vqvae_state_from_occworld(occworld_sd, VQVAEConfig.full(), "x")
     assert weights.keys() == expected.keys()
     assert all(torch.equal(weights[k], expected[k]) for k in expected)
-    trainer = json.loads((source / ckpt.TRAINER_FILE).read_text())
+    trainer = json.loads((source / TRAINER_FILE).read_text())
     assert trainer["step"] == 0 and trainer["config"]["stage"] == "vqvae"
     assert "imported from an OccWorld VQ-VAE checkpoint" in trainer["config"]["note"]
     assert trainer["config"]["imported_from"] == str(path.resolve())
@@ -319,7 +318,7 @@ def test_imported_decode_is_bit_identical_to_our_model_loaded_directly_and_match
     config = read_model_config(written / MODEL_CONFIG_FILE)
     assert config == replace(VQVAEConfig.full(), grid_xyz=(*SMALL_GRID_XY, Z_DIM))
     imported = SceneVQVAE(config).eval()
-    imported.load_state_dict(ckpt.load_model_weights(written), strict=True)
+    imported.load_state_dict(load_model_weights(written), strict=True)
     direct = SceneVQVAE(config).eval()
     _fill_by_structure(direct, occworld_sd)
 

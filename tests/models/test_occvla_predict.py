@@ -7,11 +7,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from transformers import PaliGemmaForConditionalGeneration
 
-from occvla.data.meta_action import FALLBACK_META_ACTION, MetaAction
+from occvla.core.meta_action import FALLBACK_META_ACTION, MetaAction
 from occvla.data.tokenizer import build_tiny_tokenizer
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import tiny
-from occvla.models.random_batch import random_driving_batch
+
+from ..support.random_batch import random_driving_batch
 
 MAX_NEW_TOKENS = 12
 

@@ -7,7 +7,8 @@ from transformers import PaliGemmaForConditionalGeneration
 
 from occvla.models.occvla import OccVLA, position_ids_from_mask
 from occvla.models.presets import tiny
-from occvla.models.random_batch import random_driving_batch
+
+from ..support.random_batch import random_driving_batch
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS, KEYFRAME_DT_S
-from occvla.data.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
+from occvla.core.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.models.planning_head import PlanningHead, PlanningHeadConfig, waypoint_mse
 
 PALIGEMMA2_3B_HIDDEN = 2304

@@ -12,15 +12,17 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from occvla.data.dataset import TextTask
+from occvla.data.dataset_options import TextTask
 from occvla.data.tokenizer import build_tiny_tokenizer
 from occvla.eval.trained_model import load_trained_model, trained_with_occupancy
 from occvla.models.checkpoint import (
+    CHECKPOINTS_DIR,
     MANIFEST_FILE,
     MODEL_FILE,
     TRAINER_FILE,
     CheckpointError,
     CheckpointKeyError,
+    TrainerState,
     sha256_of,
 )
 from occvla.models.config_io import MODEL_CONFIG_FILE, config_to_json
@@ -34,7 +36,7 @@ from occvla.models.policy import (
 )
 from occvla.models.policy_facts import FACTS_FILE, LineageLink, PolicyFacts
 from occvla.models.presets import preset
-from occvla.train.checkpoint import CHECKPOINTS_DIR, TrainerState, save_checkpoint
+from occvla.train.checkpoint import save_checkpoint
 
 FACTS = PolicyFacts(stage="3", occ_loss_weight=1.0, occupancy_trained=True,
                     lineage=(LineageLink("2", "/runs/s2/checkpoints/step_00000004"),

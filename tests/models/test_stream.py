@@ -8,13 +8,14 @@ import math
 import pytest
 import torch
 
-from occvla.models.attention_mask import joint_attention_mask
 from occvla.models.config import AttentionImpl
-from occvla.models.joint_reference import dense_joint_forward
 from occvla.models.occupancy_stream import OccupancyStream, bev_positional_encoding, image_kv_from_cache
 from occvla.models.occvla import OccVLA, position_ids_from_mask
 from occvla.models.presets import tiny
-from occvla.models.random_batch import random_driving_batch
+
+from ..support.attention_mask import joint_attention_mask
+from ..support.joint_reference import dense_joint_forward
+from ..support.random_batch import random_driving_batch
 
 
 def test_joint_attention_mask_matches_the_hand_written_case():

@@ -22,11 +22,11 @@ import jsonschema
 import pytest
 
 from occvla.cli import main
+from occvla.models.checkpoint import resolve_checkpoint
 from occvla.models.config_io import MODEL_CONFIG_FILE, config_to_json, read_occvla_config
 from occvla.models.occupancy_head_config import OccupancyHeadConfig
 from occvla.models.presets import paligemma2_3b_224
 from occvla.train.architecture import backbone_checkpoint_config
-from occvla.train.checkpoint import resolve_checkpoint
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "configs"

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from occvla.cli import main
-from occvla.data.meta_action import DirectionAction, VelocityAction
+from occvla.core.meta_action import DirectionAction, VelocityAction
 from occvla.sim import synth
 from occvla.sim.synth import META_FILE, SynthConfig
 from occvla.sim.synth_cli import parse_image_size

@@ -6,7 +6,7 @@ import math
 from shapely.geometry import Polygon
 
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M, KEYFRAME_DT_S
-from occvla.data.meta_action import DirectionAction
+from occvla.core.meta_action import DirectionAction
 from occvla.sim.scenario import simulate_scene
 
 SCENES, FRAMES = 24, 40

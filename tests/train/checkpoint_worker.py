@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from occvla.models.checkpoint import TrainerState
 from occvla.train import checkpoint as ckpt
 
 
@@ -39,7 +40,7 @@ def main(argv: list[str]) -> int:
     model, optimizer = _model_and_optimizer(0)
     random.seed(100 + rank), np.random.seed(100 + rank), torch.manual_seed(100 + rank)
     np.random.standard_normal()  # the legacy generator now holds a cached second gaussian
-    state = ckpt.TrainerState(step=3, samples_seen=12, world_size=world, schedule={"step": 3}, config={"seed": 0})
+    state = TrainerState(step=3, samples_seen=12, world_size=world, schedule={"step": 3}, config={"seed": 0})
     path = ckpt.save_checkpoint(root, model, optimizer, state, keep_last=2)
     expected = _draws()
     other, other_optimizer = _model_and_optimizer(1)

@@ -22,11 +22,13 @@ import signal
 import sys
 from pathlib import Path
 
+from runs import gradient_recorder
+
 import occvla.train.checkpoint as ckpt
 import occvla.train.loop as loop
 from occvla.cli import main
+from occvla.models.checkpoint import MANIFEST_FILE, MODEL_FILE
 from occvla.train.metrics_log import METRICS_FILE
-from runs import gradient_recorder
 
 
 def _rank() -> int:
@@ -37,11 +39,11 @@ def kill_at_manifest(step: int, snapshot: Path) -> None:
     real_write = ckpt._fsync_write_text
 
     def write_then_die(path: Path, text: str) -> None:
-        if path.name == ckpt.MANIFEST_FILE and json.loads(text)["step"] == step:
+        if path.name == MANIFEST_FILE and json.loads(text)["step"] == step:
             tmp = path.parent  # <run>/checkpoints/.tmp-step_N
             snapshot.mkdir(parents=True)
             shutil.copy(tmp.parent.parent / METRICS_FILE, snapshot)
-            shutil.copy(tmp / ckpt.MODEL_FILE, snapshot)
+            shutil.copy(tmp / MODEL_FILE, snapshot)
             os.kill(os.getpid(), signal.SIGKILL)
         real_write(path, text)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from occvla.train.checkpoint import CHECKPOINTS_DIR, MODEL_FILE, list_checkpoints
+from occvla.models.checkpoint import CHECKPOINTS_DIR, MODEL_FILE, list_checkpoints
 from occvla.train.metrics_log import read_metrics
 
 # The VQ-VAE stage on the tiny preset, as small as a real run gets: global batch 2, 1 per forward.

@@ -8,12 +8,12 @@ import torch
 
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import tiny
-from occvla.models.random_batch import random_driving_batch
 from occvla.models.stage import Stage
 from occvla.models.trainable import configure_stage
 from occvla.train.distributed import apply_activation_checkpoint
 from occvla.train.occvla_task import checkpoint_unit_types
 
+from ..support.random_batch import random_driving_batch
 from .runs import one_thread
 
 

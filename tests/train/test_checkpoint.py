@@ -12,6 +12,23 @@ import pytest
 import torch
 from torch import nn
 
+from occvla.models.checkpoint import (
+    CHECKPOINTS_DIR,
+    FORMAT,
+    MANIFEST_FILE,
+    MODEL_FILE,
+    OPTIM_JSON_FILE,
+    OPTIM_TENSORS_FILE,
+    TRAINER_FILE,
+    CheckpointError,
+    TrainerState,
+    list_checkpoints,
+    load_model_weights,
+    load_trainer_state,
+    resolve_checkpoint,
+    verify_checkpoint,
+)
+from occvla.models.config_io import MODEL_CONFIG_FILE
 from occvla.train import checkpoint as ckpt
 
 from .runs import subprocess_env
@@ -26,8 +43,8 @@ def _model_and_optimizer(seed: int, lr: float = 1e-2):
     return model, optimizer
 
 
-def _state(step: int) -> ckpt.TrainerState:
-    return ckpt.TrainerState(step=step, samples_seen=step * 4, world_size=1, schedule={"step": step}, config={"seed": 0})
+def _state(step: int) -> TrainerState:
+    return TrainerState(step=step, samples_seen=step * 4, world_size=1, schedule={"step": step}, config={"seed": 0})
 
 
 def test_save_then_load_restores_weights_optimizer_and_every_rng(tmp_path):
@@ -63,56 +80,56 @@ def test_keep_last_prunes_old_checkpoints_and_resume_picks_the_newest(tmp_path):
     model, optimizer = _model_and_optimizer(0)
     for step in (2, 4, 6):
         ckpt.save_checkpoint(tmp_path, model, optimizer, _state(step), keep_last=2)
-    assert [s for s, _ in ckpt.list_checkpoints(tmp_path)] == [4, 6]
+    assert [s for s, _ in list_checkpoints(tmp_path)] == [4, 6]
     ckpt.save_checkpoint(tmp_path / "three", model, optimizer, _state(2), keep_last=3)
     ckpt.save_checkpoint(tmp_path / "three", model, optimizer, _state(4), keep_last=3)
     ckpt.save_checkpoint(tmp_path / "three", model, optimizer, _state(6), keep_last=3)
-    assert ckpt.resolve_checkpoint(tmp_path / "three").name == "step_00000006"  # the newest of three
+    assert resolve_checkpoint(tmp_path / "three").name == "step_00000006"  # the newest of three
     # A half-written save (killed before its rename) is a .tmp- directory and never counts.
     (tmp_path / ".tmp-step_00000008").mkdir()
     (tmp_path / ".tmp-step_00000008" / "model.safetensors").write_bytes(b"partial")
-    assert ckpt.resolve_checkpoint(tmp_path).name == "step_00000006"
+    assert resolve_checkpoint(tmp_path).name == "step_00000006"
 
 
 def test_a_corrupt_checkpoint_is_refused_naming_the_file(tmp_path):
     model, optimizer = _model_and_optimizer(0)
     ckpt.save_checkpoint(tmp_path, model, optimizer, _state(2), keep_last=3)
     newest = ckpt.save_checkpoint(tmp_path, model, optimizer, _state(4), keep_last=3)
-    weights = newest / ckpt.MODEL_FILE
+    weights = newest / MODEL_FILE
     data = bytearray(weights.read_bytes())
     data[-1] ^= 0xFF  # same size, different content
     weights.write_bytes(bytes(data))
-    with pytest.raises(ckpt.CheckpointError, match=r"corrupt: model.safetensors does not match its SHA-256.*older one is .*step_00000002"):
-        ckpt.resolve_checkpoint(tmp_path)
-    with pytest.raises(ckpt.CheckpointError, match="model.safetensors does not match"):
+    with pytest.raises(CheckpointError, match=r"corrupt: model.safetensors does not match its SHA-256.*older one is .*step_00000002"):
+        resolve_checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match="model.safetensors does not match"):
         ckpt.load_training_state(newest, model, optimizer)
 
 
 def test_an_incomplete_checkpoint_is_refused(tmp_path):
     model, optimizer = _model_and_optimizer(0)
     path = ckpt.save_checkpoint(tmp_path, model, optimizer, _state(2), keep_last=3)
-    (path / ckpt.OPTIM_TENSORS_FILE).unlink()
-    with pytest.raises(ckpt.CheckpointError, match="incomplete: optimizer.safetensors is missing"):
-        ckpt.verify_checkpoint(path)
-    (path / ckpt.MANIFEST_FILE).unlink()
-    with pytest.raises(ckpt.CheckpointError, match="incomplete: manifest.json is missing"):
-        ckpt.resolve_checkpoint(path)
+    (path / OPTIM_TENSORS_FILE).unlink()
+    with pytest.raises(CheckpointError, match="incomplete: optimizer.safetensors is missing"):
+        verify_checkpoint(path)
+    (path / MANIFEST_FILE).unlink()
+    with pytest.raises(CheckpointError, match="incomplete: manifest.json is missing"):
+        resolve_checkpoint(path)
     truncated = tmp_path / "elsewhere"
-    with pytest.raises(ckpt.CheckpointError, match="no complete checkpoint"):
-        ckpt.resolve_checkpoint(truncated)
+    with pytest.raises(CheckpointError, match="no complete checkpoint"):
+        resolve_checkpoint(truncated)
 
 
 # Every file of a checkpoint is covered by the manifest, not only the weights. The messages are matched
 # on the file's name only (their wording is free to change).
 _MODEL_CONFIG_JSON = '{"preset": "test"}'
-COVERED_FILES = [ckpt.OPTIM_TENSORS_FILE, ckpt.OPTIM_JSON_FILE, ckpt.TRAINER_FILE, ckpt.rng_file_name(0),
-                 ckpt.MODEL_CONFIG_FILE]
+COVERED_FILES = [OPTIM_TENSORS_FILE, OPTIM_JSON_FILE, TRAINER_FILE, ckpt.rng_file_name(0),
+                 MODEL_CONFIG_FILE]
 
 
 def _full_checkpoint(root):
     model, optimizer = _model_and_optimizer(0)
     path = ckpt.save_checkpoint(root, model, optimizer, _state(2), keep_last=3, model_config_json=_MODEL_CONFIG_JSON)
-    assert set(ckpt.verify_checkpoint(path)["files"]) == {ckpt.MODEL_FILE, *COVERED_FILES}
+    assert set(verify_checkpoint(path)["files"]) == {MODEL_FILE, *COVERED_FILES}
     return path, model, optimizer
 
 
@@ -123,44 +140,44 @@ def test_a_corrupt_optimizer_rng_trainer_or_config_file_is_refused_naming_it(tmp
     data = bytearray(file.read_bytes())
     data[len(data) // 2] ^= 0x01  # one bit, same size: only the SHA-256 can tell
     file.write_bytes(bytes(data))
-    with pytest.raises(ckpt.CheckpointError, match=re.escape(name)):
-        ckpt.verify_checkpoint(path)
-    with pytest.raises(ckpt.CheckpointError, match=re.escape(name)):
+    with pytest.raises(CheckpointError, match=re.escape(name)):
+        verify_checkpoint(path)
+    with pytest.raises(CheckpointError, match=re.escape(name)):
         ckpt.load_training_state(path, model, optimizer)
     file.write_bytes(bytes(data[:-1]))  # truncated
-    with pytest.raises(ckpt.CheckpointError, match=re.escape(name)):
-        ckpt.resolve_checkpoint(path)
+    with pytest.raises(CheckpointError, match=re.escape(name)):
+        resolve_checkpoint(path)
 
 
 def test_a_corrupt_manifest_is_refused(tmp_path):
     path, _, _ = _full_checkpoint(tmp_path)
-    manifest = path / ckpt.MANIFEST_FILE
+    manifest = path / MANIFEST_FILE
     good = manifest.read_text()
     # Torn JSON (a write cut short) and a flipped hex digit in one file's recorded digest.
     manifest.write_text(good[: len(good) // 2])
-    with pytest.raises(ckpt.CheckpointError, match=re.escape(ckpt.MANIFEST_FILE)):
-        ckpt.verify_checkpoint(path)
-    digest = json.loads(good)["files"][ckpt.TRAINER_FILE]["sha256"]
+    with pytest.raises(CheckpointError, match=re.escape(MANIFEST_FILE)):
+        verify_checkpoint(path)
+    digest = json.loads(good)["files"][TRAINER_FILE]["sha256"]
     flipped = ("0" if digest[0] != "0" else "1") + digest[1:]
     manifest.write_text(good.replace(digest, flipped))
-    with pytest.raises(ckpt.CheckpointError, match=re.escape(ckpt.TRAINER_FILE)):
-        ckpt.verify_checkpoint(path)
-    manifest.write_text(good.replace(ckpt.FORMAT, ckpt.FORMAT + "x"))
-    with pytest.raises(ckpt.CheckpointError, match=re.escape(ckpt.FORMAT)):
-        ckpt.verify_checkpoint(path)
+    with pytest.raises(CheckpointError, match=re.escape(TRAINER_FILE)):
+        verify_checkpoint(path)
+    manifest.write_text(good.replace(FORMAT, FORMAT + "x"))
+    with pytest.raises(CheckpointError, match=re.escape(FORMAT)):
+        verify_checkpoint(path)
     manifest.write_text(good)
-    ckpt.verify_checkpoint(path)
+    verify_checkpoint(path)
 
 
 def test_a_manifest_that_leaves_out_the_weights_or_the_trainer_state_is_refused(tmp_path):
     path, _, _ = _full_checkpoint(tmp_path)
-    manifest = path / ckpt.MANIFEST_FILE
+    manifest = path / MANIFEST_FILE
     good = json.loads(manifest.read_text())
-    for left_out in (ckpt.MODEL_FILE, ckpt.TRAINER_FILE):
+    for left_out in (MODEL_FILE, TRAINER_FILE):
         files = {k: v for k, v in good["files"].items() if k != left_out}
         manifest.write_text(json.dumps({**good, "files": files}))
-        with pytest.raises(ckpt.CheckpointError, match=re.escape(left_out)):
-            ckpt.verify_checkpoint(path)
+        with pytest.raises(CheckpointError, match=re.escape(left_out)):
+            verify_checkpoint(path)
 
 
 WORKER = Path(__file__).resolve().parent / "checkpoint_worker.py"
@@ -176,41 +193,41 @@ def test_two_processes_save_and_load_one_checkpoint_with_every_ranks_rng(tmp_pat
     assert [p.wait(timeout=120) for p in procs] == [0, 0]
     results = [json.loads(out.read_text()) for out in outs]
     for rank, result in enumerate(results):
-        assert result.pop("files") == sorted([ckpt.MANIFEST_FILE, ckpt.MODEL_FILE, ckpt.OPTIM_JSON_FILE,
-                                              ckpt.OPTIM_TENSORS_FILE, ckpt.TRAINER_FILE,
+        assert result.pop("files") == sorted([MANIFEST_FILE, MODEL_FILE, OPTIM_JSON_FILE,
+                                              OPTIM_TENSORS_FILE, TRAINER_FILE,
                                               ckpt.rng_file_name(0), ckpt.rng_file_name(1)])
         assert result == {"step": 3, "rng_equal": True, "weights_equal": True, "optimizer_equal": True}, rank
-    path = ckpt.resolve_checkpoint(tmp_path / "ckpt")
+    path = resolve_checkpoint(tmp_path / "ckpt")
     rng = [json.loads((path / ckpt.rng_file_name(r)).read_text()) for r in range(2)]
     assert rng[0]["torch_cpu"] != rng[1]["torch_cpu"]  # each rank's own stream, not rank 0's twice
 
 
 def test_a_run_directory_resolves_to_its_newest_checkpoint_and_a_step_saved_again_replaces_it(tmp_path):
     model, optimizer = _model_and_optimizer(0)
-    root = tmp_path / "run" / ckpt.CHECKPOINTS_DIR
+    root = tmp_path / "run" / CHECKPOINTS_DIR
     for step in (2, 4):
         ckpt.save_checkpoint(root, model, optimizer, _state(step), keep_last=3)
-    assert ckpt.resolve_checkpoint(tmp_path / "run") == root / "step_00000004"
+    assert resolve_checkpoint(tmp_path / "run") == root / "step_00000004"
     # Re-saving a step (after a resume) replaces the old directory whole, leaving nothing beside it.
     with torch.no_grad():
         model[0].weight.add_(1.0)
     ckpt.save_checkpoint(root, model, optimizer, _state(4), keep_last=3)
     assert sorted(p.name for p in root.iterdir()) == ["step_00000002", "step_00000004"]
-    assert torch.equal(ckpt.load_model_weights(tmp_path / "run")["0.weight"], model[0].weight)
+    assert torch.equal(load_model_weights(tmp_path / "run")["0.weight"], model[0].weight)
 
 
 def test_a_corrupt_newest_checkpoint_names_the_next_older_one_or_says_there_is_none(tmp_path):
     model, optimizer = _model_and_optimizer(0)
     only = ckpt.save_checkpoint(tmp_path / "one", model, optimizer, _state(2), keep_last=3)
-    (only / ckpt.TRAINER_FILE).write_text("{}")
-    with pytest.raises(ckpt.CheckpointError, match="trainer.json") as refused:
-        ckpt.resolve_checkpoint(tmp_path / "one")
+    (only / TRAINER_FILE).write_text("{}")
+    with pytest.raises(CheckpointError, match="trainer.json") as refused:
+        resolve_checkpoint(tmp_path / "one")
     assert "step_0" not in str(refused.value).split("trainer.json")[-1]  # no older directory to offer
     for step in (2, 4, 6):
         newest = ckpt.save_checkpoint(tmp_path / "three", model, optimizer, _state(step), keep_last=3)
-    (newest / ckpt.TRAINER_FILE).write_text("{}")
-    with pytest.raises(ckpt.CheckpointError, match="step_00000004") as refused:
-        ckpt.resolve_checkpoint(tmp_path / "three")
+    (newest / TRAINER_FILE).write_text("{}")
+    with pytest.raises(CheckpointError, match="step_00000004") as refused:
+        resolve_checkpoint(tmp_path / "three")
     assert "step_00000002" not in str(refused.value)
 
 
@@ -222,8 +239,8 @@ def test_tied_weights_are_stored_once_and_load_under_both_names(tmp_path):
     path = ckpt.save_checkpoint(tmp_path, model, optimizer, _state(1), keep_last=1)
     from safetensors.torch import load_file
 
-    assert set(load_file(str(path / ckpt.MODEL_FILE))) == {"0.weight"}
-    weights = ckpt.load_model_weights(path)
+    assert set(load_file(str(path / MODEL_FILE))) == {"0.weight"}
+    weights = load_model_weights(path)
     assert set(weights) == {"0.weight", "1.weight"} and torch.equal(weights["1.weight"], model[0].weight)
     other = nn.Sequential(nn.Embedding(5, 3), nn.Linear(3, 5, bias=False))
     other[1].weight = other[0].weight
@@ -247,14 +264,14 @@ def test_weights_of_another_architecture_are_refused(tmp_path):
 def test_a_malformed_trainer_state_is_refused_naming_the_file(tmp_path, content, problem):
     (tmp_path / "step_00000001").mkdir()
     if content is not None:
-        (tmp_path / "step_00000001" / ckpt.TRAINER_FILE).write_text(content)
-    with pytest.raises(ckpt.CheckpointError, match=rf"trainer\.json.*{problem}|{problem}.*trainer\.json"):
-        ckpt.load_trainer_state(tmp_path / "step_00000001")
+        (tmp_path / "step_00000001" / TRAINER_FILE).write_text(content)
+    with pytest.raises(CheckpointError, match=rf"trainer\.json.*{problem}|{problem}.*trainer\.json"):
+        load_trainer_state(tmp_path / "step_00000001")
 
 
 def test_a_checkpoint_of_another_process_count_leaves_this_processs_rng_alone(tmp_path):
     model, optimizer = _model_and_optimizer(0)
-    saved = ckpt.TrainerState(step=2, samples_seen=8, world_size=2, schedule={}, config={})
+    saved = TrainerState(step=2, samples_seen=8, world_size=2, schedule={}, config={})
     path = ckpt.save_checkpoint(tmp_path, model, optimizer, saved, keep_last=1)  # its rank 0 file exists
     random.seed(9), np.random.seed(9), torch.manual_seed(9)
     expected = (random.random(), np.random.rand(), torch.rand(1))
@@ -273,14 +290,14 @@ def test_a_gpu_runs_cuda_rng_state_is_skipped_on_a_cpu_only_machine():
 
 def test_the_manifest_needs_the_weights_and_trainer_state_and_plain_entries(tmp_path):
     path, _, _ = _full_checkpoint(tmp_path)
-    manifest = path / ckpt.MANIFEST_FILE
+    manifest = path / MANIFEST_FILE
     good = json.loads(manifest.read_text())
-    minimal = {k: v for k, v in good["files"].items() if k in (ckpt.MODEL_FILE, ckpt.TRAINER_FILE)}
+    minimal = {k: v for k, v in good["files"].items() if k in (MODEL_FILE, TRAINER_FILE)}
     manifest.write_text(json.dumps({**good, "files": minimal}))
-    ckpt.verify_checkpoint(path)  # the two it needs, nothing more
-    entry = good["files"][ckpt.TRAINER_FILE]
-    for bad in ({"../trainer.json": entry}, {".hidden": entry}, {ckpt.OPTIM_JSON_FILE: {**entry, "bytes": "12"}},
-                {ckpt.OPTIM_JSON_FILE: {**entry, "sha256": 0}}, {ckpt.OPTIM_JSON_FILE: [entry]}):
+    verify_checkpoint(path)  # the two it needs, nothing more
+    entry = good["files"][TRAINER_FILE]
+    for bad in ({"../trainer.json": entry}, {".hidden": entry}, {OPTIM_JSON_FILE: {**entry, "bytes": "12"}},
+                {OPTIM_JSON_FILE: {**entry, "sha256": 0}}, {OPTIM_JSON_FILE: [entry]}):
         manifest.write_text(json.dumps({**good, "files": {**minimal, **bad}}))
-        with pytest.raises(ckpt.CheckpointError, match=re.escape(ckpt.MANIFEST_FILE)):
-            ckpt.verify_checkpoint(path)
+        with pytest.raises(CheckpointError, match=re.escape(MANIFEST_FILE)):
+            verify_checkpoint(path)

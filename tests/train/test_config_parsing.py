@@ -8,11 +8,11 @@ import json
 import pytest
 
 from occvla.config_validation import int_in_range, optional_path, positive_int, positive_number
-from occvla.data.dataset import OccMaskMode, TextTask
+from occvla.data.dataset_options import OccMaskMode, TextTask
 from occvla.data.prepare_config import PrepareConfig
 from occvla.models.presets import ModelPreset, preset
 from occvla.models.stage import Stage
-from occvla.train.config import MODEL_PRESETS, TrainConfig, config_from_dict, config_to_dict, set_dotted
+from occvla.train.config import TrainConfig, config_from_dict, config_to_dict, set_dotted
 
 
 def _parsed(*assignments: str, base: dict | None = None) -> TrainConfig:
@@ -70,7 +70,7 @@ def test_enums_are_the_only_spelling_and_values_are_taken_for_their_members():
     assert config.text_tasks == (TextTask.COT, TextTask.QA) and config.text_task_repeats == ((TextTask.COT, 3),)
     assert config_to_dict(config)["text_tasks"] == ["cot", "qa"] and config_to_dict(config)["occ_mask"] == "lidar"
     assert config_from_dict(config_to_dict(config)) == config
-    assert set(MODEL_PRESETS) == set(ModelPreset) and "tiny" in MODEL_PRESETS
+    assert ModelPreset("tiny") is ModelPreset.TINY and ModelPreset.TINY in tuple(ModelPreset)
     assert preset(ModelPreset.TINY) == preset("tiny")
     with pytest.raises(ValueError, match="unknown model preset 'huge'; allowed: tiny, small, paligemma2-3b-224"):
         preset("huge")

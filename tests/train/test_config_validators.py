@@ -7,7 +7,7 @@ import pytest
 
 from occvla.config_validation import fraction, int_at_least, non_negative_number
 from occvla.data.cot import CoTConfig
-from occvla.data.dataset import OccMaskMode
+from occvla.data.dataset_options import OccMaskMode
 from occvla.data.labeller import LabellerConfig
 from occvla.data.lane_map import LaneMatchConfig
 from occvla.models.occupancy_head_config import OccupancyHeadConfig

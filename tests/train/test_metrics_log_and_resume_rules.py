@@ -1,7 +1,7 @@
 import pytest
 
+from occvla.models.checkpoint import CheckpointError
 from occvla.models.stage import Stage
-from occvla.train.checkpoint import CheckpointError
 from occvla.train.config import TrainConfig, config_to_dict
 from occvla.train.metrics_log import METRICS_FILE, MetricsLogger, read_metrics
 from occvla.train.resume import check_resume_compatible

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import pytest
 
+from occvla.models.checkpoint import checkpoint_model_config
 from occvla.models.config import BackboneConfig
 from occvla.models.config_io import (
     MODEL_CONFIG_FILE,
@@ -19,7 +20,7 @@ from occvla.models.config_io import (
 )
 from occvla.models.presets import ModelPreset, preset
 from occvla.models.stage import Stage
-from occvla.train.architecture import checkpoint_model_config, resolve_vqvae_config
+from occvla.train.architecture import resolve_vqvae_config
 from occvla.train.config import TrainConfig
 
 
@@ -104,7 +105,7 @@ def test_a_vqvae_stage_takes_its_architecture_from_a_model_config_file(tmp_path)
 
 
 def test_resume_refuses_a_checkpoint_holding_another_architecture(tmp_path):
-    from occvla.train.checkpoint import CheckpointError
+    from occvla.models.checkpoint import CheckpointError
     from occvla.train.resume import check_same_architecture
 
     (tmp_path / MODEL_CONFIG_FILE).write_text(config_to_json(preset("tiny")))

@@ -18,9 +18,9 @@ import torch
 from safetensors.torch import load_file
 
 from occvla.data.dataset import DrivingDataset
+from occvla.models.checkpoint import MODEL_FILE, load_model_weights
 from occvla.models.stage import Stage
 from occvla.train import plan_cache
-from occvla.train.checkpoint import MODEL_FILE, load_model_weights
 from occvla.train.loop import train
 from occvla.train.metrics_log import read_metrics
 from occvla.train.occvla_task import build_model, build_occvla_task

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from occvla.data.dataset import TextTask
+from occvla.data.dataset_options import TextTask
 from occvla.models.stage import Stage
 from occvla.train.config import (
     OptimConfig,

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import torch
 
+from occvla.models.checkpoint import CHECKPOINTS_DIR, list_checkpoints
 from occvla.models.stage import Stage
 from occvla.train import loop
-from occvla.train.checkpoint import CHECKPOINTS_DIR, list_checkpoints
 from occvla.train.loop import DataError, NonFiniteLossError, train
 from occvla.train.metrics_log import read_metrics
 from occvla.train.stages import build_task, resolve_config
@@ -115,6 +115,7 @@ def test_ddp_with_gradient_accumulation_matches_one_process_up_to_fp32_summation
 _KILL_WHILE_SAVING_STEP_4 = textwrap.dedent("""
     import functools, os, signal, sys
     from pathlib import Path
+    from occvla.models.checkpoint import MANIFEST_FILE
     import occvla.train.checkpoint as ckpt
     from occvla.models.stage import Stage
     from occvla.train.loop import train
@@ -122,7 +123,7 @@ _KILL_WHILE_SAVING_STEP_4 = textwrap.dedent("""
 
     real_write = ckpt._fsync_write_text
     def write_then_die_on_the_step_4_manifest(path, text):
-        if path.name == ckpt.MANIFEST_FILE and '"step": 4' in text:
+        if path.name == MANIFEST_FILE and '"step": 4' in text:
             os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no flush: as if the node died
         real_write(path, text)
     ckpt._fsync_write_text = write_then_die_on_the_step_4_manifest

@@ -24,14 +24,14 @@ import re
 from dataclasses import dataclass
 
 from occvla.config_validation import int_in_range, positive_int, positive_number
-from occvla.data.errors import DataFormatError
-from occvla.data.meta_action import (
+from occvla.core.meta_action import (
     META_ACTION_PREFIX,
     DirectionAction,
     MetaAction,
     VelocityAction,
 )
-from occvla.data.nuscenes_qa import STATUS_BY_ATTRIBUTE, STATUSES
+from occvla.core.nuscenes_qa_vocabulary import STATUS_BY_ATTRIBUTE, STATUSES
+from occvla.data.errors import DataFormatError
 from occvla.data.nuscenes_source import ObjectBox
 
 # nuScenes detection classes, written with spaces in text.

@@ -19,7 +19,6 @@ global RNG state.
 
 from __future__ import annotations
 
-import enum
 import functools
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -29,10 +28,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from occvla.config_validation import check_bool_fields, non_negative_int, positive_int, require_enum
 from occvla.constants import NUM_VIEWS, OCC_GRID_SHAPE
+from occvla.core.meta_action import FALLBACK_META_ACTION
 from occvla.data.batch import DrivingBatch, Observation, Targets
+from occvla.data.dataset_options import OccMaskMode, TextTask
 from occvla.data.errors import DataFormatError
-from occvla.data.meta_action import FALLBACK_META_ACTION
 from occvla.data.occ3d import load_occ3d_label
 from occvla.data.occ_pool import block_factors, pool_mask, pool_semantics
 from occvla.data.processor import DrivingProcessor, normalize_views, pad_prompts, pad_training_texts
@@ -41,22 +42,6 @@ from occvla.data.tokenizer import TokenizedText
 
 RECORD_CACHE_SIZE = 256  # frames kept parsed per worker (QA items revisit their frame)
 BYTES_PER_MIB = 1 << 20
-
-
-class OccMaskMode(enum.Enum):
-    CAMERA = "camera"  # the Occ3D camera-visibility mask (default: unobserved != free)
-    LIDAR = "lidar"
-    NONE = "none"  # every voxel counts: teaches "unobserved = free"
-
-
-class TextTask(enum.Enum):
-    COT = "cot"
-    QA = "qa"
-    DESCRIPTION = "description"
-    # OmniDrive-nuScenes (prepare --omnidrive; occvla/data/omnidrive.py): the paper's stage-1 data.
-    OMNI_DESC = "omni_desc"  # the scene description: one item per frame that has one
-    OMNI_VQA = "omni_vqa"  # one item per VQA pair
-    OMNI_CONV = "omni_conv"  # one item per conversation turn
 
 
 @dataclass(frozen=True)
@@ -78,32 +63,29 @@ class DatasetConfig:
     cot_on_every_frame: bool = False
 
     def __post_init__(self):
-        if not (isinstance(self.image_size, int) and self.image_size > 0):
-            raise ValueError(f"DatasetConfig.image_size must be a positive int, got {self.image_size!r}")
-        if not (isinstance(self.image_tokens_per_view, int) and self.image_tokens_per_view >= 0):
-            raise ValueError(f"DatasetConfig.image_tokens_per_view must be an int >= 0, got {self.image_tokens_per_view!r}")
+        owner = "DatasetConfig"
+        check_bool_fields(self)
+        for name in ("image_size", "max_text_length"):
+            positive_int(owner, name, getattr(self, name))
+        for name in ("image_tokens_per_view", "frame_cache_mib"):
+            non_negative_int(owner, name, getattr(self, name))
         if not (isinstance(self.occ_grid_xyz, tuple) and len(self.occ_grid_xyz) == 3):
-            raise ValueError(f"DatasetConfig.occ_grid_xyz must be a tuple (x, y, z), got {self.occ_grid_xyz!r}")
+            raise ValueError(f"{owner}.occ_grid_xyz must be a tuple (x, y, z), got {self.occ_grid_xyz!r}")
         block_factors(OCC_GRID_SHAPE, self.occ_grid_xyz)  # ValueError naming the axis that does not divide
-        if not isinstance(self.occ_mask, OccMaskMode):
-            raise ValueError(f"DatasetConfig.occ_mask must be one of {[m.value for m in OccMaskMode]}, got {self.occ_mask!r}")
-        if (not isinstance(self.tasks, tuple) or not self.tasks or len(set(self.tasks)) != len(self.tasks)
-                or not all(isinstance(t, TextTask) for t in self.tasks)):
-            raise ValueError(f"DatasetConfig.tasks must be a non-empty tuple of distinct "
-                             f"{[t.value for t in TextTask]}, got {self.tasks!r}")
+        require_enum(owner, "occ_mask", self.occ_mask, OccMaskMode)
+        if not isinstance(self.tasks, tuple) or not self.tasks:
+            raise ValueError(f"{owner}.tasks must be a non-empty tuple of distinct TextTask members, got {self.tasks!r}")
+        for i, task in enumerate(self.tasks):
+            require_enum(owner, f"tasks[{i}]", task, TextTask)
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"{owner}.tasks must be a non-empty tuple of distinct TextTask members, got {self.tasks!r}")
         for entry in self.task_repeats:
-            if (not isinstance(entry, tuple) or len(entry) != 2 or entry[0] not in self.tasks
-                    or not isinstance(entry[1], int) or isinstance(entry[1], bool) or entry[1] < 1):
-                raise ValueError(f"DatasetConfig.task_repeats entries must be (one of tasks "
+            if not isinstance(entry, tuple) or len(entry) != 2 or entry[0] not in self.tasks:
+                raise ValueError(f"{owner}.task_repeats entries must be (one of tasks "
                                  f"{[t.value for t in self.tasks]}, int >= 1), got {entry!r}")
+            positive_int(owner, f"task_repeats[{entry[0].value}]", entry[1])
         if len({task for task, _ in self.task_repeats}) != len(self.task_repeats):
-            raise ValueError(f"DatasetConfig.task_repeats names a task twice: {self.task_repeats!r}")
-        if not (isinstance(self.frame_cache_mib, int) and self.frame_cache_mib >= 0):
-            raise ValueError(f"DatasetConfig.frame_cache_mib must be an int >= 0, got {self.frame_cache_mib!r}")
-        if not isinstance(self.cot_on_every_frame, bool):
-            raise ValueError(f"DatasetConfig.cot_on_every_frame must be True or False, got {self.cot_on_every_frame!r}")
-        if not (isinstance(self.max_text_length, int) and self.max_text_length > 0):
-            raise ValueError(f"DatasetConfig.max_text_length must be a positive int, got {self.max_text_length!r}")
+            raise ValueError(f"{owner}.task_repeats names a task twice: {self.task_repeats!r}")
 
     @classmethod
     def tiny(cls, **overrides) -> DatasetConfig:

@@ -29,7 +29,7 @@ import numpy as np
 
 from occvla.config_validation import positive_number
 from occvla.constants import KEYFRAME_DT_S
-from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.core.meta_action import DirectionAction, MetaAction, VelocityAction
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from occvla.config_validation import fraction, positive_int, positive_number
+from occvla.core.meta_action import DirectionAction, MetaAction
+from occvla.data.devkit import NuScenesMap
 from occvla.data.errors import DataFormatError
-from occvla.data.meta_action import DirectionAction, MetaAction
 
 MAP_EXPANSION_DIR = "maps/expansion"
 # Why a frame's direction came from where it did (summary.json `meta_direction_source`).
@@ -121,8 +122,6 @@ class LaneGraph:
 
     @classmethod
     def load(cls, dataroot: Path, location: str, config: LaneMatchConfig = LaneMatchConfig()) -> LaneGraph:
-        from occvla.data.devkit import NuScenesMap  # the devkit only where a map is read
-
         path = Path(dataroot) / MAP_EXPANSION_DIR / f"{location}.json"
         try:
             return cls(NuScenesMap(str(dataroot), location), config)

@@ -16,34 +16,11 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from occvla.core.nuscenes_qa_vocabulary import TEMPLATE_TYPES, QAPair
 from occvla.data.errors import DataFormatError
 from occvla.data.safe_names import check_name
 
 QA_FILENAME = "NuScenes_{split}_questions.json"
-TEMPLATE_TYPES: tuple[str, ...] = ("exist", "count", "object", "status", "comparison")
-# nuScenes attribute -> the status word of NuScenes-QA's closed answer vocabulary.
-STATUS_BY_ATTRIBUTE: dict[str, str] = {
-    "vehicle.moving": "moving",
-    "vehicle.parked": "parked",
-    "vehicle.stopped": "stopped",
-    "pedestrian.moving": "moving",
-    "pedestrian.standing": "standing",
-    "pedestrian.sitting_lying_down": "not standing",
-    "cycle.with_rider": "with rider",
-    "cycle.without_rider": "without rider",
-}
-STATUSES: tuple[str, ...] = tuple(sorted(set(STATUS_BY_ATTRIBUTE.values())))
-
-
-@dataclass(frozen=True)
-class QAPair:
-    sample_token: str
-    question: str
-    answer: str
-    num_hop: int
-    template_type: str
-
-
 @dataclass
 class QAFile:
     """One question file read: its questions by sample and what reading it changed or left out."""

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from occvla.constants import CAMERA_NAMES
+from occvla.core.geometry import global_to_ego, quaternion_to_matrix, wrap_angle, yaw_of_matrix
 from occvla.data.devkit import NuScenes, category_to_detection_name
 from occvla.data.errors import BadFrameError, DataFormatError
-from occvla.data.geometry import global_to_ego, quaternion_to_matrix, wrap_angle, yaw_of_matrix
 from occvla.data.trajectory import EgoPose
 
 # The 13 tables the devkit's NuScenes class loads (nuscenes-devkit 1.2.0, NuScenes.table_names).

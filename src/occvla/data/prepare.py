@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import errno
 import multiprocessing
-import os
 import shutil
 from collections import Counter
 from pathlib import Path
 
 from tqdm import tqdm
 
+from occvla.atomic_write import dir_swapped_in, hidden_temp
 from occvla.data.cot import UNKNOWN_PAST_TEXT
 from occvla.data.errors import DataFormatError, OutOfSpaceError
 from occvla.data.occ3d import load_scene_split
@@ -177,40 +177,17 @@ def prepare_split(
 
 def _write_split(sources: PrepareSources, split: str, out_dir: Path, config: PrepareConfig,
                  tokenizer_from: Path | None, progress: bool) -> dict:
-    tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    (tmp / FRAMES_DIRNAME).mkdir(parents=True)
+    tmp = hidden_temp(out_dir, "partial")  # the previous split, if any, waits as .NAME.old-PID until this is in
+    written = 0  # bytes in tmp when an OSError struck, measured before it is removed
     try:
-        records, texts, summary = _prepare_scenes(sources, split, config, tmp, progress)
-        if not records:
-            raise DataFormatError(f"{sources.nuscenes_dataroot}: split {split!r} produced no frames ({summary['skipped'][:3]})")
-        tokenizer = (load_tokenizer(tokenizer_from) if tokenizer_from is not None
-                     else build_tiny_tokenizer(sorted(texts), config.tokenizer_vocab_size))
-        tokenizer.save_pretrained(str(tmp / TOKENIZER_DIRNAME))
-        index = SplitIndex(
-            format_version=SPLIT_FORMAT_VERSION,
-            split=split,
-            nuscenes_version=sources.nuscenes_version,
-            nuscenes_dataroot=str(Path(sources.nuscenes_dataroot).resolve()),
-            occ3d_root=str(Path(sources.occ3d_root).resolve()),
-            entries=tuple(IndexEntry(r.sample_token, r.scene_name, len(r.qa_kinds), r.meta_action is not None,
-                                     *r.omni_counts)
-                          for r in records),
-        )
-        write_index(tmp, index)
-        write_marker(tmp, COMMAND)
-        write_json(tmp / SUMMARY_FILENAME, summary)  # last: marks the split complete
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out_dir)
+        with dir_swapped_in(out_dir, tmp=tmp):
+            try:
+                (tmp / FRAMES_DIRNAME).mkdir()
+                summary = _fill_split(sources, split, config, tokenizer_from, progress, tmp)
+            except OSError:
+                written = _tree_bytes(tmp)
+                raise
     except OSError as exc:
-        written = _tree_bytes(tmp)
-        shutil.rmtree(tmp, ignore_errors=True)
         if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
         free = shutil.disk_usage(out_dir.parent).free
@@ -219,9 +196,30 @@ def _write_split(sources: PrepareSources, split: str, out_dir: Path, config: Pre
                        f"needs more than the {written / BYTES_PER_MIB:.1f} MiB written before the disk filled, and "
                        f"{free / BYTES_PER_MIB:.1f} MiB are free in {out_dir.parent}; the partial split was "
                        "removed, nothing else changed") from exc
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return summary
+
+
+def _fill_split(sources: PrepareSources, split: str, config: PrepareConfig, tokenizer_from: Path | None,
+                progress: bool, tmp: Path) -> dict:
+    records, texts, summary = _prepare_scenes(sources, split, config, tmp, progress)
+    if not records:
+        raise DataFormatError(f"{sources.nuscenes_dataroot}: split {split!r} produced no frames ({summary['skipped'][:3]})")
+    tokenizer = (load_tokenizer(tokenizer_from) if tokenizer_from is not None
+                 else build_tiny_tokenizer(sorted(texts), config.tokenizer_vocab_size))
+    tokenizer.save_pretrained(str(tmp / TOKENIZER_DIRNAME))
+    index = SplitIndex(
+        format_version=SPLIT_FORMAT_VERSION,
+        split=split,
+        nuscenes_version=sources.nuscenes_version,
+        nuscenes_dataroot=str(Path(sources.nuscenes_dataroot).resolve()),
+        occ3d_root=str(Path(sources.occ3d_root).resolve()),
+        entries=tuple(IndexEntry(r.sample_token, r.scene_name, len(r.qa_kinds), r.meta_action is not None,
+                                 *r.omni_counts)
+                      for r in records),
+    )
+    write_index(tmp, index)
+    write_marker(tmp, COMMAND)
+    write_json(tmp / SUMMARY_FILENAME, summary)  # last: marks the split complete
     return summary
 
 

@@ -47,7 +47,7 @@ class PrepareConfig:
     # Planning L2 / collision score frames with all FUTURE_STEPS waypoints, independent of this value.
     min_future_steps: int = FUTURE_STEPS
     future_agent_radius_m: float = 60.0  # future agent boxes kept for collision checks (3 s at 20 m/s)
-    # Decode every camera image once (catches truncated files; ~60 ms a frame at nuScenes' 1600 x 900).
+    # Decode every camera image once (catches truncated files; costs a full decode of every image).
     # False: only check that each file exists and is not empty.
     verify_images: bool = True
     tokenizer_vocab_size: int = DEFAULT_TINY_VOCAB_SIZE

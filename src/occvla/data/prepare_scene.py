@@ -14,6 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from occvla.constants import FUTURE_STEPS
+from occvla.core.geometry import global_to_ego, quaternion_to_matrix, wrap_angle, yaw_of_matrix
+from occvla.core.meta_action import MetaAction
+from occvla.core.nuscenes_qa_vocabulary import QAPair
 from occvla.data import nuscenes_source as nus
 from occvla.data.cot import (
     DESCRIPTION_PROMPT,
@@ -24,12 +27,10 @@ from occvla.data.cot import (
     scene_mentions,
 )
 from occvla.data.errors import BadFrameError, DataFormatError
-from occvla.data.geometry import global_to_ego, quaternion_to_matrix, wrap_angle, yaw_of_matrix
 from occvla.data.images import verify_image
 from occvla.data.labeller import label_future_meta_action, past_meta_action_or_unknown
 from occvla.data.lane_map import MAP_EXPANSION_DIR, LaneGraph, map_meta_action
-from occvla.data.meta_action import MetaAction
-from occvla.data.nuscenes_qa import QAFile, QAPair, qa_path, read_qa_file
+from occvla.data.nuscenes_qa import QAFile, qa_path, read_qa_file
 from occvla.data.occ3d import label_path, load_occ3d_label
 from occvla.data.omnidrive import OmniDriveFiles, read_omnidrive
 from occvla.data.prepare_config import PrepareConfig, PrepareSources

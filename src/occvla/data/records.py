@@ -24,9 +24,9 @@ from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 
 from occvla.constants import CAMERA_NAMES, FUTURE_STEPS, HISTORY_STEPS
+from occvla.core.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.core.nuscenes_qa_vocabulary import QAPair
 from occvla.data.errors import DataFormatError
-from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
-from occvla.data.nuscenes_qa import QAPair
 from occvla.data.nuscenes_source import CameraInfo, ObjectBox
 from occvla.data.safe_names import check_name, check_relative_path
 

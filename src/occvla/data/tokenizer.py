@@ -17,14 +17,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
 from occvla.data.errors import DataFormatError
-
-if TYPE_CHECKING:
-    from transformers import PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
 PAD_TOKEN, EOS_TOKEN, BOS_TOKEN, UNK_TOKEN, IMAGE_TOKEN = "<pad>", "<eos>", "<bos>", "<unk>", "<image>"
 # Fixed order, so the special ids are 0..4 in every tiny tokenizer.
@@ -56,9 +53,6 @@ def train_bpe(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_SIZE) -> To
 
 def build_tiny_tokenizer(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_SIZE) -> PreTrainedTokenizerFast:
     """Train a byte-level BPE on `texts`; the same texts (in any order) give the same tokenizer."""
-    # transformers is imported where it is used: training the BPE alone starts much faster.
-    from transformers import PreTrainedTokenizerFast
-
     return PreTrainedTokenizerFast(
         tokenizer_object=train_bpe(texts, vocab_size),
         pad_token=PAD_TOKEN,
@@ -71,8 +65,6 @@ def build_tiny_tokenizer(texts: list[str], vocab_size: int = DEFAULT_TINY_VOCAB_
 
 def load_tokenizer(directory: Path) -> PreTrainedTokenizerBase:
     """A tokenizer saved with a prepared split, or a local PaliGemma2 checkpoint directory."""
-    from transformers import AutoTokenizer
-
     directory = Path(directory)
     if not directory.is_dir():
         raise DataFormatError(f"{directory}: tokenizer directory is missing")

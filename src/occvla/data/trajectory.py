@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS
+from occvla.core.geometry import global_to_ego, quaternion_to_matrix
 from occvla.data.errors import BadFrameError
-from occvla.data.geometry import global_to_ego, quaternion_to_matrix
 
 US_PER_S = 1e6
 # Backward-difference acceleration needs two past intervals.

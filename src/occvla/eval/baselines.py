@@ -15,7 +15,7 @@ import torch
 
 from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
 from occvla.data.dataset import DrivingDataset, collate_driving
-from occvla.eval.metrics.planning import PlanningL2Metric, PlanningL2Result
+from occvla.metrics.planning import PlanningL2Metric, PlanningL2Result
 
 # Frames per collated batch while scoring (the demo's val split is a few frames; no model runs).
 _BATCH_FRAMES = 16

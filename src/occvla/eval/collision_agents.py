@@ -28,8 +28,8 @@ import torch
 
 from occvla.data.errors import DataFormatError
 from occvla.data.records import AgentBox, FrameRecord
-from occvla.eval.metrics.agent_boxes import collate_future_agents
-from occvla.eval.metrics.collision import CollisionConvention
+from occvla.metrics.agent_boxes import collate_future_agents
+from occvla.metrics.collision import CollisionConvention
 
 UNIAD_CLASSES = frozenset({"car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle"})
 VAD_CLASSES = UNIAD_CLASSES | {"pedestrian"}

@@ -19,17 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from occvla.data.errors import DataFormatError
-from occvla.eval.evaluate import METRICS_FILE
-from occvla.eval.metrics import (
-    CollisionConvention,
-    CollisionResult,
-    HorizonValues,
-    MetaActionResult,
-    OccupancyResult,
-    PlanningL2Result,
-    QAResult,
-)
-from occvla.eval.metrics.qa import QAGroupAccuracy
 from occvla.eval.report_tables import (
     PlanningEntry,
     ReportRow,
@@ -38,6 +27,17 @@ from occvla.eval.report_tables import (
     planning_table,
     qa_table,
 )
+from occvla.eval.results import METRICS_FILE
+from occvla.metrics import (
+    CollisionConvention,
+    CollisionResult,
+    HorizonValues,
+    MetaActionResult,
+    OccupancyResult,
+    PlanningL2Result,
+    QAResult,
+)
+from occvla.metrics.qa import QAGroupAccuracy
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from occvla.eval.evaluate import EvalConfig
-from occvla.eval.metrics import CollisionConvention
+from occvla.metrics import CollisionConvention
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,8 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from occvla.data.errors import DataFormatError
     from occvla.eval.evaluate import evaluate
     from occvla.eval.trained_model import load_trained_model
-    from occvla.models.backbone import CheckpointKeyError
-    from occvla.train.checkpoint import CheckpointError
+    from occvla.models.checkpoint import CheckpointError
 
     try:
         config = EvalConfig(
@@ -58,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         trained = load_trained_model(args.checkpoint, split_dir=args.split, tokenizer_dir=args.tokenizer,
                                      device=args.device)
         results = evaluate(trained, args.split, args.out, config, overwrite=args.overwrite)
-    except (DataFormatError, CheckpointError, CheckpointKeyError, ValueError, FileExistsError, FileNotFoundError) as exc:
+    except (DataFormatError, CheckpointError, ValueError, FileExistsError, FileNotFoundError) as exc:
         print(f"occvla eval: error: {exc}", file=sys.stderr)
         return 2
     scalars = results.scalars()

@@ -22,10 +22,8 @@ Output folder (written under a temporary name and renamed when complete):
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,37 +31,40 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
+from occvla.atomic_write import dir_swapped_in, hidden_temp, write_file_atomic
+from occvla.config_validation import check_bool_fields, non_negative_int, positive_int, require_enum
 from occvla.constants import OCC_GRID_SHAPE
-from occvla.data.dataset import DrivingDataset, TextTask, collate_driving
+from occvla.data.dataset import DrivingDataset, collate_driving
+from occvla.data.dataset_options import TextTask
 from occvla.data.images import read_rgb
 from occvla.data.occ3d import load_occ3d_label
 from occvla.eval.collision_agents import collision_inputs
-from occvla.eval.metrics import (
+from occvla.eval.report import render_eval_report
+from occvla.eval.results import (
+    METRICS_FILE,
+    PICTURES_DIR,
+    PREDICTIONS_FILE,
+    REPORT_FILE,
+    EvalResults,
+    FrameCounts,
+)
+from occvla.eval.trained_model import TrainedModel, dataset_config_for
+from occvla.metrics import (
     CollisionConfig,
     CollisionConvention,
     CollisionMetric,
-    CollisionResult,
     MetaActionAccuracyMetric,
-    MetaActionResult,
     OccupancyMetric,
-    OccupancyResult,
     PlanningL2Metric,
-    PlanningL2Result,
     QAAccuracyMetric,
     QAResult,
-    to_scalars,
     upsample_to_grid,
 )
-from occvla.eval.trained_model import TrainedModel, dataset_config_for
 from occvla.output_dir import check_replaceable, inside, output_lock, remove_stale_temps, write_marker
 from occvla.viz.prediction import FramePrediction, render_prediction_bev
 from occvla.viz.views import tile_views
 from occvla.viz.voxels3d import render_voxels_3d
 
-METRICS_FILE = "metrics.json"
-PREDICTIONS_FILE = "predictions.jsonl"
-REPORT_FILE = "report.md"
-PICTURES_DIR = "pictures"
 VIEWS_TILE_PX = 224  # each camera view in the tiled picture
 COMMAND = "eval"  # the name in the output folder's marker and lock (occvla/output_dir.py)
 
@@ -84,60 +85,14 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "qa_max_new_tokens"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"EvalConfig.{name} must be a positive int, got {value!r}")
+            positive_int("EvalConfig", name, getattr(self, name))
         for name in ("max_frames", "max_questions", "num_pictures"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"EvalConfig.{name} must be a non-negative int, got {value!r}")
-        if not isinstance(self.collision_convention, CollisionConvention):
-            raise ValueError(f"EvalConfig.collision_convention must be one of "
-                             f"{[c.value for c in CollisionConvention]}, got {self.collision_convention!r}")
+            non_negative_int("EvalConfig", name, getattr(self, name))
+        check_bool_fields(self)
+        require_enum("EvalConfig", "collision_convention", self.collision_convention, CollisionConvention)
         if self.collision_convention.rasterised and self.collision_exclude:
             raise ValueError(f"EvalConfig.collision_exclude applies to the exact collision convention only; "
                              f"{self.collision_convention.value!r} fixes its classes")
-
-
-@dataclass(frozen=True)
-class FrameCounts:
-    """How many frames (and questions) each metric scored."""
-
-    driving: int  # frames whose CoT prompt was run (every key frame, up to max_frames)
-    occupancy: int  # Occ3D mIoU (0 when occupancy was not decoded)
-    qa_frames: int  # frames with at least one scored question
-    qa_questions: int
-    planning: int  # planning L2 and collision: frames with all future waypoints
-    meta_action: int  # frames with a meta-action label
-
-
-@dataclass
-class EvalResults:
-    planning_l2: PlanningL2Result
-    collision: CollisionResult
-    meta_action: MetaActionResult
-    occupancy: OccupancyResult | None  # official: label resolution, camera mask
-    occupancy_model_grid: OccupancyResult | None  # the model's grid vs the pooled label
-    qa: QAResult | None
-    num_frames: int
-    num_questions: int
-    frame_counts: FrameCounts
-    seconds_per_frame: float  # predict() wall time per driving frame (batched)
-    seconds_total: float
-    pictures: list[dict[str, str]] = field(default_factory=list)  # per frame: kind -> path relative to out
-    # The pictured frames' chains of thought: sample_token, prompt, generated text, gt_text (the target).
-    examples: list[dict[str, str]] = field(default_factory=list)
-
-    def scalars(self) -> dict[str, float]:
-        out: dict[str, float] = {}
-        for result in (self.planning_l2, self.collision, self.meta_action, self.qa):
-            if result is not None:
-                out.update(to_scalars(result))
-        if self.occupancy is not None:
-            out.update(to_scalars(self.occupancy))
-        if self.occupancy_model_grid is not None:
-            out.update({f"model_grid_{k}": v for k, v in to_scalars(self.occupancy_model_grid).items()})
-        return out
 
 
 def _chunks(indices: list[int], size: int) -> list[list[int]]:
@@ -158,9 +113,8 @@ def _views_picture(dataset: DrivingDataset, record, path: Path) -> None:
                        expected_wh=(camera.width, camera.height))
         images.append(np.asarray(Image.fromarray(rgb).resize((VIEWS_TILE_PX, VIEWS_TILE_PX))))
     tiled = tile_views(images, tuple(c.name for c in record.cameras))
-    tmp = path.with_name(f".{path.name}.partial")
-    Image.fromarray(tiled).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    write_file_atomic(path, lambda tmp: Image.fromarray(tiled).save(tmp, format="PNG"),
+                      tmp=hidden_temp(path, "partial", pid=False))
 
 
 def _render_pictures(dataset, record, prediction_row: dict, label, pred_occ_XYZ, out_dir: Path) -> dict[str, str]:
@@ -310,12 +264,8 @@ def evaluate(trained: TrainedModel, split_dir: Path, out_dir: Path, config: Eval
 
 
 def _write_eval(trained: TrainedModel, split_dir: Path, out_dir: Path, config: EvalConfig, title: str) -> EvalResults:
-    from occvla.eval.report import render_eval_report  # the report imports this module's result types
-
-    tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
+    # Built in .NAME.partial-PID; the previous eval (renamed .NAME.old-PID) stays whole until the new one is in.
+    with dir_swapped_in(out_dir) as tmp:
         t0 = time.perf_counter()
         with torch.inference_mode(), open(tmp / PREDICTIONS_FILE, "w") as predictions_file:
             driving = _evaluate_driving(trained, split_dir, config, tmp, predictions_file)
@@ -344,14 +294,4 @@ def _write_eval(trained: TrainedModel, split_dir: Path, out_dir: Path, config: E
         (tmp / METRICS_FILE).write_text(json.dumps(metrics, indent=1, allow_nan=False))
         (tmp / REPORT_FILE).write_text(render_eval_report(results, trained, split_dir, title))
         write_marker(tmp, COMMAND)
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.replace(out_dir, old)  # the previous eval stays whole until the new one is in place
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return results

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from occvla.atomic_write import dir_swapped_in
+from occvla.eval.trained_model import load_trained_model
 from occvla.models.config import AdapterKind
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
@@ -27,8 +29,6 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 def export_backbone(checkpoint: Path, out: Path, dtype: torch.dtype = torch.float32) -> Path:
     """Write the backbone of `checkpoint` (a run directory or a step directory) and its tokenizer to
     `out` (which must not exist). bfloat16 halves the size; float32 is bit-exact."""
-    from occvla.eval.trained_model import load_trained_model
-
     out = Path(out)
     if out.exists():
         raise ValueError(f"{out} already exists; export into a new directory")
@@ -38,10 +38,9 @@ def export_backbone(checkpoint: Path, out: Path, dtype: torch.dtype = torch.floa
         raise ValueError(f"{trained.checkpoint}: adapters kind {kind.value!r} live outside PaliGemma2; "
                          f"export a run trained with adapters kind 'none'")
     backbone = trained.model.backbone.to(dtype)
-    tmp = out.with_name(out.name + ".partial")
-    backbone.save_pretrained(tmp, safe_serialization=True)
-    trained.tokenizer.save_pretrained(tmp)
-    tmp.rename(out)
+    with dir_swapped_in(out, tmp=out.with_name(out.name + ".partial"), create=False) as tmp:
+        backbone.save_pretrained(tmp, safe_serialization=True)
+        trained.tokenizer.save_pretrained(tmp)
     return out
 
 

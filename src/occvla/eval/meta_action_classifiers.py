@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from sklearn.ensemble import HistGradientBoostingClassifier
 
-from occvla.data.meta_action import MetaAction
+from occvla.core.meta_action import MetaAction
 from occvla.data.records import FrameRecord
 from occvla.sim.scenario import simulate_scene
 from occvla.sim.synth import scene_name

@@ -15,8 +15,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, replace
 from importlib import resources
@@ -25,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from occvla.atomic_write import unique_temp, write_bytes_atomic
 from occvla.constants import (
     CAMERA_NAMES,
     FUTURE_STEPS,
@@ -33,15 +32,16 @@ from occvla.constants import (
     OCC_FREE_CLASS,
     OCC_GRID_SHAPE,
 )
+from occvla.core.meta_action import DirectionAction, MetaAction, VelocityAction
 from occvla.data.batch import Observation
 from occvla.data.cot import cot_prompt
-from occvla.data.dataset import DrivingDataset, TextTask, collate_driving
+from occvla.data.dataset import DrivingDataset, collate_driving
+from occvla.data.dataset_options import TextTask
 from occvla.data.errors import DataFormatError
 from occvla.data.labeller import LabellerConfig, label_past_meta_action
-from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
 from occvla.data.processor import DrivingProcessor, normalize_views, pad_prompts
-from occvla.eval.metrics import upsample_to_grid
 from occvla.eval.trained_model import TrainedModel, dataset_config_for
+from occvla.metrics import upsample_to_grid
 from occvla.viz.prediction import FramePrediction, render_prediction_bev
 from occvla.viz.voxels3d import render_voxels_3d
 
@@ -180,10 +180,7 @@ def write_occ3d_npz(path: Path, semantics_XYZ: np.ndarray) -> Path:
     buffer = io.BytesIO()
     np.savez_compressed(buffer, semantics=semantics_XYZ.astype(np.uint8), mask_lidar=ones, mask_camera=ones)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    with os.fdopen(fd, "wb") as f:
-        f.write(buffer.getvalue())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, buffer.getvalue(), tmp=unique_temp(path, ".partial"))
     return path
 
 

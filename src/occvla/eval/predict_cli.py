@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
+from occvla.atomic_write import hidden_temp, write_text_atomic
 from occvla.constants import CAMERA_NAMES
 from occvla.output_dir import inside
 
@@ -106,19 +106,17 @@ def predict_from_args(args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> int:
     from occvla.data.errors import DataFormatError
     from occvla.eval.predict import PREDICTION_FILE
-    from occvla.models.backbone import CheckpointKeyError
-    from occvla.train.checkpoint import CheckpointError
+    from occvla.models.checkpoint import CheckpointError
 
     try:
         result = predict_from_args(args)
-    except (DataFormatError, CheckpointError, CheckpointKeyError, ValueError, FileNotFoundError) as exc:
+    except (DataFormatError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"occvla predict: error: {exc}", file=sys.stderr)
         return 2
     text = json.dumps(result, indent=1, allow_nan=False)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        tmp = args.out / f".{PREDICTION_FILE}.partial"
-        tmp.write_text(text)
-        os.replace(tmp, args.out / PREDICTION_FILE)
+        path = args.out / PREDICTION_FILE
+        write_text_atomic(path, text, tmp=hidden_temp(path, "partial", pid=False))
     print(text)
     return 0

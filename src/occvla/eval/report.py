@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from occvla.eval.evaluate import EvalResults, FrameCounts
 from occvla.eval.report_tables import (
     PlanningEntry,
     ReportRow,
@@ -15,6 +14,7 @@ from occvla.eval.report_tables import (
     planning_table,
     qa_table,
 )
+from occvla.eval.results import EvalResults, FrameCounts
 from occvla.eval.trained_model import TrainedModel, trained_with_occupancy
 
 CHECK, CROSS, UNKNOWN = "✓", "✗", "?"

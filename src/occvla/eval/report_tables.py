@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from occvla.constants import OCC_CLASS_NAMES, OCC_MIOU_CLASSES
-from occvla.data.meta_action import DirectionAction, VelocityAction
-from occvla.eval.metrics import (
+from occvla.core.meta_action import DirectionAction, VelocityAction
+from occvla.metrics import (
     HORIZON_NAMES,
     QA_TEMPLATE_TYPES,
     CollisionResult,

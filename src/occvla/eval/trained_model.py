@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from occvla.models.checkpoint import CHECKPOINTS_DIR, TrainerState
 from occvla.models.config_io import config_to_json
 from occvla.models.occvla import OccVLA
 from occvla.models.policy import (  # noqa: F401  (re-exported: eval, predict and the experiments use them from here)
@@ -23,7 +24,7 @@ from occvla.models.policy import (  # noqa: F401  (re-exported: eval, predict an
     run_dir_of,
 )
 from occvla.models.policy_facts import PolicyFacts
-from occvla.train.checkpoint import CHECKPOINTS_DIR, TrainerState, save_checkpoint
+from occvla.train.checkpoint import save_checkpoint
 
 TrainedModel = OccVLAPolicy
 

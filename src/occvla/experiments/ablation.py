@@ -21,17 +21,17 @@ numbers and every run's resolved config.
 Re-running with the same config reuses every finished run and evaluation (a run is finished when its
 newest checkpoint is at max_steps and holds the same resolved config) and resumes an interrupted one.
 
-Sizing. Measured by this runner (its progress lines; `timings` in ablation.json) on this project's
-quiet 2-core CPU, tiny preset, global batch 4 = 2 x 2, 112-px views: wall seconds per optimizer step
-VQ-VAE 0.64-0.76, stage 1 0.43-0.46, stage 2 0.70-0.82 (lambda 1 and 0 alike: the occupancy loss is
-computed either way), stage 3 0.11-0.14; each stage-3 lineage first generates a CoT for every train
-frame (the cache of predicted meta actions, ~0.15 s per frame), and an evaluation took ~25 s per
-variant at 72 val frames + 64 questions. A seed costs about
+Sizing. The runner measures what each part costs (its progress lines; `timings` in ablation.json:
+wall seconds per optimizer step of every run; results/ablation_small/ holds the default run's, and
+README's "Measured numbers" quotes them). Both stage-2 variants cost the same (the occupancy loss is
+computed at lambda 0 too); each stage-3 lineage first generates a CoT for every train frame (the cache
+of predicted meta actions), and each variant is evaluated once. With t_vq, t_1, t_2, t_3 the seconds
+per step of each stage, t_cot per cached train frame and t_eval per evaluation, a seed costs about
 
-    K_vq x 0.7 + K_1 x 0.45 + 2 K_2 x 0.75 + 4 K_3 x 0.13 + 2 x 0.15 s x train frames + 4 x 25 s
+    K_vq t_vq + K_1 t_1 + 2 K_2 t_2 + 4 K_3 t_3 + 2 t_cot x train frames + 4 t_eval
 
 The defaults are the `small` experiment: 60 scenes x 16 frames (270 train / 72 val frames), 40 / 300 /
-100 / 100 steps, seeds 0, 1, 2: 1768 s (29.5 min) for the whole run here, ~9 min per seed.
+100 / 100 steps, seeds 0, 1, 2.
 
     occvla ablation --out runs/ablation_small
 
@@ -49,14 +49,14 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
-from occvla.eval.evaluate import METRICS_FILE
+from occvla.eval.results import METRICS_FILE
 from occvla.experiments import pipeline
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
 from occvla.experiments.ablation_plan import RunSpec, eval_dir, plan_runs, seed_dir
 from occvla.experiments.ablation_report import render_ablation
 from occvla.experiments.pipeline_config import EvalSettings, WorldConfig
+from occvla.models.checkpoint import CHECKPOINTS_DIR, list_checkpoints, load_trainer_state
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
-from occvla.train.checkpoint import CHECKPOINTS_DIR, list_checkpoints, load_trainer_state
 from occvla.train.config import config_to_dict
 from occvla.train.loop import RESOLVED_CONFIG_FILE
 from occvla.train.plan_cache import PLAN_CACHE_FILE

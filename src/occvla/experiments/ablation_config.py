@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from occvla.train.config import MODEL_PRESETS
+from occvla.config_validation import enum_member, fraction, non_negative_int, positive_int, positive_number
+from occvla.experiments.pipeline_config import ZERO_LR_NOTE
+from occvla.models.presets import ModelPreset
 
 
 @dataclass(frozen=True)
@@ -18,7 +20,7 @@ class AblationConfig:
     image_size: int = 112  # the tiny preset's view size
     world_seed: int = 0  # one synthetic world for every seed and variant
     seeds: tuple[int, ...] = (0, 1, 2)  # training seeds (weights init and data order)
-    model_preset: str = "tiny"
+    model_preset: ModelPreset = ModelPreset.TINY
     vqvae_steps: int = 40
     stage1_steps: int = 300
     stage2_steps: int = 100
@@ -39,25 +41,18 @@ class AblationConfig:
         owner = "AblationConfig"
         for name in ("scenes", "frames_per_scene", "image_size", "vqvae_steps", "stage1_steps", "stage2_steps",
                      "stage3_steps", "global_batch_size", "micro_batch_size", "workers", "cot_repeats"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+            positive_int(owner, name, getattr(self, name))
         for name in ("stage1_lr", "stage2_lr"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
-                raise ValueError(f"{owner}.{name} must be a number in [0, 1) (0: the stage's default), got {value!r}")
+            fraction(owner, name, getattr(self, name), ZERO_LR_NOTE)
         for name in ("world_seed", "eval_max_frames", "eval_max_questions"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"{owner}.{name} must be a non-negative int, got {value!r}")
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
-                not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in self.seeds):
+            non_negative_int(owner, name, getattr(self, name))
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"{owner}.seeds must be distinct non-negative ints (at least one), got {self.seeds!r}")
-        if self.model_preset not in MODEL_PRESETS:
-            raise ValueError(f"{owner}.model_preset must be one of {', '.join(MODEL_PRESETS)}, got {self.model_preset!r}")
-        if not isinstance(self.occ_loss_weight, (int, float)) or not 0 < self.occ_loss_weight < float("inf"):
-            raise ValueError(f"{owner}.occ_loss_weight must be a positive finite number (the 'on' lambda), "
-                             f"got {self.occ_loss_weight!r}")
+        for i, seed in enumerate(self.seeds):
+            non_negative_int(owner, f"seeds[{i}]", seed)
+        # A name ("tiny", the CLI's flag) is taken for its member.
+        object.__setattr__(self, "model_preset", enum_member(owner, "model_preset", self.model_preset, ModelPreset))
+        positive_number(owner, "occ_loss_weight", self.occ_loss_weight)  # the 'on' lambda
         if self.global_batch_size % self.micro_batch_size:
             raise ValueError(f"{owner}.global_batch_size ({self.global_batch_size}) must be a multiple of "
                              f"micro_batch_size ({self.micro_batch_size})")

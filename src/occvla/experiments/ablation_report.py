@@ -17,7 +17,7 @@ from pathlib import Path
 
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.eval.compare import ComparedRun, comparison_report
-from occvla.eval.evaluate import METRICS_FILE, PREDICTIONS_FILE
+from occvla.eval.results import METRICS_FILE, PREDICTIONS_FILE
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
 from occvla.experiments.ablation_plan import RunSpec, eval_dir, seed_dir
 from occvla.experiments.pipeline import PREPARED_DIR, eval_frame_baselines

@@ -7,7 +7,8 @@
     OUT/vqvae/checkpoints/step_N/        the scene VQ-VAE as a run `--set vqvae_from=OUT/vqvae` accepts
                                          (weights + config.json, no optimizer state)
     OUT/vlm_metrics.jsonl, OUT/vqvae/metrics.jsonl   the runs' learning curves, as logged
-    OUT/README.md                        the model card: command, world, steps, time, curves, validation
+    OUT/check_slice.json                 the check on a held-out slice (occvla.experiments.base_check)
+    OUT/README.md                        the model card: command, world, steps, time, check, curves, validation
 
 Everything is read from ROOT (world/synth_meta.json, prepared/*/summary.json, vlm/, vqvae/); nothing is
 re-derived from a preset. The folder is built under a temporary name and renamed into place, so an
@@ -26,17 +27,34 @@ from pathlib import Path
 import torch
 from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
+from occvla.atomic_write import dir_swapped_in, hidden_temp
 from occvla.eval.export_backbone import DTYPES, export_backbone
+from occvla.experiments.base_check import (
+    CARD_FILE,
+    CHECK_FILE,
+    HELD_OUT,
+    VQVAE_DIR,
+    CheckSlice,
+    card_section,
+    measure,
+    write_numbers,
+)
+from occvla.models.checkpoint import (
+    CHECKPOINTS_DIR,
+    CheckpointError,
+    TrainerState,
+    load_model_weights,
+    load_trainer_state,
+    resolve_checkpoint,
+)
 from occvla.models.config_io import config_to_json, read_model_config
 from occvla.models.vqvae import SceneVQVAE
 from occvla.output_dir import check_replaceable, write_marker
 from occvla.train import checkpoint as ckpt
 
 COMMAND = "base-card"  # the name in the folder's marker (occvla/output_dir.py)
-VQVAE_DIR = "vqvae"
 METRICS_FILE = "metrics.jsonl"
 VLM_METRICS_FILE = "vlm_metrics.jsonl"
-CARD_FILE = "README.md"
 MIB = 1 << 20
 
 
@@ -94,13 +112,13 @@ def copy_vqvae(source: Path, out: Path) -> Path:
     (the optimizer state stays behind: the base is a start, not a run to resume)."""
     config = read_model_config(source / "config.json")
     model = SceneVQVAE(config)
-    weights = ckpt.load_model_weights(source)
+    weights = load_model_weights(source)
     model.load_state_dict(weights, strict=True)
-    trainer = ckpt.load_trainer_state(source)
-    state = ckpt.TrainerState(step=trainer.step, samples_seen=trainer.samples_seen, world_size=1, schedule={},
+    trainer = load_trainer_state(source)
+    state = TrainerState(step=trainer.step, samples_seen=trainer.samples_seen, world_size=1, schedule={},
                               config={**trainer.config, "note": f"weights of {source}, optimizer state dropped"})
     optimizer = torch.optim.SGD(model.parameters(), lr=0.0)  # no state: nothing to resume
-    return ckpt.save_checkpoint(out / ckpt.CHECKPOINTS_DIR, model, optimizer, state, keep_last=1,
+    return ckpt.save_checkpoint(out / CHECKPOINTS_DIR, model, optimizer, state, keep_last=1,
                                 model_config_json=config_to_json(config))
 
 
@@ -117,12 +135,13 @@ def _folder_bytes(folder: Path) -> int:
 
 
 def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path, vq_ckpt: Path, dtype: str,
-               notes: str = "") -> str:
+               notes: str = "", check: str = "") -> str:
     """The model card of `folder` (being built), which will be moved to `out` (the path the card names);
-    `notes` (markdown: the choices and the measurements behind them) goes in as its own section."""
+    `notes` (markdown: the choices and the measurements behind them) goes in as its own section, and so
+    does `check` (base_check.card_section's), before the learning curves."""
     meta = json.loads((root / "world" / "synth_meta.json").read_text())
     summaries = {s: json.loads((root / "prepared" / s / "summary.json").read_text()) for s in ("train", "val")}
-    vlm_state, vq_state = ckpt.load_trainer_state(vlm_ckpt), ckpt.load_trainer_state(vq_ckpt)
+    vlm_state, vq_state = load_trainer_state(vlm_ckpt), load_trainer_state(vq_ckpt)
     vlm_records, vq_records = read_metrics(root / "vlm"), read_metrics(root / "vqvae")
     vlm_metrics = ("loss", "meta_overall_acc_pct", "meta_velocity_acc_pct", "meta_direction_acc_pct",
                    "meta_unparsed_pct")
@@ -172,7 +191,7 @@ The vocabulary is the base's (its config.json), so data must be prepared with it
 {run_line('VLM', root / 'vlm', vlm_state, vlm_records, vlm_metrics)}{run_line('VQ-VAE', root / 'vqvae', vq_state, vq_records, vq_metrics)}
 - Stored: weights {dtype}; {size / MIB:.1f} MiB in all.
 
-## Learning curves (validation on the first val batches; the full logs are `{VLM_METRICS_FILE}` and `{VQVAE_DIR}/{METRICS_FILE}`)
+{check + chr(10) if check else ""}## Learning curves (validation on the first val batches; the full logs are `{VLM_METRICS_FILE}` and `{VQVAE_DIR}/{METRICS_FILE}`)
 
 VLM (val loss = text cross-entropy over the first val items, mostly QA and descriptions; the meta-action
 columns score the generated chains of thought among them, one or two rows: a wiring check, not a measure):
@@ -185,37 +204,36 @@ VQ-VAE (val mIoU / IoU in % of the reconstruction inside the camera mask):
 
 
 def build_base(root: Path, out: Path, command: str, dtype: str = "float32", seed: int | None = None,
-               notes: Path | None = None) -> Path:
+               notes: Path | None = None, check: CheckSlice = HELD_OUT) -> Path:
     """`seed`, when given, must be the world's (a check that ROOT holds the world the command made);
-    `notes`: a markdown file quoted in the card (e.g. configs/pretrain/README.md)."""
+    `notes`: a markdown file quoted in the card (e.g. configs/pretrain/README.md); `check`: the held-out
+    slice the folder is measured on (check_slice.json and the card's section)."""
     root, out = Path(root), Path(out)
     world_seed = json.loads((root / "world" / "synth_meta.json").read_text())["seed"]
     if seed is not None and seed != world_seed:
         raise ValueError(f"{root / 'world'}: synthesised with seed {world_seed}, not --seed {seed}")
+    if check.seed == world_seed:
+        raise ValueError(f"the check slice's seed {check.seed} is the training world's: it would not be held out")
     notes_text = _demote_headings(Path(notes).read_text()) if notes is not None else ""
-    vlm_ckpt = ckpt.resolve_checkpoint(root / "vlm")
-    vq_ckpt = ckpt.resolve_checkpoint(root / "vqvae")
+    vlm_ckpt = resolve_checkpoint(root / "vlm")
+    vq_ckpt = resolve_checkpoint(root / "vqvae")
     if out.exists():
         check_replaceable(out, COMMAND, {"--root": root})
-    tmp = out.with_name(f".{out.name}.partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    export_backbone(vlm_ckpt, tmp, DTYPES[dtype])
-    vq_run = tmp / VQVAE_DIR
-    copy_vqvae(vq_ckpt, vq_run)
-    shutil.copyfile(root / "vqvae" / METRICS_FILE, vq_run / METRICS_FILE)
-    shutil.copyfile(root / "vlm" / METRICS_FILE, tmp / VLM_METRICS_FILE)
-    write_marker(tmp, COMMAND)
-    for _ in range(2):  # the second time with the card's own bytes in the size it states
-        text = write_card(root, tmp, out, command, vlm_ckpt, vq_ckpt, dtype, notes_text)
-        (tmp / CARD_FILE).write_text(text)
-    if out.exists():
-        old = out.with_name(f".{out.name}.old")
-        out.rename(old)
-        tmp.rename(out)
-        shutil.rmtree(old)
-    else:
-        tmp.rename(out)
+    # export_backbone creates the folder (it refuses an existing one).
+    with dir_swapped_in(out, tmp=hidden_temp(out, "partial", pid=False), old=hidden_temp(out, "old", pid=False),
+                        create=False) as tmp:
+        export_backbone(vlm_ckpt, tmp, DTYPES[dtype])
+        vq_run = tmp / VQVAE_DIR
+        copy_vqvae(vq_ckpt, vq_run)
+        shutil.copyfile(root / "vqvae" / METRICS_FILE, vq_run / METRICS_FILE)
+        shutil.copyfile(root / "vlm" / METRICS_FILE, tmp / VLM_METRICS_FILE)
+        write_marker(tmp, COMMAND)
+        numbers = measure(tmp, check)
+        write_numbers(tmp / CHECK_FILE, numbers)
+        check_text = card_section(numbers, out)
+        for _ in range(2):  # the second time with the card's own bytes in the size it states
+            text = write_card(root, tmp, out, command, vlm_ckpt, vq_ckpt, dtype, notes_text, check_text)
+            (tmp / CARD_FILE).write_text(text)
     return out
 
 
@@ -230,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         path = build_base(args.root, args.out, args.command, args.dtype, args.seed, args.notes)
-    except (ValueError, FileNotFoundError, ckpt.CheckpointError) as exc:
+    except (ValueError, FileNotFoundError, CheckpointError) as exc:
         print(f"base_card: error: {exc}", file=sys.stderr)
         return 1
     print(f"wrote {path} ({_folder_bytes(path) / MIB:.1f} MiB)")

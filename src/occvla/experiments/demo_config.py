@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig, check_int
+from occvla.config_validation import non_negative_int, positive_int
+from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig
 
 # Stage keys in the order the demo trains them, and each one's run folder under OUT/.
 STAGE_KEYS = ("vqvae", "1", "2", "3")
@@ -14,15 +15,12 @@ STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Defaults sized to finish in < 10 minutes on a 2-core CPU. Steps and learning rates are per stage:
-    the tiny preset is random-initialised, so the text stages get more than the paper's rate for
-    fine-tuning a pretrained VLM (1e-4), and step costs differ several-fold. Measured on a quiet 2-core
-    machine with these defaults (8 scenes: 36 train / 12 val frames; 20/200/40/40 steps; the text base
-    trained, CoT listed 8 times): 188 s in all, wall s/step VQ-VAE 0.7, stage 1 0.5, stage 2 0.8, stage 3
-    0.1; text loss 6.31 -> 0.93 and every generated CoT ends in a parsable meta action (before the
-    text base trained and the CoT was repeated, none did: each began with the commonest QA answer).
-    Planning L2 (UniAD) 1/2/3 s 0.38/1.11/2.18 m vs constant velocity 0.25/0.79/2.04 m on the 12 val
-    frames (the head overfits 36 frames); meta-action both-right 33 %, QA 25 %, Occ3D mIoU 1.9 %.
+    """Defaults sized to finish in < 10 minutes on a 2-core CPU (README's "Measured numbers" has what a
+    run of them took and scored). Steps and learning rates are per stage: the tiny preset is
+    random-initialised, so the text stages get more than the paper's rate for fine-tuning a pretrained
+    VLM (1e-4), and step costs differ several-fold. The text base trains and the CoT is listed 8 times
+    because without them no generated CoT ended in a parsable meta action (each began with the
+    commonest QA answer); with them every one does.
 
     One seed, `world.seed`, draws the world and every stage's weights and data order."""
 
@@ -49,8 +47,8 @@ class DemoConfig:
             self._budget(key).check(f"{owner}.{STAGE_DIRS[key]}")
         self.batch.check(f"{owner}.batch")
         self.eval.check(f"{owner}.eval")
-        check_int(owner, "steps_per_stage", self.steps_per_stage, positive=False)
-        check_int(owner, "cot_repeats", self.cot_repeats, positive=True)
+        non_negative_int(owner, "steps_per_stage", self.steps_per_stage)
+        positive_int(owner, "cot_repeats", self.cot_repeats)
 
     def _budget(self, stage_key: str) -> StageBudget:
         return {"vqvae": self.vqvae, "1": self.stage1, "2": self.stage2, "3": self.stage3}[stage_key]

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from occvla.eval.baselines import BaselineL2, render_baselines_table
-from occvla.eval.evaluate import EvalResults
 from occvla.eval.report import render_eval_report
+from occvla.eval.results import EvalResults
 from occvla.eval.trained_model import TrainedModel
 from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
 from occvla.experiments.pipeline import EVAL_DIR, PREPARED_DIR, in_step_seconds, validation_summary

@@ -11,16 +11,18 @@ applied by `dataclasses.replace`, so no caller writes `--set key=value` strings.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import replace
 from pathlib import Path
 
-from occvla.data.dataset import DrivingDataset, TextTask
+from occvla.atomic_write import write_text_atomic
+from occvla.data.dataset import DrivingDataset
+from occvla.data.dataset_options import TextTask
 from occvla.data.prepare import PrepareSources, prepare_split
 from occvla.data.tokenizer import TOKENIZER_DIRNAME
 from occvla.eval.baselines import BaselineL2, planning_baselines
-from occvla.eval.evaluate import EvalConfig, EvalResults, evaluate
+from occvla.eval.evaluate import EvalConfig, evaluate
+from occvla.eval.results import EvalResults
 from occvla.eval.trained_model import TrainedModel, dataset_config_for, load_trained_model
 from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig
 from occvla.models.config import OccVLAConfig
@@ -160,9 +162,7 @@ def eval_frame_baselines(val_dir: Path, model_config: OccVLAConfig, tokenizer, m
 
 def write_atomic(path: Path, text: str) -> None:
     """Write through a `.NAME.partial-PID` temp and a rename: readers see the old file or the new one."""
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def write_json_atomic(path: Path, content: dict) -> None:

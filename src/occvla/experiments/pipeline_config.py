@@ -6,18 +6,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from occvla.config_validation import fraction, non_negative_int, positive_int
 
-def check_int(owner: str, name: str, value: object, *, positive: bool) -> None:
-    """`value` is an int (not a bool), > 0 when `positive`, else >= 0; the message names owner.name."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < (1 if positive else 0):
-        kind = "a positive" if positive else "a non-negative"
-        raise ValueError(f"{owner}.{name} must be {kind} int, got {value!r}")
-
-
-def check_lr(owner: str, name: str, value: object) -> None:
-    """A peak learning rate in [0, 1); 0 keeps the named stage config's."""
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
-        raise ValueError(f"{owner}.{name} must be a number in [0, 1) (0: the stage's default), got {value!r}")
+# What a peak learning rate of 0 means (the named stage config's is kept), in the messages that refuse one.
+ZERO_LR_NOTE = " (0: the stage's default)"
 
 
 @dataclass(frozen=True)
@@ -34,8 +26,8 @@ class WorldConfig:
 
     def check(self, owner: str) -> None:
         for name in ("scenes", "frames_per_scene", "image_size", "workers"):
-            check_int(owner, name, getattr(self, name), positive=True)
-        check_int(owner, "seed", self.seed, positive=False)
+            positive_int(owner, name, getattr(self, name))
+        non_negative_int(owner, "seed", self.seed)
 
 
 @dataclass(frozen=True)
@@ -46,8 +38,8 @@ class StageBudget:
     lr: float = 0.0
 
     def check(self, owner: str) -> None:
-        check_int(owner, "steps", self.steps, positive=True)
-        check_lr(owner, "lr", self.lr)
+        positive_int(owner, "steps", self.steps)
+        fraction(owner, "lr", self.lr, ZERO_LR_NOTE)
 
 
 @dataclass(frozen=True)
@@ -58,8 +50,8 @@ class BatchConfig:
     micro_size: int = 2
 
     def check(self, owner: str) -> None:
-        check_int(owner, "global_size", self.global_size, positive=True)
-        check_int(owner, "micro_size", self.micro_size, positive=True)
+        positive_int(owner, "global_size", self.global_size)
+        positive_int(owner, "micro_size", self.micro_size)
         if self.global_size % self.micro_size:
             raise ValueError(f"{owner}: global_batch_size ({self.global_size}) must be a multiple of "
                              f"micro_batch_size ({self.micro_size})")
@@ -75,4 +67,4 @@ class EvalSettings:
 
     def check(self, owner: str) -> None:
         for name in ("max_frames", "max_questions", "pictures"):
-            check_int(owner, name, getattr(self, name), positive=False)
+            non_negative_int(owner, name, getattr(self, name))

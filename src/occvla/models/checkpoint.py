@@ -24,7 +24,6 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from occvla.atomic_write import unique_temp, write_file_atomic
 from occvla.models.config import OccVLAConfig
 from occvla.models.config_io import MODEL_CONFIG_FILE, ModelConfigError, read_model_config
 from occvla.models.vqvae_config import VQVAEConfig
@@ -303,14 +303,8 @@ def save_weights_file(module: nn.Module, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors, metadata = tied_safetensors(module.state_dict())
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_file_atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata),
+                      tmp=unique_temp(path, ".tmp"))
 
 
 def load_weights_file(module: nn.Module, path: str | Path) -> None:

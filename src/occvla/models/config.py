@@ -12,7 +12,15 @@ from typing import Any, Protocol
 
 from transformers import Gemma2Config, PaliGemmaConfig, SiglipVisionConfig
 
-from occvla.config_validation import check_bool_fields, positive_int, positive_number, require_enum
+from occvla.config_validation import (
+    check_bool_fields,
+    fraction,
+    int_in_range,
+    non_negative_number,
+    positive_int,
+    positive_number,
+    require_enum,
+)
 from occvla.constants import NUM_VIEWS
 from occvla.models.occupancy_head_config import OccupancyHeadConfig
 from occvla.models.planning_head_config import PlanningHeadConfig
@@ -95,12 +103,8 @@ class BackboneConfig:
                      "max_position_embeddings", "vision_hidden_size", "vision_intermediate_size",
                      "vision_num_layers", "vision_num_heads", "patch_size", "image_size", "num_views"):
             positive_int(owner, name, getattr(self, name))
-        for name in ("image_token_id", "pad_token_id", "bos_token_id", "eos_token_id"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < self.vocab_size:
-                raise ValueError(
-                    f"{owner}.{name} must be a token id in [0, vocab_size={self.vocab_size}), got {value!r}"
-                )
+        for name in ("image_token_id", "pad_token_id", "bos_token_id", "eos_token_id"):  # ids below vocab_size
+            int_in_range(owner, name, getattr(self, name), 0, self.vocab_size - 1)
         if self.text_num_heads % self.text_num_kv_heads:
             raise ValueError(
                 f"{owner}.text_num_kv_heads={self.text_num_kv_heads} must divide text_num_heads={self.text_num_heads} (GQA)"
@@ -304,8 +308,7 @@ class AdapterConfig:
         require_enum("AdapterConfig", "kind", self.kind, AdapterKind)
         for name in ("bottleneck_dim", "lora_rank", "lora_alpha"):
             positive_int("AdapterConfig", name, getattr(self, name))
-        if not isinstance(self.lora_dropout, (int, float)) or not 0 <= self.lora_dropout < 1:
-            raise ValueError(f"AdapterConfig.lora_dropout must be in [0, 1), got {self.lora_dropout!r}")
+        fraction("AdapterConfig", "lora_dropout", self.lora_dropout)
         allowed = {"q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"}
         if not self.lora_target_modules or not set(self.lora_target_modules) <= allowed:
             raise ValueError(
@@ -370,10 +373,7 @@ class OccVLAConfig:
             raise ValueError(
                 f"{owner}.occ_head.num_classes must equal vqvae.num_classes={self.vqvae.num_classes}"
             )
-        if not isinstance(self.occ_loss_weight, (int, float)) or self.occ_loss_weight < 0:
-            raise ValueError(
-                f"{owner}.occ_loss_weight must be a non-negative number, got {self.occ_loss_weight!r}"
-            )
+        non_negative_number(owner, "occ_loss_weight", self.occ_loss_weight)
         require_enum(owner, "planning_meta_source", self.planning_meta_source, PlanningMetaSource)
         check_bool_fields(self)
         positive_int(owner, "max_new_tokens", self.max_new_tokens)

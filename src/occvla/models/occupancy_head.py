@@ -13,8 +13,8 @@ Memory. The logits hold B * 18 * X * Y * Z values: 11.52 M per sample at the Occ
 (200 x 200 x 16), i.e. 46 MB in fp32 or 23 MB in bf16, and the cross-entropy keeps an fp32
 log-softmax of the same size for backward. The decoder's activations dominate, not the logits:
 benchmarks/vqvae_heads_memory.py measures what one sample's forward + CE saves for backward at the
-Occ3D grid (D = 2304, 625 queries, p = 2): 526 MiB in fp32, 345 MiB under bf16 autocast (on CPU,
-where SDPA also keeps the three 2,500 x 2,500 attention maps; fused GPU kernels do not).
+Occ3D grid (D = 2304, 625 queries, p = 2; README's "Measured numbers" has the figures). On CPU, SDPA
+also keeps the three 2,500 x 2,500 attention maps; fused GPU kernels do not.
 """
 
 from __future__ import annotations

@@ -26,13 +26,6 @@ class OccLossMask(enum.Enum):
     CAMERA = "camera"
     NONE = "none"
 
-    @classmethod
-    def parse(cls, value: str) -> OccLossMask:
-        for mode in cls:
-            if value == mode.value:
-                return mode
-        raise ValueError(f"unknown occupancy loss mask {value!r}; allowed: {', '.join(m.value for m in cls)}")
-
 
 @dataclass(frozen=True)
 class OccupancyHeadConfig:

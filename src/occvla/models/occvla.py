@@ -22,8 +22,8 @@ from torch.nn import functional as F
 from transformers import PaliGemmaForConditionalGeneration
 from transformers.cache_utils import Cache
 
+from occvla.core.meta_action import MetaAction, parse_meta_action
 from occvla.data.batch import Observation, Targets
-from occvla.data.meta_action import MetaAction, parse_meta_action
 from occvla.models.adapters import ResidualAdapters, inject_lora
 from occvla.models.backbone import build_backbone, count_parameters, load_backbone
 from occvla.models.config import AdapterKind, OccVLAConfig, PlanningMetaSource

@@ -39,7 +39,7 @@ from collections.abc import Mapping
 import torch
 
 from occvla.constants import OCC_GRID_SHAPE
-from occvla.models.backbone import CheckpointKeyError
+from occvla.models.checkpoint import CheckpointKeyError
 from occvla.models.vqvae import SceneVQVAE
 from occvla.models.vqvae_config import VQVAEConfig
 

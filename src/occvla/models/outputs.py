@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from occvla.data.meta_action import MetaAction
+from occvla.core.meta_action import MetaAction
 
 
 @dataclass

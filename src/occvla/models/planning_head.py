@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from occvla.constants import KEYFRAME_DT_S
-from occvla.data.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
+from occvla.core.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.models.planning_head_config import PlanningHeadConfig
 
 __all__ = ["PlanningHead", "PlanningHeadConfig", "waypoint_mse"]

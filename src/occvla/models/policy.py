@@ -20,8 +20,6 @@ same strict loader; a corrupt, missing or mismatched file is a CheckpointError n
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +27,9 @@ from typing import Any
 import torch
 from safetensors.torch import save_file
 
-from occvla.data.dataset import DatasetConfig, OccMaskMode, TextTask
+from occvla.atomic_write import dir_swapped_in
+from occvla.data.dataset import DatasetConfig
+from occvla.data.dataset_options import OccMaskMode, TextTask
 from occvla.data.errors import DataFormatError
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.models.checkpoint import (
@@ -193,11 +193,8 @@ class OccVLAPolicy:
         """Write the policy folder `directory` atomically (into `.tmp-<name>`, renamed when complete;
         an existing folder of that name is replaced whole). Returns `directory`."""
         directory = Path(directory)
-        tmp = directory.parent / f"{TMP_PREFIX}{directory.name}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-        try:
+        with dir_swapped_in(directory, tmp=directory.parent / f"{TMP_PREFIX}{directory.name}",
+                            old=directory.parent / f"{TMP_PREFIX}replaced-{directory.name}") as tmp:
             tensors, metadata = tied_safetensors(self.model.state_dict())
             save_file(tensors, str(tmp / MODEL_FILE), metadata=metadata)
             files = {MODEL_CONFIG_FILE: config_to_json(self.config), **policy_files(self.config, self.facts),
@@ -207,12 +204,4 @@ class OccVLAPolicy:
                 fsync_write_text(tmp / name, text)
             self.tokenizer.save_pretrained(str(tmp / TOKENIZER_DIRNAME))
             fsync_write_text(tmp / MANIFEST_FILE, manifest_text(tmp, self.step))
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        if directory.exists():
-            stale = directory.parent / f"{TMP_PREFIX}replaced-{directory.name}"
-            os.replace(directory, stale)
-            shutil.rmtree(stale)
-        os.replace(tmp, directory)
         return directory

@@ -20,7 +20,7 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass
 
-from occvla.data.geometry import wrap_angle
+from occvla.core.geometry import wrap_angle
 from occvla.sim import nuscenes_tables as nt
 from occvla.sim.rig import LIDAR_NAME, camera_yaw_deg, yaw_quaternion
 

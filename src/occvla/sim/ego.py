@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, field
 
 from occvla.constants import EGO_LENGTH_M, KEYFRAME_DT_S
-from occvla.data.meta_action import DirectionAction
+from occvla.core.meta_action import DirectionAction
 from occvla.sim.agents import LANE_HALF_CORRIDOR_M, Agent, Motion, advance
 from occvla.sim.world import CROSSWALK_HALF_WIDTH_M, LANE_WIDTH_M, Layout, Turn
 

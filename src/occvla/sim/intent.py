@@ -9,7 +9,7 @@ majority of the window's steps (accelerating / braking / neither).
 from __future__ import annotations
 
 from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
-from occvla.data.meta_action import DirectionAction, MetaAction, VelocityAction
+from occvla.core.meta_action import DirectionAction, MetaAction, VelocityAction
 from occvla.sim.ego import ACCEL_MPS2, DECEL_MPS2, StepLog
 
 STOP_MIN_STEPS = 4  # "stop": at rest (or crawling) for at least 2 s of the 3 s window

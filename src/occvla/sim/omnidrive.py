@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 
-from occvla.data.meta_action import MetaAction
+from occvla.core.meta_action import MetaAction
 from occvla.sim.qa import PLURAL, RELATIONS, QAObject
 
 NEAR_M = 20.0  # "nearby" in the VQA questions

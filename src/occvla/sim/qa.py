@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occvla.data.nuscenes_qa import STATUS_BY_ATTRIBUTE, STATUSES, TEMPLATE_TYPES  # noqa: F401 (synth imports them here)
+from occvla.core.nuscenes_qa_vocabulary import STATUS_BY_ATTRIBUTE, STATUSES, TEMPLATE_TYPES  # noqa: F401 (synth imports them here)
 from occvla.sim.agents import ALL_CLASSES
 
 OBJECT_NAMES: tuple[str, ...] = tuple(c.qa_name for c in ALL_CLASSES)

@@ -3,8 +3,8 @@
 The rig is fixed in the ego frame and the grid is ego-centred, so the ordered list of voxels each
 pixel's ray crosses never changes: it is computed once (`RayPaths.build`, an Amanatides-Woo voxel
 traversal) and every frame only reads the frame's classes along those lists until the first
-occupied voxel. The loops are compiled with numba (plain numpy spends ~120 ms a frame on the
-gather alone; the compiled loop stops at the first hit).
+occupied voxel. The loops are compiled with numba (plain numpy gathers every step of every ray
+before it can find the first hit; the compiled loop stops at the first hit).
 Shape legend: R rays, K steps along a ray, N = X*Y*Z voxels (+1 sentinel, always free).
 """
 

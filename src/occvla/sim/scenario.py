@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
-from occvla.data.meta_action import MetaAction
+from occvla.core.meta_action import MetaAction
 from occvla.sim.agents import (
     BARRIER,
     BICYCLE,

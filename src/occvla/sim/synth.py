@@ -1,93 +1,37 @@
 """`occvla synth`: write a synthetic world in the nuScenes / Occ3D / NuScenes-QA formats.
 
 Scenes are simulated and rendered independently (one task per scene, any number of worker
-processes); each task writes its scene's files and returns its table records, which the parent
-merges in scene order, so the output never depends on the worker count or scheduling. Everything
+processes; occvla/sim/synth_scene.py); each task writes its scene's files and returns its table
+records, which the parent merges in scene order and writes as the nuScenes tables, Occ3D annotations,
+NuScenes-QA and OmniDrive files here, so the output never depends on the worker count or scheduling.
+The config (`SynthConfig`, occvla/sim/synth_config.py) is importable from here too. Everything
 goes into a temporary sibling directory that is renamed into place after `synth_meta.json`, the
 completion marker, has been written: an interrupted run leaves no complete-looking DIR.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import multiprocessing
-import os
-import shutil
-import zipfile
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from occvla.config_validation import fraction, int_at_least, int_in_range, non_negative_int, positive_int
-from occvla.constants import CAMERA_NAMES, OCC_GRID_SHAPE
+from occvla.atomic_write import dir_swapped_in, write_file_atomic
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps, write_marker
-from occvla.sim import capture_timeline as ct
 from occvla.sim import hd_map
 from occvla.sim import nuscenes_tables as nt
-from occvla.sim.occupancy import global_to_ego_xy, object_voxels, occ3d_labels, voxelise
-from occvla.sim.omnidrive import frame_files as omnidrive_files
-from occvla.sim.qa import STATUS_BY_ATTRIBUTE, QAObject, generate_questions, question_text
-from occvla.sim.rig import LIDAR_NAME, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, make_rig, yaw_quaternion
-from occvla.sim.scenario import SceneSim, frame_boxes, simulate_scene
-from occvla.sim.sensors import SensorModel
-from occvla.sim.world import GROUND_TOP_Z
+from occvla.sim.rig import make_rig
+from occvla.sim.synth_config import SynthConfig
+from occvla.sim.synth_scene import build_scene, scene_name, sensors_for  # noqa: F401 (scene_name: callers import it here)
 
 SYNTH_VERSION = "occvla-synth-1"
 NUSCENES_VERSION = "v1.0-synth"
 META_FILE = "synth_meta.json"
 COMMAND = "synth"  # the name in the output folder's marker and lock (occvla/output_dir.py)
-JPEG_QUALITY = 90
-ANNOTATION_RANGE_M = 50.0  # nuScenes annotates objects around the ego within about this range
-ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed member timestamps: npz bytes depend only on content
-NPZ_COMPRESS_LEVEL = 6  # zlib default: ~22 KB a frame (level 1: ~52 KB, level 3: ~37 KB)
-MIN_FRAMES_PER_SCENE = 2
 MAP_PNG_SIZE = 64
-
-
-@dataclass(frozen=True)
-class SynthConfig:
-    out: Path
-    scenes: int = 4
-    frames_per_scene: int = 40  # 20 s at 2 Hz, like nuScenes
-    image_size: int | tuple[int, int] = 112  # square side, or (width, height) like nuScenes' (1600, 900)
-    seed: int = 0
-    workers: int = 2
-    val_fraction: float = 0.2
-    overwrite: bool = False
-
-    def __post_init__(self) -> None:
-        owner = "SynthConfig"
-        positive_int(owner, "scenes", self.scenes)
-        int_at_least(owner, "frames_per_scene", self.frames_per_scene, MIN_FRAMES_PER_SCENE)
-        sides = (self.image_size,) if isinstance(self.image_size, int) else self.image_size
-        if not (isinstance(sides, tuple) and len(sides) in (1, 2)):
-            raise ValueError(f"{owner}.image_size must be an int or a (width, height) pair of ints, "
-                             f"got {self.image_size!r}")
-        for i, side in enumerate(sides):
-            name = "image_size" if isinstance(self.image_size, int) else f"image_size[{i}]"
-            int_in_range(owner, name, side, MIN_IMAGE_SIZE, MAX_IMAGE_SIZE)
-        non_negative_int(owner, "seed", self.seed)
-        positive_int(owner, "workers", self.workers)
-        fraction(owner, "val_fraction", self.val_fraction)
-
-    @property
-    def image_wh(self) -> tuple[int, int]:
-        return (self.image_size, self.image_size) if isinstance(self.image_size, int) else self.image_size
-
-    def args_dict(self) -> dict:
-        d = asdict(self)
-        d.pop("out")
-        d.pop("workers")  # the output does not depend on it
-        d.pop("overwrite")
-        return d
-
-
-def scene_name(index: int) -> str:
-    return f"scene-{index:04d}"
 
 
 def val_scene_indices(cfg: SynthConfig) -> set[int]:
@@ -98,200 +42,8 @@ def val_scene_indices(cfg: SynthConfig) -> set[int]:
     return {int(i) for i in order[:n_val]}
 
 
-# --- writers -------------------------------------------------------------------------------------
-def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """A compressed .npz whose bytes depend only on the arrays (numpy's writer stamps the time)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_COMPRESS_LEVEL) as zf:
-        for key, arr in arrays.items():
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info._compresslevel = NPZ_COMPRESS_LEVEL  # ZipFile.writestr(ZipInfo) ignores the archive's level
-            member = io.BytesIO()
-            np.lib.format.write_array(member, np.ascontiguousarray(arr), allow_pickle=False)
-            zf.writestr(info, member.getvalue())
-    path.write_bytes(buf.getvalue())
-
-
 def write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=None, separators=(",", ":"), sort_keys=False) + "\n")
-
-
-def _jpeg_bytes(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="JPEG", quality=JPEG_QUALITY)
-    return buf.getvalue()
-
-
-_r = nt.table_float
-
-
-# --- one scene -----------------------------------------------------------------------------------
-_SENSORS: dict[tuple[int, int], SensorModel] = {}
-
-
-def _sensors(image_wh: tuple[int, int]) -> SensorModel:
-    if image_wh not in _SENSORS:
-        _SENSORS[image_wh] = SensorModel(*image_wh)
-    return _SENSORS[image_wh]
-
-
-def _channel_formats(sensors: SensorModel) -> dict[str, ct.ChannelFormat]:
-    formats = {cam.name: ct.ChannelFormat("jpg", "jpg", cam.width, cam.height) for cam in sensors.rig}
-    formats[LIDAR_NAME] = ct.ChannelFormat("pcd", "pcd.bin", 0, 0)
-    return formats
-
-
-def _qa_answer(template_type: str, answer: str) -> str | int:
-    """NuScenes-QA writes count answers as JSON numbers (its loader and evaluator str() them)."""
-    return int(answer) if template_type == "count" else answer
-
-
-def build_scene(cfg: SynthConfig, index: int, root: Path, split: str) -> dict:
-    """Simulate, render and write one scene; returns its table records and side outputs."""
-    seed = cfg.seed
-    sensors = _sensors(cfg.image_wh)
-    sim = simulate_scene(seed, index, cfg.frames_per_scene)
-    name = scene_name(index)
-    tok = lambda *p: nt.make_token(seed, name, *p)  # noqa: E731
-    scene_token, log_token = tok("scene"), tok("log")
-    sample_tokens = [tok("sample", f) for f in range(sim.num_frames)]
-    rec: dict[str, list] = {k: [] for k in ("ego_pose", "sample", "sample_data", "sample_annotation", "instance")}
-    origin = nt.scene_origin(index)  # the scene's place in the shared map: every written global pose is shifted
-    global_poses = [(x + origin[0], y + origin[1], yaw) for x, y, yaw in sim.ego_poses]
-    captures = ct.scene_capture_records(seed, tok, index, name, global_poses, sample_tokens, _channel_formats(sensors))
-    for c in captures:
-        rec["sample_data"].append(c.sample_data)
-        rec["ego_pose"].append(c.ego_pose)
-    key = {(c.capture.channel, c.capture.frame): c for c in captures if c.capture.is_key_frame}
-    truth, questions, occ_infos, omnidrive = [], [], {}, {}
-    ann_chain: dict[int, list[str]] = {}
-    nbytes = 0
-    for f in range(sim.num_frames):
-        ts = nt.frame_timestamp(index, f)
-        rec["sample"].append({"token": sample_tokens[f], "timestamp": ts,
-                              "prev": sample_tokens[f - 1] if f > 0 else "",
-                              "next": sample_tokens[f + 1] if f + 1 < sim.num_frames else "", "scene_token": scene_token})
-        semantics, instance = voxelise(sim.layout, sim.ego_poses[f], frame_boxes(sim, f))
-        objects = object_voxels(instance)
-        obs = sensors.observe(semantics, sim.layout, sim.ego_poses[f], objects)
-        label = occ3d_labels(semantics, objects)
-        for c, cam in enumerate(sensors.rig):
-            data = _jpeg_bytes(obs.images[c])
-            (root / "nuscenes" / key[(cam.name, f)].sample_data["filename"]).write_bytes(data)
-            nbytes += len(data)
-        data = obs.lidar_points_N5.astype(np.float32).tobytes()
-        (root / "nuscenes" / key[(LIDAR_NAME, f)].sample_data["filename"]).write_bytes(data)
-        nbytes += len(data)
-        gt_dir = root / "occ3d" / "gts" / name / sample_tokens[f]
-        gt_dir.mkdir(parents=True)
-        write_npz(gt_dir / "labels.npz", {"semantics": label, "mask_lidar": obs.mask_lidar, "mask_camera": obs.mask_camera})
-        nbytes += (gt_dir / "labels.npz").stat().st_size
-        occ_infos[sample_tokens[f]] = _occ3d_frame_info(sensors, key, f, name, sample_tokens)
-        objects = _annotate(seed, tok, sim, f, sample_tokens[f], instance, obs, rec, ann_chain, origin)
-        qrng = np.random.default_rng([seed, index, f, 0x0A])
-        for spec, ans in generate_questions(qrng, objects):
-            questions.append({"split": split, "sample_token": sample_tokens[f], "question": question_text(spec),
-                              "answer": _qa_answer(spec.template_type, ans), "num_hop": spec.num_hop,
-                              "template_type": spec.template_type})
-        intent = sim.intents[f]
-        omnidrive[sample_tokens[f]] = omnidrive_files(objects, intent, sim.ego_speeds[f])
-        truth.append({"sample_token": sample_tokens[f], "scene_name": name, "frame_index": f,
-                      "velocity_intent": intent.velocity.text, "direction_intent": intent.direction.text,
-                      "features": {k: _r(v) for k, v in sim.features[f].items()}})
-    _link_annotations(rec, ann_chain)
-    for agent_id, chain in ann_chain.items():
-        rec["instance"].append({"token": tok("instance", agent_id),
-                                "category_token": nt.category_token(seed, sim.agents[agent_id].cls.category),
-                                "nbr_annotations": len(chain), "first_annotation_token": chain[0],
-                                "last_annotation_token": chain[-1]})
-    scene = {"token": scene_token, "log_token": log_token, "nbr_samples": sim.num_frames,
-             "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1], "name": name,
-             "description": _describe(sim)}
-    log = {"token": log_token, "logfile": f"{name}-log", "vehicle": "synth-ego", "date_captured": "2020-09-13",
-           "location": nt.LOCATION}
-    lanes = [_round_lane(lane, origin) for lane in sim.layout.lanes()]
-    return {"index": index, "name": name, "records": rec, "scene": scene, "log": log, "truth": truth,
-            "questions": questions, "occ_infos": occ_infos, "omnidrive": omnidrive, "lanes": lanes,
-            "map": hd_map.scene_map(seed, name, sim.layout, origin), "bytes": nbytes,
-            "frames": sim.num_frames}
-
-
-def _occ3d_frame_info(sensors: SensorModel, key: dict, f: int, name: str, sample_tokens: list[str]) -> dict:
-    """One frame of Occ3D's annotations.json scene_infos (its README's fields; "timestamp" is a string
-    there, the ego poses are the key-frame sample_data's)."""
-    def pose(c: ct.CaptureRecords) -> dict:
-        return {k: c.ego_pose[k] for k in ("translation", "rotation", "timestamp")}
-
-    lidar = key[(LIDAR_NAME, f)]
-    cameras = {}
-    for cam in sensors.rig:
-        c, calib = key[(cam.name, f)], nt.camera_calibration(cam)
-        cameras[cam.name] = {"img_path": c.sample_data["filename"], "intrinsic": calib["camera_intrinsic"],
-                             "extrinsic": {"translation": calib["translation"], "rotation": calib["rotation"]},
-                             "ego_pose": pose(c)}
-    assert tuple(cameras) == CAMERA_NAMES
-    return {"timestamp": str(lidar.capture.timestamp_us), "camera_sensor": cameras,
-            "ego_pose": {k: lidar.ego_pose[k] for k in ("translation", "rotation")},
-            "gt_path": f"gts/{name}/{sample_tokens[f]}/labels.npz",
-            "prev": sample_tokens[f - 1] if f > 0 else "",
-            "next": sample_tokens[f + 1] if f + 1 < len(sample_tokens) else ""}
-
-
-def _annotate(seed, tok, sim: SceneSim, f, sample_token, instance, obs, rec, ann_chain, origin) -> list[QAObject]:
-    """sample_annotation records of the agents near the ego; returns the frame's QA scene graph."""
-    pose = sim.ego_poses[f]
-    lidar_counts = np.bincount(instance.ravel()[obs.lidar_hit_voxels], minlength=len(sim.agents) + 1)
-    inst_flat = instance.reshape(-1, OCC_GRID_SHAPE[2])
-    seen_cols = obs.camera_visible.reshape(-1, OCC_GRID_SHAPE[2])
-    owner = inst_flat.max(axis=1)
-    owned = owner > 0
-    col_total = np.bincount(owner[owned], minlength=len(sim.agents) + 1)
-    col_seen = np.bincount(owner[owned & (seen_cols & (inst_flat > 0)).any(axis=1)], minlength=len(sim.agents) + 1)
-    objects = []
-    for i, a in enumerate(sim.agents):
-        x, y, yaw, _ = a.history[f]
-        lx, ly = global_to_ego_xy(pose, x, y)
-        if abs(float(lx)) > ANNOTATION_RANGE_M or abs(float(ly)) > ANNOTATION_RANGE_M:
-            continue
-        attr = a.attribute(speed=a.history[f][3])
-        w, length, h = a.cls.size_wlh
-        token = tok("sample_annotation", i, f)
-        n_pts = int(lidar_counts[i + 1])
-        vis = col_seen[i + 1] / col_total[i + 1] if col_total[i + 1] else 0.0
-        rec["sample_annotation"].append({
-            "token": token, "sample_token": sample_token, "instance_token": tok("instance", i),
-            "visibility_token": nt.visibility_token(float(vis)),
-            "attribute_tokens": [nt.attribute_token(seed, attr)] if attr else [],
-            "translation": [_r(x + origin[0]), _r(y + origin[1]), _r(GROUND_TOP_Z + h / 2)], "size": [w, length, h],
-            "rotation": [_r(v) for v in yaw_quaternion(yaw)], "prev": "", "next": "",
-            "num_lidar_pts": n_pts, "num_radar_pts": 0})
-        ann_chain.setdefault(i, []).append(token)
-        if n_pts > 0:
-            objects.append(QAObject(a.cls.qa_name, STATUS_BY_ATTRIBUTE.get(attr), float(lx), float(ly)))
-    return objects
-
-
-def _link_annotations(rec: dict, chains: dict[int, list[str]]) -> None:
-    by_token = {r["token"]: r for r in rec["sample_annotation"]}
-    for chain in chains.values():
-        for prev, nxt in zip(chain[:-1], chain[1:], strict=False):
-            by_token[prev]["next"] = nxt
-            by_token[nxt]["prev"] = prev
-
-
-def _describe(sim: SceneSim) -> str:
-    lay = sim.layout
-    parts = [f"{lay.n_forward}+{lay.n_backward} lanes"]
-    if lay.intersection_x is not None:
-        parts.append("4-way intersection")
-    return ", ".join(parts)
-
-
-def _round_lane(lane: dict, origin: tuple[float, float]) -> dict:
-    out = dict(lane)
-    out["centerline_xy"] = [[_r(x + origin[0]), _r(y + origin[1])] for x, y in lane["centerline_xy"]]
-    return out
 
 
 # --- orchestration ---------------------------------------------------------------------------------
@@ -316,23 +68,11 @@ def synthesize(cfg: SynthConfig, progress: bool = True) -> dict:
 
 
 def _write_world(cfg: SynthConfig, out: Path, progress: bool) -> dict:
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
+    # Built in .NAME.partial-PID; the previous world (renamed .NAME.old-PID) stays whole until the new one is in.
+    with dir_swapped_in(out, create=False) as tmp:
         meta = _write_all(cfg, tmp, progress)
         write_marker(tmp, COMMAND)
-        if out.exists():
-            trash = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, trash)  # the previous world stays whole until the new one is in place
-            os.replace(tmp, out)
-            shutil.rmtree(trash)
-        else:
-            os.replace(tmp, out)
-        return meta
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return meta
 
 
 def _write_all(cfg: SynthConfig, tmp: Path, progress: bool) -> dict:
@@ -346,7 +86,7 @@ def _write_all(cfg: SynthConfig, tmp: Path, progress: bool) -> dict:
     val = val_scene_indices(cfg)
     tasks = [(cfg, i, str(tmp), "val" if i in val else "train") for i in range(cfg.scenes)]
     results: list[dict] = []
-    _sensors(cfg.image_wh)  # built once here, inherited by the forked workers (copy-on-write)
+    sensors_for(cfg.image_wh)  # built once here, inherited by the forked workers (copy-on-write)
     bar = tqdm(total=cfg.scenes, desc="synth scenes", unit="scene", disable=not progress)
     if cfg.workers == 1 or cfg.scenes == 1:
         for t in tasks:
@@ -409,7 +149,5 @@ def _write_tables(cfg: SynthConfig, tmp: Path, results: list[dict], val: set[int
                    "questions": sum(len(r["questions"]) for r in results)},
         "bytes_per_frame_samples_and_labels": round(sum(r["bytes"] for r in results) / max(frames, 1)),
     }
-    part = tmp / (META_FILE + ".tmp")
-    write_json(part, meta)
-    os.replace(part, tmp / META_FILE)
+    write_file_atomic(tmp / META_FILE, lambda part: write_json(part, meta), tmp=tmp / (META_FILE + ".tmp"))
     return meta

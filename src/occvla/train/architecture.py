@@ -9,7 +9,7 @@
 
 A tokenizer is accepted by fixed-vocabulary weights when it is no longer than the embedding and its
 pad / bos / eos / <image> ids are the model's; otherwise the error names both sides. The architecture a
-checkpoint holds is read by the checkpoint format's `checkpoint_model_config` (re-exported here).
+checkpoint holds is read by the checkpoint format's `checkpoint_model_config` (occvla.models.checkpoint).
 """
 
 from __future__ import annotations

@@ -8,14 +8,13 @@ run killed while saving leaves a `.tmp-` directory that is never mistaken for a 
 (every file's size and SHA-256) is written last. Gathering uses torch.distributed.checkpoint's
 `get_*_state_dict` so the same code serves one process, DDP and FSDP2; all ranks must call
 `save_checkpoint` / `load_training_state` together. The file-format names (CheckpointError,
-resolve_checkpoint, load_model_weights, ...) are re-exported here for the trainer's callers.
+resolve_checkpoint, load_model_weights, ...) are imported from occvla.models.checkpoint, not from here.
 """
 
 from __future__ import annotations
 
 import errno
 import json
-import os
 import random
 import shutil
 from collections.abc import Mapping
@@ -35,9 +34,8 @@ from torch.distributed.checkpoint.state_dict import (
     set_optimizer_state_dict,
 )
 
-from occvla.models.checkpoint import (  # noqa: F401  (re-exported: the trainer's callers use them from here)
-    CHECKPOINTS_DIR,
-    FORMAT,
+from occvla.atomic_write import swap_dir_in
+from occvla.models.checkpoint import (
     MANIFEST_FILE,
     MODEL_FILE,
     OPTIM_JSON_FILE,
@@ -47,11 +45,9 @@ from occvla.models.checkpoint import (  # noqa: F401  (re-exported: the trainer'
     CheckpointError,
     TrainerState,
     list_checkpoints,
-    load_model_weights,
     load_trainer_state,
     manifest_text,
     read_weights,
-    resolve_checkpoint,
     step_dir_name,
     tied_safetensors,
     trainer_json,
@@ -189,11 +185,8 @@ def save_checkpoint(
         except OSError as exc:
             shutil.rmtree(tmp, ignore_errors=True)
             raise _save_failed(final, exc, needed) from exc
-        if final.exists():  # re-saving a step after a resume: the new one replaces it whole
-            stale = root / f"{TMP_PREFIX}replaced-{final.name}"
-            os.replace(final, stale)
-            shutil.rmtree(stale)
-        os.replace(tmp, final)
+        # Re-saving a step after a resume: the new one replaces it whole.
+        swap_dir_in(tmp, final, old=root / f"{TMP_PREFIX}replaced-{final.name}")
         for _, old in list_checkpoints(root)[:-keep_last]:
             shutil.rmtree(old)
     _barrier()

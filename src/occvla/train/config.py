@@ -19,7 +19,7 @@ from __future__ import annotations
 import enum
 from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 import yaml
 from pydantic import PlainValidator
@@ -33,17 +33,16 @@ from occvla.config_validation import (
     enum_member,
     finite_number,
     non_negative_int,
+    optional_bool,
     optional_path,
     parse_config,
     positive_int,
     require_enum,
 )
-from occvla.data.dataset import OccMaskMode, TextTask
+from occvla.data.dataset_options import OccMaskMode, TextTask
+from occvla.models.config import OccVLAConfig
 from occvla.models.presets import ModelPreset
 from occvla.models.stage import Stage
-
-if TYPE_CHECKING:
-    from occvla.models.config import OccVLAConfig
 
 
 class ParallelStrategy(enum.Enum):
@@ -56,11 +55,6 @@ class MetaActionSource(enum.Enum):
 
     PREDICTED = "predicted"  # what the trained VLM generates for each training frame (the paper)
     GROUND_TRUTH = "ground_truth"  # the labeller's meta action from the prepared split
-
-
-# The preset names, for callers that still check a name against a tuple (experiments/ablation*.py):
-# derived from the enum, so ModelPreset stays the only spelling.
-MODEL_PRESETS: tuple[ModelPreset, ...] = tuple(ModelPreset)
 
 
 def _stage(value: Any) -> Stage:
@@ -151,8 +145,7 @@ class ModelOverrides:
         owner = "TrainConfig"  # the fields are TrainConfig's (and trainer.json's config)
         if self.occ_loss_weight is not None:
             finite_number(owner, "occ_loss_weight", self.occ_loss_weight, 0.0, MAX_OCC_LOSS_WEIGHT)
-        if self.use_ego_history is not None and not isinstance(self.use_ego_history, bool):
-            raise ValueError(f"{owner}.use_ego_history must be true, false or null, got {self.use_ego_history!r}")
+        optional_bool(owner, "use_ego_history", self.use_ego_history)
 
     @classmethod
     def from_train_dict(cls, train_config: dict[str, Any], where: str) -> ModelOverrides:

@@ -10,10 +10,10 @@ another path than the recorded one is refused, naming both. Data that only moved
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
-from occvla.train.checkpoint import CheckpointError
+from occvla.atomic_write import hidden_temp, write_text_atomic
+from occvla.models.checkpoint import CheckpointError
 
 DATA_SOURCE_FILE = "data_source.json"
 
@@ -40,6 +40,5 @@ def check_resume_data(run_dir: Path, data: Path) -> None:
 
 def record_data(run_dir: Path, data: Path) -> None:
     path = Path(run_dir) / DATA_SOURCE_FILE
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({"data": str(Path(data).resolve())}, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps({"data": str(Path(data).resolve())}, indent=1) + "\n",
+                      tmp=hidden_temp(path, "tmp"))

@@ -23,8 +23,14 @@ from pathlib import Path
 import torch
 
 from occvla.constants import OCC_GRID_SHAPE
-from occvla.models.backbone import CheckpointKeyError
-from occvla.models.checkpoint import load_state_strict
+from occvla.models.checkpoint import (
+    CHECKPOINTS_DIR,
+    CheckpointError,
+    CheckpointKeyError,
+    TrainerState,
+    list_checkpoints,
+    load_state_strict,
+)
 from occvla.models.config_io import config_to_json
 from occvla.models.occworld_vqvae import (
     occworld_vqvae_config,
@@ -85,9 +91,9 @@ def import_occworld(
 
 
 def _import_locked(checkpoint: Path, out: Path, grid_xy: tuple[int, int]) -> tuple[Path, SceneVQVAE, list[str]]:
-    root = out / ckpt.CHECKPOINTS_DIR
-    if ckpt.list_checkpoints(root):
-        raise ckpt.CheckpointError(f"{out} already holds checkpoints; import into a new --out")
+    root = out / CHECKPOINTS_DIR
+    if list_checkpoints(root):
+        raise CheckpointError(f"{out} already holds checkpoints; import into a new --out")
     source = str(checkpoint)
     state, notes = unwrap_occworld_state(load_occworld_file(checkpoint), source)
     config = occworld_vqvae_config(state, source, grid_xy)
@@ -101,7 +107,7 @@ def _import_locked(checkpoint: Path, out: Path, grid_xy: tuple[int, int]) -> tup
         "imported_sha256": _sha256(checkpoint),
         "import_notes": notes,
     }
-    state_record = ckpt.TrainerState(step=0, samples_seen=0, world_size=1, schedule={}, config=trainer_config)
+    state_record = TrainerState(step=0, samples_seen=0, world_size=1, schedule={}, config=trainer_config)
     written = ckpt.save_checkpoint(root, model, optimizer, state_record, keep_last=1,
                                    model_config_json=config_to_json(config))
     return written, model, notes
@@ -110,7 +116,7 @@ def _import_locked(checkpoint: Path, out: Path, grid_xy: tuple[int, int]) -> tup
 def run(args: argparse.Namespace) -> int:
     try:
         written, model, notes = import_occworld(args.checkpoint, args.out)
-    except (ckpt.CheckpointError, ValueError, OSError) as exc:
+    except (CheckpointError, ValueError, OSError) as exc:
         print(f"occvla import-occworld: error: {exc}", file=sys.stderr)
         return 1
     config = model.config

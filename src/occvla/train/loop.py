@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import random
 import time
 from collections.abc import Callable
@@ -28,6 +27,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from occvla.atomic_write import write_text_atomic
+from occvla.models.checkpoint import CHECKPOINTS_DIR, TrainerState
 from occvla.models.config_io import config_to_json
 from occvla.models.policy import training_policy_files
 from occvla.train import checkpoint as ckpt
@@ -233,9 +234,8 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
     if info.is_main and data is not None:
         record_data(run_dir, data)
     if info.is_main:
-        tmp = run_dir / (RESOLVED_CONFIG_FILE + ".tmp")
-        tmp.write_text(json.dumps(config_to_dict(config), indent=1))
-        os.replace(tmp, run_dir / RESOLVED_CONFIG_FILE)
+        write_text_atomic(run_dir / RESOLVED_CONFIG_FILE, json.dumps(config_to_dict(config), indent=1),
+                          tmp=run_dir / (RESOLVED_CONFIG_FILE + ".tmp"))
         if task.save_run_files is not None:
             task.save_run_files(run_dir)
     if task.prepare is not None:
@@ -341,7 +341,7 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
                     logger.log("val", done, val)
                     result.validation = val
             if done % config.checkpoint_every == 0 or done == config.max_steps:
-                state = ckpt.TrainerState(
+                state = TrainerState(
                     step=done,
                     samples_seen=done * config.global_batch_size,
                     world_size=info.world_size,
@@ -349,7 +349,7 @@ def _train(config, build_task, run_dir, resume, info, on_step_end, progress, tim
                     config=config_to_dict(config),
                 )
                 result.last_checkpoint = ckpt.save_checkpoint(
-                    run_dir / ckpt.CHECKPOINTS_DIR, model, optimizer, state, config.keep_last,
+                    run_dir / CHECKPOINTS_DIR, model, optimizer, state, config.keep_last,
                     model_config_json=config_to_json(task.model_config), extra_files=policy_files,
                 )
             if on_step_end is not None:

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
+
+from torch.utils.tensorboard import SummaryWriter
+
+from occvla.atomic_write import write_text_atomic
 
 METRICS_FILE = "metrics.jsonl"
 TENSORBOARD_DIR = "tensorboard"
@@ -38,9 +41,7 @@ def _truncate_after(path: Path, step: int) -> None:
             break  # a line torn by the kill: it and anything after are not trusted
         if record.get("step", 0) <= step:
             kept.append(line)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(line + "\n" for line in kept))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(line + "\n" for line in kept), tmp=path.with_name(path.name + ".tmp"))
 
 
 class MetricsLogger:
@@ -54,8 +55,6 @@ class MetricsLogger:
         _truncate_after(path, start_step)
         self._file = path.open("a")
         if tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
             self._writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD_DIR), purge_step=start_step + 1)
 
     def log(self, kind: str, step: int, scalars: dict[str, float]) -> None:

@@ -16,7 +16,7 @@ import torch
 from torch.utils.data import Dataset
 
 from occvla.config_validation import require_enum
-from occvla.data.dataset import OccMaskMode
+from occvla.data.dataset_options import OccMaskMode
 from occvla.data.errors import DataFormatError
 from occvla.data.occ3d import LABEL_FILENAME, load_occ3d_label, load_scene_split
 from occvla.data.occ_pool import pool_mask, pool_semantics

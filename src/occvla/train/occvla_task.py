@@ -13,31 +13,41 @@ checkpoint or run) and `vqvae_from` (the stage-0 VQ-VAE, whose decoder goes into
 from __future__ import annotations
 
 import hashlib
-import os
-import shutil
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 from torch import nn
+from transformers.models.gemma2.modeling_gemma2 import Gemma2MLP
+from transformers.models.siglip.modeling_siglip import SiglipEncoderLayer
 
+from occvla.atomic_write import dir_swapped_in, hidden_temp
 from occvla.data.batch import DrivingBatch
-from occvla.data.dataset import DatasetConfig, DrivingDataset, OccMaskMode, TextTask
+from occvla.data.dataset import DatasetConfig, DrivingDataset
+from occvla.data.dataset_options import OccMaskMode, TextTask
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
-from occvla.eval.metrics.meta_action import MetaActionAccuracyMetric
-from occvla.eval.metrics.occupancy import OccupancyMetric
-from occvla.eval.metrics.planning import PlanningL2Metric
-from occvla.eval.metrics.scalars import to_scalars
-from occvla.models.checkpoint import load_state_strict, load_vqvae_decoder
+from occvla.metrics.meta_action import MetaActionAccuracyMetric
+from occvla.metrics.occupancy import OccupancyMetric
+from occvla.metrics.planning import PlanningL2Metric
+from occvla.metrics.scalars import to_scalars
+from occvla.models.checkpoint import (
+    MODEL_FILE,
+    TRAINER_FILE,
+    checkpoint_model_config,
+    load_model_weights,
+    load_state_strict,
+    load_trainer_state,
+    load_vqvae_decoder,
+    resolve_checkpoint,
+)
 from occvla.models.config import OccVLAConfig, PlanningMetaSource
 from occvla.models.config_io import MODEL_CONFIG_FILE, ModelConfigError, read_model_config
 from occvla.models.occvla import OccVLA
 from occvla.models.stage import Stage
 from occvla.models.trainable import configure_stage
 from occvla.models.vqvae_config import VQVAEConfig
-from occvla.train import checkpoint as ckpt
 from occvla.train import plan_cache
-from occvla.train.architecture import checkpoint_model_config, resolve_model_config
+from occvla.train.architecture import resolve_model_config
 from occvla.train.config import MetaActionSource, TrainConfig
 from occvla.train.distributed import DistInfo
 from occvla.train.splits import locate_splits
@@ -55,8 +65,8 @@ _RANDOM_INIT = "random-init"
 def _weights_fingerprint(path: Path | None) -> str:
     if path is None:
         return _RANDOM_INIT
-    resolved = ckpt.resolve_checkpoint(path)
-    digest = hashlib.sha256((resolved / ckpt.MODEL_FILE).read_bytes()).hexdigest()
+    resolved = resolve_checkpoint(path)
+    digest = hashlib.sha256((resolved / MODEL_FILE).read_bytes()).hexdigest()
     return f"{resolved.name}:{digest}"
 
 
@@ -76,13 +86,13 @@ def build_model(config: TrainConfig, tokenizer) -> tuple[OccVLA, OccVLAConfig]:
         model = OccVLA(model_config)
     model.attach_tokenizer(tokenizer)
     if config.init_from is not None:
-        source = ckpt.resolve_checkpoint(Path(config.init_from))
-        weights = _with_fresh_planning_head(config, model, ckpt.load_model_weights(source), source)
+        source = resolve_checkpoint(Path(config.init_from))
+        weights = _with_fresh_planning_head(config, model, load_model_weights(source), source)
         load_state_strict(model, weights, source=str(source))
     if config.vqvae_from is not None:
-        source = ckpt.resolve_checkpoint(Path(config.vqvae_from))
+        source = resolve_checkpoint(Path(config.vqvae_from))
         _check_vqvae_matches(source, model_config.vqvae)
-        load_vqvae_decoder(model.occ_head.decoder, ckpt.load_model_weights(source), source=str(source))
+        load_vqvae_decoder(model.occ_head.decoder, load_model_weights(source), source=str(source))
     return model, saved_config
 
 
@@ -111,8 +121,8 @@ def _with_fresh_planning_head(config: TrainConfig, model: OccVLA, weights: dict,
     freeze it), so this run's freshly initialised head replaces it; every other key loads strictly."""
     if config.stage is not Stage.PLANNING_HEAD:
         return weights
-    where = str(source / ckpt.TRAINER_FILE)
-    source_config = ckpt.load_trainer_state(source).config
+    where = str(source / TRAINER_FILE)
+    source_config = load_trainer_state(source).config
     source_history = checkpoint_model_config(source).planning.use_ego_history
     if source_history == model.config.planning.use_ego_history:
         return weights
@@ -208,10 +218,8 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
         final = run_dir / TOKENIZER_DIRNAME
         if final.is_dir():
             return
-        tmp = run_dir / f".{TOKENIZER_DIRNAME}.tmp-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tokenizer.save_pretrained(str(tmp))
-        os.replace(tmp, final)
+        with dir_swapped_in(final, tmp=hidden_temp(final, "tmp"), create=False) as tmp:  # .tokenizer.tmp-PID
+            tokenizer.save_pretrained(str(tmp))
 
     task = StageTask(
         name=stage.value,
@@ -252,8 +260,6 @@ def shard_units(model: nn.Module) -> list[nn.Module]:
     *outside* the layer's own forward (after the text forward, on its cached K/V), so each part must
     gather its parameters in its own forward for both streams.
     """
-    from transformers.models.siglip.modeling_siglip import SiglipEncoderLayer
-
     units: list[nn.Module] = []
     for layer in model.language_model.layers:
         for name, child in layer.named_children():
@@ -271,7 +277,4 @@ def checkpoint_unit_types() -> tuple[type[nn.Module], ...]:
     Whole Gemma2 decoder layers are not checkpointed: their forward writes K/V into the cache that
     the occupancy stream reads, and a recomputation would write them again.
     """
-    from transformers.models.gemma2.modeling_gemma2 import Gemma2MLP
-    from transformers.models.siglip.modeling_siglip import SiglipEncoderLayer
-
     return (Gemma2MLP, SiglipEncoderLayer)

@@ -13,7 +13,6 @@ checkpoint's model file, or "random-init"), so the cache never silently goes sta
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from occvla.atomic_write import write_text_atomic
 from occvla.data.batch import DrivingBatch
 from occvla.data.errors import DataFormatError
 from occvla.train.distributed import comm_device
@@ -86,9 +86,7 @@ class PlanCache:
             "source": self.source,
             "entries": {k: [v.velocity, v.direction, v.parsed] for k, v in sorted(self.entries.items())},
         }
-        tmp = Path(path).with_name(Path(path).name + ".tmp")
-        tmp.write_text(json.dumps(content, indent=0))
-        os.replace(tmp, path)
+        write_text_atomic(path, json.dumps(content, indent=0), tmp=Path(path).with_name(Path(path).name + ".tmp"))
 
     @classmethod
     def load(cls, path: Path) -> PlanCache:

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import torch
 
+from occvla.models.checkpoint import CHECKPOINTS_DIR, CheckpointError, list_checkpoints, resolve_checkpoint
+from occvla.models.config_io import MODEL_CONFIG_FILE
 from occvla.models.config_io import config_to_dict as config_to_dict_of_model
 from occvla.output_dir import OutputBusyError, output_lock, remove_stale_temps_within
-from occvla.train import checkpoint as ckpt
 from occvla.train.config import TrainConfig, config_to_dict
 from occvla.train.distributed import DistInfo, comm_device
 
@@ -26,32 +27,32 @@ def check_resume_compatible(saved: dict, config: TrainConfig, where: Path) -> No
     current = config_to_dict(config)
     for key in RESUME_MUST_MATCH:
         if saved.get(key) != current[key]:
-            raise ckpt.CheckpointError(
+            raise CheckpointError(
                 f"checkpoint {where} was written with {key}={saved.get(key)!r}, this run has {current[key]!r}"
             )
 
 
 def check_same_architecture(checkpoint: Path, model_config) -> None:
     """The run being resumed must rebuild the architecture its checkpoint holds (its config.json)."""
-    path = checkpoint / ckpt.MODEL_CONFIG_FILE
+    path = checkpoint / MODEL_CONFIG_FILE
     if not path.is_file():
         return  # written before checkpoints held their config; the weights still load strictly
     saved, current = json.loads(path.read_text()), config_to_dict_of_model(model_config)
     differing = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
     if differing:
-        raise ckpt.CheckpointError(f"{path}: this run builds another model than the checkpoint holds "
+        raise CheckpointError(f"{path}: this run builds another model than the checkpoint holds "
                                    f"(differing: {', '.join(differing)})")
 
 
 def find_resume_point(run_dir: Path, resume: str | None) -> Path | None:
-    root = run_dir / ckpt.CHECKPOINTS_DIR
+    root = run_dir / CHECKPOINTS_DIR
     if resume is None:
-        if ckpt.list_checkpoints(root):
-            raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints; pass --resume to continue it")
+        if list_checkpoints(root):
+            raise CheckpointError(f"{run_dir} already holds checkpoints; pass --resume to continue it")
         return None
     if resume == "latest":
-        return ckpt.resolve_checkpoint(root) if ckpt.list_checkpoints(root) else None
-    return ckpt.resolve_checkpoint(Path(resume))
+        return resolve_checkpoint(root) if list_checkpoints(root) else None
+    return resolve_checkpoint(Path(resume))
 
 
 @contextlib.contextmanager
@@ -82,5 +83,5 @@ def _remove_dead_writers_temps(run_dir: Path) -> None:
     remove_stale_temps_within(run_dir)  # e.g. .tokenizer.tmp-<pid>
     # A save killed midway leaves checkpoints/.tmp-step_N (checkpoint.py's name, no PID in it); with the
     # lock held no live writer of this run can own one.
-    for tmp in sorted((run_dir / ckpt.CHECKPOINTS_DIR).glob(".tmp-*")):
+    for tmp in sorted((run_dir / CHECKPOINTS_DIR).glob(".tmp-*")):
         shutil.rmtree(tmp, ignore_errors=True)

@@ -21,7 +21,9 @@ from occvla.train.config import (
     set_dotted,
 )
 from occvla.train.distributed import DistInfo
+from occvla.train.occvla_task import build_occvla_task
 from occvla.train.task import StageTask
+from occvla.train.vqvae_task import build_vqvae_task
 
 # Peak learning rates per stage. The VQ-VAE and the planning MLP train from scratch (OccWorld
 # uses 1e-3 for its VAE); the VLM stages fine-tune a pretrained backbone through adapters (the
@@ -105,10 +107,6 @@ def resolve_config(config_arg: str, stage: Stage | None, overrides: list[str] = 
 
 def build_task(config: TrainConfig, info: DistInfo, data: Path) -> StageTask:
     if config.stage is Stage.VQVAE:
-        from occvla.train.vqvae_task import build_vqvae_task
-
         return build_vqvae_task(config, info, Path(data))
-    from occvla.train.occvla_task import build_occvla_task
-
     return build_occvla_task(config, info, Path(data))
 

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from occvla.train.checkpoint import CheckpointError
+    from occvla.models.checkpoint import CheckpointError
     from occvla.train.loop import DataError, NonFiniteLossError
     from occvla.train.run_stage import train_stage
     from occvla.train.stages import resolve_config

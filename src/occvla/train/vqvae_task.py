@@ -11,8 +11,8 @@ from pathlib import Path
 from torch import nn
 
 from occvla.data.occ3d import load_scene_split
-from occvla.eval.metrics.occupancy import OccupancyMetric
-from occvla.eval.metrics.scalars import to_scalars
+from occvla.metrics.occupancy import OccupancyMetric
+from occvla.metrics.scalars import to_scalars
 from occvla.models.outputs import LossOutput
 from occvla.models.vqvae import SceneVQVAE
 from occvla.models.vqvae_blocks import Level

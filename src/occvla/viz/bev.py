@@ -16,7 +16,7 @@ from occvla.constants import (
     OCC_RANGE_MAX_M,
     OCC_RANGE_MIN_M,
 )
-from occvla.data.meta_action import MetaAction
+from occvla.core.meta_action import MetaAction
 from occvla.viz.palette import OCC_CLASS_COLORS
 
 UNOBSERVED_DIM = 0.45  # brightness factor of columns outside the mask

@@ -4,7 +4,6 @@ occupancy with the same trajectories. Shape legend: X/Y/Z an occupancy grid, T h
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,8 +13,9 @@ matplotlib.use("Agg")  # files only, never a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from occvla.atomic_write import hidden_temp, write_file_atomic  # noqa: E402
 from occvla.constants import OCC_FREE_CLASS  # noqa: E402
-from occvla.data.meta_action import MetaAction  # noqa: E402
+from occvla.core.meta_action import MetaAction  # noqa: E402
 from occvla.viz.bev import class_legend_handles, draw_bev  # noqa: E402
 
 PANEL_SIZE_IN = 5.0
@@ -47,10 +47,8 @@ def save_figure_atomic(fig, path: Path) -> Path:
     """savefig to a temp name in the same folder, then rename: a half-written PNG never has the name."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
-    return path
+    return write_file_atomic(path, lambda tmp: fig.savefig(tmp, format="png"),
+                             tmp=hidden_temp(path, "partial", pid=False))
 
 
 def _wrapped(text: str) -> str:

@@ -5,7 +5,6 @@ action (`<token>_bev.png`)."""
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from occvla.atomic_write import hidden_temp, write_file_atomic  # noqa: E402
 from occvla.constants import OCC_FREE_CLASS  # noqa: E402
 from occvla.data.errors import DataFormatError  # noqa: E402
 from occvla.data.images import read_rgb  # noqa: E402
@@ -45,9 +45,7 @@ def resolve_frame(index: SplitIndex, frame: str) -> str:
 
 
 def _save_atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.partial")
-    write(tmp)
-    os.replace(tmp, path)
+    write_file_atomic(path, write, tmp=hidden_temp(path, "partial", pid=False))
 
 
 def render_frame(split_dir: Path, record: FrameRecord, index: SplitIndex, out_dir: Path) -> tuple[Path, Path]:

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
-from occvla.data.nuscenes_qa import TEMPLATE_TYPES, QAPair
-from occvla.eval.metrics.accumulator import PERCENT, SumAccumulator
+from occvla.core.nuscenes_qa_vocabulary import TEMPLATE_TYPES, QAPair
+from occvla.metrics.accumulator import PERCENT, SumAccumulator
 
 QA_TEMPLATE_TYPES: tuple[str, ...] = TEMPLATE_TYPES  # the data layer's list, in the paper's order
 QA_HOPS: tuple[int, ...] = (0, 1)

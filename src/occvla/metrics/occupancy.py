@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from occvla.constants import NUM_OCC_CLASSES, OCC_FREE_CLASS, OCC_MIOU_CLASSES
-from occvla.eval.metrics.accumulator import PERCENT, SumAccumulator
+from occvla.metrics.accumulator import PERCENT, SumAccumulator
 
 
 def confusion_matrix(

@@ -5,26 +5,26 @@ Each accumulator sums per-frame quantities and all-reduces the sums in `compute(
 of processes. Results are frozen dataclasses (percent for rates/accuracies/IoUs, metres for L2).
 """
 
-from occvla.eval.metrics.agent_boxes import collate_future_agents
-from occvla.eval.metrics.collision import (
+from occvla.metrics.agent_boxes import collate_future_agents
+from occvla.metrics.collision import (
     AGENT_BOX_FIELDS,
     CollisionConfig,
     CollisionConvention,
     CollisionMetric,
     CollisionResult,
 )
-from occvla.eval.metrics.horizons import HORIZON_NAMES, HORIZON_WAYPOINTS, HorizonValues
-from occvla.eval.metrics.meta_action import MetaActionAccuracyMetric, MetaActionResult
-from occvla.eval.metrics.occupancy import OccupancyMetric, OccupancyResult, upsample_to_grid
-from occvla.eval.metrics.planning import (
+from occvla.metrics.horizons import HORIZON_NAMES, HORIZON_WAYPOINTS, HorizonValues
+from occvla.metrics.meta_action import MetaActionAccuracyMetric, MetaActionResult
+from occvla.metrics.occupancy import OccupancyMetric, OccupancyResult, upsample_to_grid
+from occvla.metrics.planning import (
     PlanningL2Metric,
     PlanningL2Result,
     l2_at_horizon,
     l2_mean_upto_horizon,
     l2_per_waypoint,
 )
-from occvla.eval.metrics.qa import QA_HOPS, QA_TEMPLATE_TYPES, QAAccuracyMetric, QAResult, normalize_answer
-from occvla.eval.metrics.scalars import to_scalars
+from occvla.metrics.qa import QA_HOPS, QA_TEMPLATE_TYPES, QAAccuracyMetric, QAResult, normalize_answer
+from occvla.metrics.scalars import to_scalars
 
 __all__ = [
     "AGENT_BOX_FIELDS",

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from occvla.constants import FUTURE_STEPS
-from occvla.eval.metrics.collision import AGENT_BOX_FIELDS
+from occvla.metrics.collision import AGENT_BOX_FIELDS
 
 
 def collate_future_agents(

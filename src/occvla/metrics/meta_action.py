@@ -14,15 +14,15 @@ from dataclasses import dataclass
 
 import torch
 
-from occvla.data.meta_action import (
+from occvla.core.meta_action import (
     NUM_DIRECTION_ACTIONS,
     NUM_VELOCITY_ACTIONS,
     DirectionAction,
     MetaAction,
     VelocityAction,
 )
-from occvla.eval.metrics.accumulator import PERCENT, SumAccumulator
-from occvla.eval.metrics.occupancy import confusion_matrix
+from occvla.metrics.accumulator import PERCENT, SumAccumulator
+from occvla.metrics.occupancy import confusion_matrix
 
 NUM_JOINT_ACTIONS = NUM_VELOCITY_ACTIONS * NUM_DIRECTION_ACTIONS
 

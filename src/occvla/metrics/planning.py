@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import torch
 
 from occvla.constants import FUTURE_STEPS
-from occvla.eval.metrics.accumulator import SumAccumulator
-from occvla.eval.metrics.horizons import HORIZON_WAYPOINTS, HorizonValues
+from occvla.metrics.accumulator import SumAccumulator
+from occvla.metrics.horizons import HORIZON_WAYPOINTS, HorizonValues
 
 
 def l2_per_waypoint(pred_BT2: torch.Tensor, gt_BT2: torch.Tensor) -> torch.Tensor:

@@ -44,12 +44,13 @@ from enum import StrEnum
 
 import torch
 
+from occvla.config_validation import check_bool_fields, positive_number, require_enum
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M, FUTURE_STEPS
-from occvla.eval.metrics.accumulator import PERCENT, SumAccumulator
-from occvla.eval.metrics.bev_raster import raster_collisions
-from occvla.eval.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
-from occvla.eval.metrics.horizons import HORIZON_WAYPOINTS, HorizonValues
-from occvla.eval.metrics.planning import check_trajectories, full_future_frames
+from occvla.metrics.accumulator import PERCENT, SumAccumulator
+from occvla.metrics.bev_raster import raster_collisions
+from occvla.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
+from occvla.metrics.horizons import HORIZON_WAYPOINTS, HorizonValues
+from occvla.metrics.planning import check_trajectories, full_future_frames
 
 AGENT_BOX_FIELDS: tuple[str, ...] = ("x", "y", "length", "width", "yaw")
 _X, _Y, _LENGTH, _WIDTH, _YAW = range(len(AGENT_BOX_FIELDS))
@@ -97,24 +98,15 @@ class CollisionConfig:
     exclude_steps_where_gt_collides: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.convention, CollisionConvention):
-            raise ValueError(
-                f"CollisionConfig.convention must be one of {[c.value for c in CollisionConvention]}, "
-                f"got {self.convention!r}"
-            )
+        owner = "CollisionConfig"
+        require_enum(owner, "convention", self.convention, CollisionConvention)
         for name in ("ego_length_m", "ego_width_m", "min_motion_for_heading_m"):
-            value = getattr(self, name)
-            if not value > 0:
-                raise ValueError(f"CollisionConfig.{name} must be > 0, got {value}")
+            positive_number(owner, name, getattr(self, name))
+        check_bool_fields(self)
         if self.convention.rasterised and self.ego_center_offset_m != 0.0:
             raise ValueError(
                 f"CollisionConfig.ego_center_offset_m applies to the exact convention only, got "
                 f"{self.ego_center_offset_m} with {self.convention.value!r} (its box sits 0.5 m ahead of the lidar)"
-            )
-        if not isinstance(self.exclude_steps_where_gt_collides, bool):
-            raise ValueError(
-                "CollisionConfig.exclude_steps_where_gt_collides must be True or False, "
-                f"got {self.exclude_steps_where_gt_collides!r}"
             )
 
 

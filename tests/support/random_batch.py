@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS
+from occvla.core.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.data.batch import DrivingBatch, Observation, Targets
-from occvla.data.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.models.config import OccVLAConfig
 
 IGNORE_INDEX = -100  # Hugging Face's label value for "no loss here"

@@ -1,8 +1,9 @@
 """The one attention mask of the joint image-text-occupancy sequence, as a pure function.
 
-OccVLA itself never builds this mask: its occupancy stream is a separate cross-attention over the cached
-image K/V (occupancy_stream.py). The mask defines what that stream must equal, and the dense
-single-sequence reference (joint_reference.py, used by tests and the benchmark) runs it.
+OccVLA itself never builds this mask (so it lives with the tests, not in the package): its occupancy
+stream is a separate cross-attention over the cached image K/V (occvla/models/occupancy_stream.py). The
+mask defines what that stream must equal, and the dense single-sequence reference (joint_reference.py,
+used by tests and the benchmark) runs it.
 """
 
 from __future__ import annotations

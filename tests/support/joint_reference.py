@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from occvla.models.attention_mask import joint_attention_mask
 from occvla.models.occupancy_stream import OccupancyStream, first_image_index
+
+from .attention_mask import joint_attention_mask
 
 
 @dataclass

@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 import torch.distributed as dist
 
+from occvla.config_validation import require_bool
+
 PERCENT = 100.0  # results give rates, accuracies and IoUs in percent, as the paper's tables do
 
 
@@ -54,8 +56,7 @@ class SumAccumulator:
     """
 
     def __init__(self, process_group=None, sync: bool = True) -> None:
-        if not isinstance(sync, bool):
-            raise ValueError(f"sync must be True or False, got {sync!r}")
+        require_bool(type(self).__name__, "sync", sync)
         self._states: dict[str, torch.Tensor] = {}
         self._defaults: dict[str, torch.Tensor] = {}
         self._process_group = process_group

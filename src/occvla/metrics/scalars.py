@@ -10,13 +10,13 @@ from __future__ import annotations
 from functools import singledispatch
 
 from occvla.constants import OCC_CLASS_NAMES, OCC_MIOU_CLASSES
-from occvla.eval.metrics.accumulator import PERCENT
-from occvla.eval.metrics.collision import CollisionResult
-from occvla.eval.metrics.horizons import HORIZON_NAMES, HorizonValues
-from occvla.eval.metrics.meta_action import MetaActionResult
-from occvla.eval.metrics.occupancy import OccupancyResult
-from occvla.eval.metrics.planning import PlanningL2Result
-from occvla.eval.metrics.qa import QA_TEMPLATE_TYPES, QAResult
+from occvla.metrics.accumulator import PERCENT
+from occvla.metrics.collision import CollisionResult
+from occvla.metrics.horizons import HORIZON_NAMES, HorizonValues
+from occvla.metrics.meta_action import MetaActionResult
+from occvla.metrics.occupancy import OccupancyResult
+from occvla.metrics.planning import PlanningL2Result
+from occvla.metrics.qa import QA_TEMPLATE_TYPES, QAResult
 
 _HORIZON_KEYS = (*HORIZON_NAMES, "avg")
 

@@ -1,0 +1,2 @@
+"""The lowest layer: definitions every other layer shares (meta actions, NuScenes-QA vocabulary, rigid
+transforms). Imports nothing from occvla."""

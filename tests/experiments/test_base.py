@@ -1,0 +1,69 @@
+"""The shipped base (issue 13): base/tiny-synthetic, recomputed on its held-out check slice, gives the
+numbers its check_slice.json and its model card state, and its VLM has learnt the synthetic world's text.
+
+The slice is synthesised and prepared here (occvla.experiments.base_check), so the test checks the
+folder as shipped: its weights, its tokenizer and the code that loads both for training."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from occvla.experiments.base_check import (
+    CARD_FILE,
+    CHECK_FILE,
+    SECTION_TITLE,
+    measure_prepared,
+    prepare_slice,
+    read_numbers,
+    text_loss,
+)
+
+BASE = Path(__file__).resolve().parents[2] / "base" / "tiny-synthetic"
+# The stored numbers were measured on another run (possibly another thread count): float summation
+# order moves them a little, never by these.
+IOU_POINTS = 0.5
+LOSS_RELATIVE = 0.01
+
+pytestmark = pytest.mark.skipif(not BASE.is_dir(), reason=f"the shipped base folder {BASE} is absent")
+
+
+@pytest.fixture(scope="module")
+def stated():
+    return read_numbers(BASE / CHECK_FILE)
+
+
+@pytest.fixture(scope="module")
+def prepared(stated, tmp_path_factory):
+    return prepare_slice(stated.slice, BASE, tmp_path_factory.mktemp("check_slice"))
+
+
+def test_the_check_slice_recomputes_to_the_numbers_check_slice_json_states(stated, prepared):
+    found = measure_prepared(BASE, stated.slice, prepared)
+    assert (found.occ_frames, found.text_items, found.text_tokens) == (
+        stated.occ_frames, stated.text_items, stated.text_tokens)
+    for name in ("occ_miou_pct", "occ_iou_car_pct", "occ_geometric_iou_pct"):
+        assert getattr(found, name) == pytest.approx(getattr(stated, name), abs=IOU_POINTS), name
+    assert found.text_loss == pytest.approx(stated.text_loss, rel=LOSS_RELATIVE)
+
+
+def test_the_card_states_the_numbers_of_check_slice_json(stated):
+    card = (BASE / CARD_FILE).read_text()
+    section = card[card.index(SECTION_TITLE):]
+    section = section[: section.find("\n## ", 1)]
+    s = stated.slice
+    assert f"--seed {s.seed} --scenes {s.scenes} --frames-per-scene {s.frames_per_scene} --image-size {s.image_size}" in section
+    assert f"over all {stated.occ_frames} frames" in section
+    assert f"mIoU {stated.occ_miou_pct:.2f} %" in section
+    assert f"car IoU {stated.occ_iou_car_pct:.2f} %" in section
+    assert f"geometric IoU {stated.occ_geometric_iou_pct:.2f} %" in section
+    assert f"text loss {stated.text_loss:.4f}" in section
+    assert f"the {stated.text_tokens} target tokens\n  of the {stated.text_items} stage-1 items" in section
+
+
+def test_the_base_vlm_text_loss_is_far_below_a_random_initialised_models(stated, prepared):
+    torch.manual_seed(0)
+    items, tokens, random_loss = text_loss(prepared, backbone_dir=None)
+    assert (items, tokens) == (stated.text_items, stated.text_tokens)  # the same items, the same targets
+    # A random model scores near a uniform guess (ln of the vocabulary); a trained one far below it.
+    assert stated.text_loss < random_loss / 4
