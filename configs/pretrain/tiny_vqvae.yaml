@@ -6,7 +6,7 @@ stage: vqvae
 model_preset: tiny
 global_batch_size: 4
 micro_batch_size: 4
-max_steps: 500
+max_steps: 1500  # resumed from 500 (see README.md here: the schedule was recomputed at step 500)
 seed: 0
 optim:
   lr: 0.001
