@@ -2,6 +2,8 @@
 
     python benchmarks/bit_identity.py --baseline REV [--work DIR] [--keep]
     python benchmarks/bit_identity.py --baseline-run DIR [--work DIR]   # reuse a finished baseline demo
+    ... --tree-demo-args=--no-base   # this tree's demo with these flags (the demo starts from the shipped
+                                     # base since issue 13; the comparison with older commits needs --no-base)
 
 Both runs use the same venv, one thread (OMP/MKL_NUM_THREADS=1, torch's intra-op threads follow), the
 demo's defaults (its fixed seed) and one synth worker. The baseline is a `git worktree` of REV imported
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -71,7 +74,7 @@ def _differences(a, b, where: str = "") -> list[str]:
     return [] if a == b else [f"{where}: {a!r} != {b!r}"]
 
 
-def run_demo(src: Path, out: Path) -> None:
+def run_demo(src: Path, out: Path, extra: list[str] | None = None) -> None:
     env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
                PYTHONHASHSEED="0", CUBLAS_WORKSPACE_CONFIG=":4096:8")
     for key in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
@@ -79,7 +82,7 @@ def run_demo(src: Path, out: Path) -> None:
     log = out.with_suffix(".log")
     with open(log, "w") as handle:
         done = subprocess.run([sys.executable, "-c", "import sys; from occvla.cli import main; sys.exit(main())",
-                               "demo", "--out", str(out), "--workers", "1", "--overwrite"],
+                               "demo", "--out", str(out), "--workers", "1", "--overwrite", *(extra or [])],
                               env=env, stdout=handle, stderr=subprocess.STDOUT)
     if done.returncode != 0:
         sys.exit(f"bit_identity: the demo from {src} failed (exit {done.returncode}); see {log}")
@@ -102,12 +105,14 @@ def main() -> int:
                         help="a demo folder an earlier run of this script made at the baseline (it is not rerun)")
     parser.add_argument("--work", type=Path, default=None, help="where the two demos run (default: a temp dir)")
     parser.add_argument("--keep", action="store_true", help="keep the work folder")
+    parser.add_argument("--tree-demo-args", default="", help="extra `occvla demo` flags for this tree's run")
     args = parser.parse_args()
+    tree_args = shlex.split(args.tree_demo_args)
     work = args.work or Path(tempfile.mkdtemp(prefix="occvla-bit-identity-"))
     work.mkdir(parents=True, exist_ok=True)
     if args.baseline_run is not None:
         print(f"this tree -> {work / 'tree'}", flush=True)
-        run_demo(REPO / "src", work / "tree")
+        run_demo(REPO / "src", work / "tree", tree_args)
         problems = compare(args.baseline_run, work / "tree")
         return _verdict(problems)
     worktree = work / "baseline-tree"
@@ -122,7 +127,7 @@ def main() -> int:
         print(f"baseline {args.baseline} -> {work / 'baseline'}", flush=True)
         run_demo(worktree / "src", work / "baseline")
         print(f"this tree -> {work / 'tree'}", flush=True)
-        run_demo(REPO / "src", work / "tree")
+        run_demo(REPO / "src", work / "tree", tree_args)
         problems = compare(work / "baseline", work / "tree")
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=REPO, check=False)

@@ -41,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=d.world.workers, help="synth processes")
     parser.add_argument("--cot-repeats", type=int, default=d.cot_repeats,
                         help="stages 1-2 list each frame's CoT this many times beside its questions")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--base", default=d.base,
+                       help="the base stage 1 starts from and whose VQ-VAE stage 2 uses (default: the shipped "
+                            f"{d.base or 'base/tiny-synthetic (not found)'})")
+    start.add_argument("--no-base", dest="base", action="store_const", const=None,
+                       help="start from random weights and train the VQ-VAE here (the demo before the base)")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
 
@@ -50,7 +56,7 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
     return DemoConfig(
         world=WorldConfig(scenes=args.scenes, frames_per_scene=args.frames_per_scene, image_size=args.image_size,
                           seed=args.seed, workers=args.workers),
-        steps_per_stage=args.steps_per_stage, **stages, cot_repeats=args.cot_repeats,
+        steps_per_stage=args.steps_per_stage, **stages, cot_repeats=args.cot_repeats, base=args.base,
         batch=BatchConfig(global_size=args.global_batch_size, micro_size=args.micro_batch_size),
         eval=EvalSettings(max_frames=args.eval_max_frames, max_questions=args.eval_max_questions,
                           pictures=args.eval_pictures),

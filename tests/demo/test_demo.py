@@ -18,7 +18,7 @@ from occvla.cli import main as occvla_main
 from occvla.demo_cli import add_arguments, config_from_args
 from occvla.eval.report import REPORT_SECTIONS
 from occvla.experiments.demo import PHASES
-from occvla.experiments.demo_config import DemoConfig
+from occvla.experiments.demo_config import SHIPPED_BASE, DemoConfig
 from occvla.experiments.pipeline_config import BatchConfig, StageBudget
 
 MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--steps-per-stage", "2", "--global-batch-size", "1",
@@ -34,6 +34,15 @@ def demo_run(tmp_path_factory) -> tuple[Path, str]:
     return out, printed.getvalue()
 
 
+@pytest.fixture(scope="module")
+def demo_run_without_base(tmp_path_factory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("demo") / "run"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert occvla_main(["demo", "--out", str(out), *MICRO, "--no-base"]) == 0
+    return out, printed.getvalue()
+
+
 @pytest.mark.slow
 def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_run):
     out, printed = demo_run
@@ -43,9 +52,28 @@ def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_
     assert f"report: {out / 'report.md'}" in printed
     config = json.loads((out / "demo_config.json").read_text())
     assert config["steps_per_stage"] == 2 and config["world"]["scenes"] == 2
-    for stage in ("vqvae", "stage1", "stage2", "stage3"):
+    # From the shipped base: stage 1 starts from its VLM, stage 2 decodes through its VQ-VAE (not trained here).
+    assert config["base"] == str(SHIPPED_BASE) and not (out / "vqvae").exists()
+    for stage in ("stage1", "stage2", "stage3"):
         assert json.loads((out / stage / "config.json").read_text())["max_steps"] == 2
         assert list((out / stage / "checkpoints").glob("step_00000002/manifest.json"))
+    assert json.loads((out / "stage1" / "config.json").read_text())["backbone_dir"] == str(SHIPPED_BASE)
+    assert json.loads((out / "stage2" / "config.json").read_text())["vqvae_from"] == str(SHIPPED_BASE / "vqvae")
+    # The targets table ends the printout: each target met, not met or not measured.
+    table = printed.split("What the model learnt")[1]
+    assert len(re.findall(r"\| (met|not met|not measured) \|$", table, re.M)) == 7
+    for reference in ("ego state only", "visible scene + ego state", "majority ("):
+        assert f"| {reference}" in table
+
+
+@pytest.mark.slow
+def test_demo_without_the_base_trains_its_own_vqvae_from_random_weights(demo_run_without_base):
+    out, printed = demo_run_without_base
+    assert json.loads((out / "demo_config.json").read_text())["base"] is None
+    assert list((out / "vqvae" / "checkpoints").glob("step_00000002/manifest.json"))
+    assert json.loads((out / "stage1" / "config.json").read_text())["backbone_dir"] is None
+    assert json.loads((out / "stage2" / "config.json").read_text())["vqvae_from"] == str((out / "vqvae").resolve())
+    assert "[3/8] vqvae done" in printed and "What the model learnt" in printed
 
 
 @pytest.mark.slow
@@ -53,9 +81,10 @@ def test_demo_report_holds_every_table_and_picture(demo_run):
     out, _ = demo_run
     report = (out / "report.md").read_text()
     for section in ("## Phases", "## Training", "## Planning beside kinematic baselines",
+                    "## What the model learnt, against what needs no model",
                     *(f"#{s}" for s in REPORT_SECTIONS)):
         assert section in report, section
-    for stage in ("vqvae", "1", "2", "3"):
+    for stage in ("1", "2", "3"):
         assert re.search(rf"^\| {stage} \| `", report, re.M), stage
     for planner in ("OccVLA", "constant velocity", "stand still"):
         assert re.search(rf"^\| {planner} \| [0-9.]+ \|", report, re.M), planner

@@ -22,7 +22,9 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
+from occvla.eval.results import PREDICTIONS_FILE
 from occvla.experiments import pipeline
+from occvla.experiments.base_check import vqvae_reconstruction
 from occvla.experiments.demo_config import STAGE_DIRS, DemoConfig
 from occvla.experiments.demo_report import (
     DEMO_CONFIG_FILE,
@@ -31,6 +33,7 @@ from occvla.experiments.demo_report import (
     PhaseRecord,
     render_demo_report,
 )
+from occvla.experiments.demo_targets import read_predictions, references, render_targets, targets
 from occvla.models.stage import Stage
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
 from occvla.train.run_stage import train_stage
@@ -52,7 +55,9 @@ def phase_synth(state: DemoState) -> str:
 
 
 def phase_prepare(state: DemoState) -> str:
-    return pipeline.prepare_world(state.out / pipeline.WORLD_DIR, state.out / pipeline.PREPARED_DIR)
+    base = state.config.base
+    return pipeline.prepare_world(state.out / pipeline.WORLD_DIR, state.out / pipeline.PREPARED_DIR,
+                                  tokenizer_from=None if base is None else Path(base))
 
 
 def _train_stage(state: DemoState, stage_key: str, data: Path, **fields) -> str:
@@ -70,19 +75,31 @@ def _run(state: DemoState, stage_key: str) -> Path:
     return state.out / STAGE_DIRS[stage_key]
 
 
+def _vqvae(state: DemoState) -> Path:
+    """The VQ-VAE stage 2 decodes through: the base's, or the one this demo trains."""
+    return state.config.base_vqvae or _run(state, "vqvae")
+
+
 def phase_vqvae(state: DemoState) -> str:
+    if state.config.base_vqvae is not None:
+        state.vqvae_reconstruction = vqvae_reconstruction(state.config.base_vqvae, state.out / pipeline.PREPARED_DIR)
+        frames, scalars = state.vqvae_reconstruction
+        return (f"the base's ({state.config.base_vqvae}), not trained here; its reconstruction on this world's "
+                f"{frames} frames: mIoU {scalars['occ_miou_pct']:.1f} %, car IoU {scalars['occ_iou_car_pct']:.1f} %")
     return _train_stage(state, "vqvae", state.out / pipeline.WORLD_DIR / "occ3d")
 
 
 def phase_stage1(state: DemoState) -> str:
+    base = state.config.base
+    start = {} if base is None else {"backbone_dir": str(Path(base).resolve())}
     return _train_stage(state, "1", state.out / pipeline.PREPARED_DIR,
-                        **pipeline.cot_mixture(state.config.cot_repeats))
+                        **pipeline.cot_mixture(state.config.cot_repeats), **start)
 
 
 def phase_stage2(state: DemoState) -> str:
     return _train_stage(state, "2", state.out / pipeline.PREPARED_DIR,
                         **pipeline.cot_mixture(state.config.cot_repeats),
-                        **pipeline.lineage(_run(state, "1"), vqvae_from=_run(state, "vqvae")))
+                        **pipeline.lineage(_run(state, "1"), vqvae_from=_vqvae(state)))
 
 
 def phase_stage3(state: DemoState) -> str:
@@ -97,6 +114,10 @@ def phase_eval(state: DemoState) -> str:
                                                    title="Evaluation on the val split")
     state.baselines = pipeline.eval_frame_baselines(val, state.trained.model.config, state.trained.tokenizer,
                                                     c.eval.max_frames)
+    predictions = read_predictions(state.out / pipeline.EVAL_DIR / PREDICTIONS_FILE)
+    state.references = references(state.out / pipeline.PREPARED_DIR, predictions, c.world.seed,
+                                  c.world.frames_per_scene, state.baselines, state.vqvae_reconstruction)
+    state.targets = targets(state.eval_results, predictions, state.references)
     return pipeline.scalar_line(state.eval_results, _EVAL_SHOWN)
 
 
@@ -153,4 +174,7 @@ def _run_phases(out: Path, config: DemoConfig, echo: Callable[[str], None]) -> D
         echo(f"[{number}/{len(PHASES)}] {name} done in {seconds:.1f} s (CPU {cpu:.1f} s): {summary}")
     echo(f"demo finished in {time.perf_counter() - t_all:.1f} s (CPU {time.process_time() - c_all:.1f} s); "
          f"report: {out / REPORT_FILE}")
+    if state.targets:
+        echo("\nWhat the model learnt, against what needs no model (val frames of the evaluation):\n"
+             + render_targets(state.targets, state.references))
     return state

@@ -4,6 +4,7 @@ evaluation. No heavy imports: `occvla demo --help` reads the defaults from here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from occvla.config_validation import non_negative_int, positive_int
 from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig
@@ -11,6 +12,10 @@ from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageB
 # Stage keys in the order the demo trains them, and each one's run folder under OUT/.
 STAGE_KEYS = ("vqvae", "1", "2", "3")
 STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
+# The base shipped with the project (base/tiny-synthetic: the synthetic world's "PaliGemma2" and
+# "OccWorld"), found beside the source tree of a clone or an editable install.
+SHIPPED_BASE = Path(__file__).resolve().parents[3] / "base" / "tiny-synthetic"
+BASE_VQVAE_DIR = "vqvae"  # the base's scene VQ-VAE run, what `vqvae_from` accepts
 
 
 @dataclass(frozen=True)
@@ -22,7 +27,12 @@ class DemoConfig:
     because without them no generated CoT ended in a parsable meta action (each began with the
     commonest QA answer); with them every one does.
 
-    One seed, `world.seed`, draws the world and every stage's weights and data order."""
+    One seed, `world.seed`, draws the world and every stage's weights and data order.
+
+    `base` (default: the shipped base/tiny-synthetic) is where stage 1 starts (`backbone_dir`) and the
+    VQ-VAE stage 2 decodes through (`vqvae_from`), as the paper starts from PaliGemma2 and OccWorld's
+    VQ-VAE: the VQ-VAE is then not trained here and the splits are tokenized with the base's tokenizer.
+    None: everything from random weights (the VQ-VAE trained for `vqvae.steps`)."""
 
     world: WorldConfig = field(default_factory=WorldConfig)
     steps_per_stage: int = 0  # 0: each stage's budget below; N > 0: every stage trains N steps
@@ -37,6 +47,7 @@ class DemoConfig:
     # model learned the answers but started every CoT with the commonest answer ("no").
     cot_repeats: int = 8
     model_preset: str = "tiny"
+    base: str | None = field(default_factory=lambda: str(SHIPPED_BASE) if SHIPPED_BASE.is_dir() else None)
     batch: BatchConfig = field(default_factory=BatchConfig)
     eval: EvalSettings = field(default_factory=EvalSettings)
 
@@ -49,6 +60,13 @@ class DemoConfig:
         self.eval.check(f"{owner}.eval")
         non_negative_int(owner, "steps_per_stage", self.steps_per_stage)
         positive_int(owner, "cot_repeats", self.cot_repeats)
+        if self.base is not None and not (Path(self.base) / BASE_VQVAE_DIR).is_dir():
+            raise ValueError(f"{owner}.base: {self.base} is not a base folder (no {BASE_VQVAE_DIR}/ in it); "
+                             "pass a folder built by benchmarks/pretrain_base.sh, or --no-base")
+
+    @property
+    def base_vqvae(self) -> Path | None:
+        return None if self.base is None else Path(self.base) / BASE_VQVAE_DIR
 
     def _budget(self, stage_key: str) -> StageBudget:
         return {"vqvae": self.vqvae, "1": self.stage1, "2": self.stage2, "3": self.stage3}[stage_key]

@@ -11,6 +11,7 @@ from occvla.eval.report import render_eval_report
 from occvla.eval.results import EvalResults
 from occvla.eval.trained_model import TrainedModel
 from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
+from occvla.experiments.demo_targets import References, Target, render_targets
 from occvla.experiments.pipeline import EVAL_DIR, PREPARED_DIR, in_step_seconds, validation_summary
 from occvla.train.loop import TrainResult
 
@@ -36,6 +37,9 @@ class DemoState:
     eval_results: EvalResults | None = None
     trained: TrainedModel | None = None
     baselines: list[BaselineL2] = field(default_factory=list)  # on the eval's frames
+    vqvae_reconstruction: tuple[int, dict[str, float]] | None = None  # the base VQ-VAE on this world
+    references: References | None = None  # what needs no model, on the eval's frames
+    targets: list[Target] = field(default_factory=list)
 
 
 def step_split(result: TrainResult, phase_seconds: float) -> tuple[float, float]:
@@ -73,8 +77,12 @@ def render_demo_report(state: DemoState) -> str:
         per_step, rest = step_split(result, phase_seconds[PHASE_OF_STAGE[key]])
         lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {per_step:.2f} | "
                      f"{rest:.1f} | {val} |")
-    lines += ["", "A few steps per stage on a tiny random-initialised model: the numbers below show the "
-              "pipeline working end to end, not a trained driver.", ""]
+    start = (f"from the base `{c.base}` (stage 1's backbone_dir; its VQ-VAE decodes stage 2's occupancy)"
+             if c.base is not None else "from random weights")
+    lines += ["", f"A few steps per stage on the tiny model, {start}.", ""]
+    if state.targets:
+        lines += ["## What the model learnt, against what needs no model", "",
+                  render_targets(state.targets, state.references), ""]
     if state.baselines:
         lines += ["## Planning beside kinematic baselines", "",
                   "L2 at waypoint T (UniAD convention) and the ST-P3 average, on the frames the evaluation scores: "

@@ -62,8 +62,9 @@ def world_counts(meta: dict | None) -> str:
     return ", ".join(f"{k} {v}" for k, v in meta.get("counts", {}).items())
 
 
-def prepare_world(world_dir: Path, prepared_dir: Path) -> str:
-    """Prepare the train and val splits of the synthetic world (val tokenized with train's tokenizer);
+def prepare_world(world_dir: Path, prepared_dir: Path, tokenizer_from: Path | None = None) -> str:
+    """Prepare the train and val splits of the synthetic world (val tokenized with train's tokenizer;
+    train with `tokenizer_from`'s when given: a base model's vocabulary);
     a split already there is kept (prepare_split writes atomically: a present split is complete).
     -> "train N frames, val M frames"."""
     sources = PrepareSources.synthetic(Path(world_dir))
@@ -73,8 +74,8 @@ def prepare_world(world_dir: Path, prepared_dir: Path) -> str:
         if (root / split).is_dir():
             frames[split] = "reused"
             continue
-        tokenizer_from = root / "train" / TOKENIZER_DIRNAME if split == "val" else None
-        frames[split] = prepare_split(sources, split, root / split, tokenizer_from=tokenizer_from)["num_frames"]
+        source = root / "train" / TOKENIZER_DIRNAME if split == "val" else tokenizer_from
+        frames[split] = prepare_split(sources, split, root / split, tokenizer_from=source)["num_frames"]
     return f"train {frames['train']} frames, val {frames['val']} frames"
 
 
