@@ -15,7 +15,6 @@ Exit status: 0 written; 1 refused with a message naming the cause.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import pickle
 import sys
 from pathlib import Path
@@ -30,6 +29,7 @@ from occvla.models.checkpoint import (
     TrainerState,
     list_checkpoints,
     load_state_strict,
+    sha256_of,
 )
 from occvla.models.config_io import config_to_json
 from occvla.models.occworld_vqvae import (
@@ -46,7 +46,6 @@ from occvla.train import checkpoint as ckpt
 # The preset whose occupancy head OccWorld's VQ-VAE is meant for (the paper's).
 PAPER_PRESET = "paligemma2-3b-224"
 COMMAND = "import-occworld"
-_HASH_CHUNK = 1 << 22
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,14 +68,6 @@ def load_occworld_file(path: Path) -> object:
         ) from None
     except RuntimeError as exc:
         raise CheckpointKeyError(f"{path}: not a torch.save file ({exc})") from None
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while chunk := f.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def import_occworld(
@@ -104,7 +95,7 @@ def _import_locked(checkpoint: Path, out: Path, grid_xy: tuple[int, int]) -> tup
         "stage": Stage.VQVAE.value,
         "note": "imported from an OccWorld VQ-VAE checkpoint by `occvla import-occworld`, not trained by occvla",
         "imported_from": str(checkpoint.resolve()),
-        "imported_sha256": _sha256(checkpoint),
+        "imported_sha256": sha256_of(checkpoint),
         "import_notes": notes,
     }
     state_record = TrainerState(step=0, samples_seen=0, world_size=1, schedule={}, config=trainer_config)
