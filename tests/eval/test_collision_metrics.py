@@ -8,7 +8,7 @@ import torch
 
 from occvla.metrics import CollisionConfig, CollisionMetric, collate_future_agents
 from occvla.metrics.boxes import box_corners, boxes_overlap, headings_from_trajectory
-from occvla.metrics.collision import ego_collisions
+from occvla.metrics.collision import CollisionConvention, _check_lidar, ego_collisions
 
 FAR_AWAY = 1000.0
 CAR_LENGTH, CAR_WIDTH = 4.0, 1.8
@@ -410,3 +410,19 @@ def test_polygon_fill_is_cv2_fillpoly_on_random_boxes():
         mine = cells_in_polygons(cols.reshape(1, 1, -1), rows.reshape(1, 1, -1),
                                  vertices[:, 0].reshape(1, 1, 1, 4), vertices[:, 1].reshape(1, 1, 1, 4))
         assert np.array_equal(mine.reshape(side, side).numpy(), image.astype(bool)), vertices.tolist()
+
+
+def test_no_scored_frame_gives_no_rate_and_rasterised_conventions_refuse_any_ego_offset():
+    result = CollisionMetric(sync=False).compute()
+    assert result.num_frames == 0 and result.rate_at_horizon_pct is None  # not 0/0
+    for offset in (0.5, -0.5):  # UniAD / VAD fix the ego box's place: any offset, either way, is refused
+        with pytest.raises(ValueError, match="ego_center_offset_m"):
+            CollisionConfig(convention=CollisionConvention.UNIAD, ego_center_offset_m=offset)
+
+
+def test_a_lidar_position_of_the_wrong_shape_is_refused_even_when_finite():
+    for bad in (torch.zeros(2, 3), torch.zeros(3, 2)):
+        with pytest.raises(ValueError, match=r"lidar_xy_B2 must be finite of shape \(2, 2\)"):
+            _check_lidar(bad, 2, CollisionConvention.UNIAD)
+    with pytest.raises(ValueError, match="lidar_xy_B2 must be finite"):
+        _check_lidar(torch.tensor([[0.0, float("nan")], [0.0, 0.0]]), 2, CollisionConvention.UNIAD)

@@ -1,5 +1,6 @@
 """Planning L2 in both conventions on a hand-computed trajectory pair."""
 
+import dataclasses
 import math
 
 import pytest
@@ -80,3 +81,15 @@ def test_bad_shapes_name_the_argument():
         metric.update(torch.zeros(1, 5, 2), torch.zeros(1, 6, 2), torch.ones(1, 6, dtype=torch.bool))
     with pytest.raises(ValueError, match="future_valid_BT must be bool"):
         metric.update(torch.zeros(1, 6, 2), torch.zeros(1, 6, 2), torch.ones(1, 6))
+
+
+def test_the_st_p3_mean_is_per_frame_and_results_are_frozen():
+    # Three frames with different errors: the mean runs over each frame's own waypoints (a mean over
+    # the frames instead would give one value per waypoint).
+    l2 = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [0.0] * 6, [2.0] * 6])
+    torch.testing.assert_close(l2_mean_upto_horizon(l2, 2), torch.tensor([1.5, 0.0, 2.0]))
+    metric = PlanningL2Metric(sync=False)
+    metric.update(torch.zeros(1, 6, 2), torch.ones(1, 6, 2), torch.ones(1, 6, dtype=torch.bool))
+    result = metric.compute()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        result.num_frames = 0  # results are shared by the report, the JSON and the tables

@@ -240,3 +240,10 @@ def test_the_bev_encoding_is_added_to_the_learned_queries_and_moves_the_stream_o
         stream.bev_pe_QD.copy_(pe_QD.roll(1, dims=0))
         moved = model.joint_forward(batch.observation, batch.targets, with_occupancy=True).query_hidden_BQD
     assert not torch.allclose(moved, ours, atol=1e-3)
+
+
+def test_the_bev_encoding_is_recomputed_never_stored_in_a_checkpoint():
+    # A fixed function of the grid: a state dict holding it would make every checkpoint carry (and
+    # strictly demand) a copy of it.
+    stream = OccupancyStream(tiny().stream, (2, 3), 16)
+    assert not any("bev_pe" in name for name in stream.state_dict())
