@@ -91,3 +91,22 @@ def test_reading_meta_actions_from_any_generated_text_never_raises(texts, index)
     assert actions[-1] == action and parsed[-1]
     for a, ok in zip(actions, parsed, strict=True):
         assert ok or a == FALLBACK_META_ACTION
+
+
+def test_prefill_skips_the_occupancy_stream_unless_asked(setup):
+    _, model, batch = setup
+    with torch.no_grad():
+        plain = model.prefill(batch.observation)
+        joint = model.prefill(batch.observation, with_occupancy=True)
+    assert plain.query_hidden_BQD is None and plain.occ_logits_BCXYZ is None  # zero cost at inference
+    assert joint.query_hidden_BQD is not None
+
+
+def test_the_pooled_visual_input_is_the_mean_over_image_tokens_only(setup):
+    config, model, _ = setup
+    image, n = config.backbone.image_token_id, config.backbone.num_image_tokens
+    # n image tokens whose hidden state is their index, then text tokens with ids above and below the
+    # image token's (they must not count) carrying large values
+    ids = torch.tensor([[image] * n + [image + 3, image - 2]])
+    hidden = torch.cat([torch.arange(n, dtype=torch.float32), torch.tensor([1e3, 1e4])]).view(1, -1, 1)
+    torch.testing.assert_close(model.pooled_visual(hidden, ids), torch.tensor([[(n - 1) / 2]]))
