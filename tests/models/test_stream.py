@@ -247,3 +247,12 @@ def test_the_bev_encoding_is_recomputed_never_stored_in_a_checkpoint():
     # strictly demand) a copy of it.
     stream = OccupancyStream(tiny().stream, (2, 3), 16)
     assert not any("bev_pe" in name for name in stream.state_dict())
+
+
+def test_the_stream_has_one_state_per_frame_whatever_the_number_of_kv_heads():
+    config = tiny()
+    assert config.backbone.text_num_kv_heads == 2  # a batch of 3 differs from it: K/V's axes cannot be confused
+    model = OccVLA(config).eval()
+    with torch.no_grad():
+        out = model.prefill(random_driving_batch(config, batch_size=3).observation, with_occupancy=True)
+    assert out.query_hidden_BQD.shape[0] == 3
