@@ -21,9 +21,11 @@ from occvla.models.checkpoint import (
     OPTIM_TENSORS_FILE,
     TRAINER_FILE,
     CheckpointError,
+    CheckpointKeyError,
     TrainerState,
     list_checkpoints,
     load_model_weights,
+    load_state_strict,
     load_trainer_state,
     resolve_checkpoint,
     verify_checkpoint,
@@ -301,3 +303,12 @@ def test_the_manifest_needs_the_weights_and_trainer_state_and_plain_entries(tmp_
         manifest.write_text(json.dumps({**good, "files": {**minimal, **bad}}))
         with pytest.raises(CheckpointError, match=re.escape(MANIFEST_FILE)):
             verify_checkpoint(path)
+
+
+def test_strict_loading_names_a_weight_larger_or_smaller_than_the_models():
+    for rows in (2, 4):  # smaller and larger than the model's 3 (shapes compare unequal either way)
+        state = {"weight": torch.zeros(rows, 2), "bias": torch.zeros(3)}
+        with pytest.raises(CheckpointKeyError, match=rf"mismatched keys: weight \({rows}, 2\) != \(3, 2\)"):
+            load_state_strict(nn.Linear(2, 3), state, source="w.safetensors")
+    with pytest.raises(CheckpointKeyError, match="missing keys: bias"):
+        load_state_strict(nn.Linear(2, 3), {"weight": torch.zeros(3, 2)}, source="w.safetensors")
