@@ -33,9 +33,14 @@ class EgoStatusPlannerConfig:
     seed: int = 0
 
 
+def ego_status_values(record: FrameRecord) -> list[float]:
+    """History waypoints, their valid flags, velocity, acceleration: what the ego knows of itself (16)."""
+    return [*(v for point in record.ego_history for v in point), *(float(f) for f in record.history_valid),
+            *record.velocity, *record.acceleration]
+
+
 def ego_status_B16(records: Sequence[FrameRecord]) -> torch.Tensor:
-    rows = [[*(v for point in r.ego_history for v in point), *(float(f) for f in r.history_valid),
-             *r.velocity, *r.acceleration] for r in records]
+    rows = [ego_status_values(r) for r in records]
     return torch.tensor(rows, dtype=torch.float32).reshape(len(records), -1)
 
 

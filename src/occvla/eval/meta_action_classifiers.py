@@ -25,6 +25,7 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 
 from occvla.core.meta_action import MetaAction
 from occvla.data.records import FrameRecord
+from occvla.eval.ego_status_planner import ego_status_values
 from occvla.sim.scenario import simulate_scene
 from occvla.sim.synth import scene_name
 
@@ -43,8 +44,7 @@ class ClassifierScore:
 
 def ego_state_features(record: FrameRecord) -> list[float]:
     past = record.past_meta_action
-    history = [v for point in record.ego_history for v in point]
-    return [*history, *(float(f) for f in record.history_valid), *record.velocity, *record.acceleration,
+    return [*ego_status_values(record),
             _UNKNOWN_PAST if past is None else float(past.velocity),
             _UNKNOWN_PAST if past is None else float(past.direction)]
 

@@ -49,6 +49,7 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
+from occvla.atomic_write import write_text_atomic
 from occvla.eval.results import METRICS_FILE
 from occvla.experiments import pipeline
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
@@ -83,7 +84,7 @@ def _seed_plan_cache(run_dir: Path, sibling_dir: Path) -> bool:
     if not source.is_file() or target.is_file():
         return False
     run_dir.mkdir(parents=True, exist_ok=True)
-    pipeline.write_atomic(target, source.read_text())
+    write_text_atomic(target, source.read_text())
     return True
 
 
@@ -163,7 +164,7 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
                                       f"(pass --overwrite to replace it)")
         out.mkdir(parents=True, exist_ok=True)
         write_marker(out, COMMAND)
-        pipeline.write_atomic(config_path, wanted)
+        write_text_atomic(config_path, wanted)
         return _run_steps(out, config, echo)
 
 
@@ -187,7 +188,7 @@ def _run_steps(out: Path, config: AblationConfig, echo: Callable[[str], None]) -
         echo(f"[{number}/{len(steps)}] {label} done in {time.perf_counter() - t0:.1f} s: {summary}")
     content, markdown = render_ablation(out, config, runs)
     content["timings"] = timings  # per run: when it was trained (by this or an earlier invocation)
-    pipeline.write_atomic(out / JSON_FILE, json.dumps(content, indent=1, allow_nan=False))
-    pipeline.write_atomic(out / REPORT_FILE, markdown)
+    write_text_atomic(out / JSON_FILE, json.dumps(content, indent=1, allow_nan=False))
+    write_text_atomic(out / REPORT_FILE, markdown)
     echo(f"ablation finished in {time.perf_counter() - t_all:.1f} s; report: {out / REPORT_FILE}")
     return content

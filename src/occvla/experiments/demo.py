@@ -22,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
+from occvla.atomic_write import write_text_atomic
 from occvla.eval.results import PREDICTIONS_FILE
 from occvla.experiments import pipeline
 from occvla.experiments.base_check import vqvae_reconstruction
@@ -123,7 +124,7 @@ def phase_eval(state: DemoState) -> str:
 
 def phase_report(state: DemoState) -> str:
     path = state.out / REPORT_FILE
-    pipeline.write_atomic(path, render_demo_report(state))
+    write_text_atomic(path, render_demo_report(state))
     return str(path)
 
 

@@ -14,13 +14,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
-from occvla.constants import FUTURE_STEPS
 from occvla.data.cot import HISTORY_PREFIX
 from occvla.data.records import FrameRecord, read_index, read_record
 from occvla.eval.baselines import BaselineL2
-from occvla.eval.ego_status_planner import plan_BT2, train_ego_status_planner
+from occvla.eval.ego_status_planner import future_BT2, plan_BT2, train_ego_status_planner
 from occvla.eval.meta_action_classifiers import (
     ClassifierScore,
     majority_score,
@@ -89,9 +86,7 @@ def ego_status_l2(train: Sequence[FrameRecord], scored: Sequence[FrameRecord]) -
         return None
     planner = train_ego_status_planner(train)
     metric = PlanningL2Metric(sync=False)
-    future = torch.tensor([r.ego_future for r in scored], dtype=torch.float32).reshape(-1, FUTURE_STEPS, 2)
-    valid = torch.tensor([r.future_valid for r in scored], dtype=torch.bool).reshape(-1, FUTURE_STEPS)
-    metric.update(plan_BT2(planner, scored), future, valid)
+    metric.update(plan_BT2(planner, scored), *future_BT2(scored))
     result = metric.compute()
     return None if result.l2_mean_upto_horizon_m is None else result.l2_mean_upto_horizon_m.avg
 

@@ -161,10 +161,5 @@ def eval_frame_baselines(val_dir: Path, model_config: OccVLAConfig, tokenizer, m
 
 # ---- outputs ----------------------------------------------------------------------------------------
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write through a `.NAME.partial-PID` temp and a rename: readers see the old file or the new one."""
-    write_text_atomic(path, text)
-
-
 def write_json_atomic(path: Path, content: dict) -> None:
-    write_atomic(path, json.dumps(content, indent=1))
+    write_text_atomic(path, json.dumps(content, indent=1))
