@@ -70,11 +70,11 @@ def test_a_path_field_refuses_what_is_not_a_string(tmp_path, capsys, name):
 
 # --- checkpoints: disk full, malformed manifest, other data ----------------------------------------
 
-def _small_model():
+def _small_model(width: int = 64):
     torch.manual_seed(0)
-    model = nn.Linear(64, 64)
+    model = nn.Linear(width, width)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    model(torch.randn(2, 64)).sum().backward()
+    model(torch.randn(2, width)).sum().backward()
     optimizer.step()
     return model, optimizer
 
@@ -89,7 +89,9 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
 
 @pytest.mark.parametrize("where", ["trainer.json", "manifest.json", "model.safetensors"])
 def test_a_save_that_runs_out_of_disk_leaves_nothing_and_says_what_it_needed(tmp_path, monkeypatch, where):
-    model, optimizer = _small_model()
+    # 512 wide: the MiB stated (one decimal) is 3.0, not a 0.0 that a wrong byte count would print too
+    width = 512
+    model, optimizer = _small_model(width)
     good = ckpt.save_checkpoint(tmp_path, model, optimizer, _state(2), keep_last=3)
     before = _snapshot(tmp_path)
     if where.endswith(".json"):
@@ -107,7 +109,8 @@ def test_a_save_that_runs_out_of_disk_leaves_nothing_and_says_what_it_needed(tmp
                                   '"No space left on device" })')
 
         monkeypatch.setattr(ckpt, "save_file", full_disk)
-    needed_mib = 3 * (64 * 64 + 64) * 4 / 2**20  # weights + AdamW's two moments, float32
+    needed_mib = 3 * (width * width + width) * 4 / 2**20  # weights + AdamW's two moments, float32
+    assert f"{needed_mib:.1f}" == "3.0"
     with pytest.raises(CheckpointError, match=re.escape(
             f"checkpoint {tmp_path / 'step_00000004'}: no space left on the device: the checkpoint needs about "
             f"{needed_mib:.1f} MiB and ")) as error:

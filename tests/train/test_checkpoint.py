@@ -1,5 +1,6 @@
 """Checkpoint format: safetensors + JSON only, atomic, verified, newest complete one chosen."""
 
+import dataclasses
 import json
 import random
 import re
@@ -27,7 +28,9 @@ from occvla.models.checkpoint import (
     load_model_weights,
     load_state_strict,
     load_trainer_state,
+    load_weights_file,
     resolve_checkpoint,
+    save_weights_file,
     verify_checkpoint,
 )
 from occvla.models.config_io import MODEL_CONFIG_FILE
@@ -185,23 +188,60 @@ def test_a_manifest_that_leaves_out_the_weights_or_the_trainer_state_is_refused(
 WORKER = Path(__file__).resolve().parent / "checkpoint_worker.py"
 
 
-def test_two_processes_save_and_load_one_checkpoint_with_every_ranks_rng(tmp_path):
+@pytest.fixture(scope="module")
+def two_ranks(tmp_path_factory):
+    """One spawn of checkpoint_worker.py as the 2 ranks of a gloo group (its docstring says what each
+    reports): (per-rank results, the checkpoints root). Shared by the tests below: the spawn and its
+    imports are the cost, the rounds themselves take milliseconds."""
+    tmp = tmp_path_factory.mktemp("two_ranks")
+    init_file, outs = tmp / "init", [tmp / f"rank{r}.json" for r in range(2)]
+    procs = [subprocess.Popen([sys.executable, str(WORKER), str(r), "2", str(init_file), str(tmp / "ckpt"),
+                               str(outs[r])], env=subprocess_env()) for r in range(2)]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    return [json.loads(out.read_text()) for out in outs], tmp / "ckpt"
+
+
+def test_two_processes_save_and_load_one_checkpoint_with_every_ranks_rng(two_ranks):
     """Collective save and load under a 2-process gloo group (what DDP and FSDP2 runs do): rank 0
     writes the tensors and the other ranks receive them by broadcast; every rank writes and gets back
     its own RNG streams."""
-    init_file, outs = tmp_path / "init", [tmp_path / f"rank{r}.json" for r in range(2)]
-    procs = [subprocess.Popen([sys.executable, str(WORKER), str(r), "2", str(init_file), str(tmp_path / "ckpt"),
-                               str(outs[r])], env=subprocess_env()) for r in range(2)]
-    assert [p.wait(timeout=120) for p in procs] == [0, 0]
-    results = [json.loads(out.read_text()) for out in outs]
-    for rank, result in enumerate(results):
-        assert result.pop("files") == sorted([MANIFEST_FILE, MODEL_FILE, OPTIM_JSON_FILE,
-                                              OPTIM_TENSORS_FILE, TRAINER_FILE,
-                                              ckpt.rng_file_name(0), ckpt.rng_file_name(1)])
-        assert result == {"step": 3, "rng_equal": True, "weights_equal": True, "optimizer_equal": True}, rank
-    path = resolve_checkpoint(tmp_path / "ckpt")
+    results, root = two_ranks
+    for rank, result in enumerate(r["replicated"] for r in results):
+        assert result["files"] == sorted([MANIFEST_FILE, MODEL_FILE, OPTIM_JSON_FILE,
+                                          OPTIM_TENSORS_FILE, TRAINER_FILE,
+                                          ckpt.rng_file_name(0), ckpt.rng_file_name(1)])
+        assert {k: result[k] for k in ("step", "rng_equal", "weights_equal", "optimizer_equal")} == {
+            "step": 3, "rng_equal": True, "weights_equal": True, "optimizer_equal": True}, rank
+    path = resolve_checkpoint(root / "replicated")
     rng = [json.loads((path / ckpt.rng_file_name(r)).read_text()) for r in range(2)]
     assert rng[0]["torch_cpu"] != rng[1]["torch_cpu"]  # each rank's own stream, not rank 0's twice
+
+
+def test_only_rank_0_holds_the_gathered_state_in_a_save_and_reads_the_tensors_in_a_load(two_ranks):
+    """Host memory holds one full copy of the weights and optimizer state per node, not one per
+    process (for the 3B model, AdamW's state alone is ~24 GB a copy; with cpu_offload=False it
+    would sit in every GPU's memory as well): in a save the gather (full_state_dict and cpu_offload
+    both on) hands rank 0 the full state and the other ranks nothing, and in a load only rank 0 reads
+    the tensor files, which it broadcasts."""
+    results, _ = two_ranks
+    rank0, rank1 = (r["replicated"] for r in results)
+    # toy model: 4 weights; AdamW: exp_avg, exp_avg_sq and step for each
+    assert rank0["gathered_in_save"] == {"model": 4, "optimizer": 12}
+    assert rank1["gathered_in_save"] == {"model": 0, "optimizer": 0}
+    assert rank0["read_in_load"] == [MODEL_FILE, OPTIM_TENSORS_FILE]
+    assert rank1["read_in_load"] == []
+    assert rank1["weights_equal"] and rank1["optimizer_equal"]  # what rank 1 did not read reached it anyway
+
+
+def test_fsdp2_ranks_save_the_full_weights_and_get_their_own_shards_back(two_ranks):
+    """Under FSDP2 each rank holds a shard; the checkpoint must hold the whole (unsharded) tensors
+    (what inference and a resume on another process count load), and a load must give every rank its
+    own shard of the weights and of AdamW's moments again."""
+    results, root = two_ranks
+    assert results[0]["fsdp2"] == {"saved_keys_equal": True, "saved_is_full": True, "shards_equal": True,
+                                   "optimizer_shards_equal": True}
+    assert results[1]["fsdp2"] == {"shards_equal": True, "optimizer_shards_equal": True}
+    verify_checkpoint(resolve_checkpoint(root / "fsdp2"))
 
 
 def test_a_run_directory_resolves_to_its_newest_checkpoint_and_a_step_saved_again_replaces_it(tmp_path):
@@ -312,3 +352,43 @@ def test_strict_loading_names_a_weight_larger_or_smaller_than_the_models():
             load_state_strict(nn.Linear(2, 3), state, source="w.safetensors")
     with pytest.raises(CheckpointKeyError, match="missing keys: bias"):
         load_state_strict(nn.Linear(2, 3), {"weight": torch.zeros(3, 2)}, source="w.safetensors")
+
+
+def test_pythons_cached_gaussian_comes_back_with_the_rng_state(tmp_path):
+    """random.gauss() draws its normals in pairs and caches the second (the third element of
+    random.getstate()); a resume must give the next gauss() of the uninterrupted run, not start a
+    new pair. (The other tests draw random.random(), which never reads the cache.)"""
+    model, optimizer = _model_and_optimizer(0)
+    random.seed(7)
+    random.gauss(0.0, 1.0)  # the pair's second normal is now cached
+    path = ckpt.save_checkpoint(tmp_path, model, optimizer, _state(1), keep_last=1)
+    expected = [random.gauss(0.0, 1.0), random.gauss(0.0, 1.0)]  # the cached one, then a fresh pair's first
+    random.seed(8)
+    random.gauss(0.0, 1.0)  # another stream and another cached normal in between
+    ckpt.load_training_state(path, model, optimizer)
+    assert [random.gauss(0.0, 1.0), random.gauss(0.0, 1.0)] == expected
+
+
+def test_a_trainer_state_cannot_be_changed_once_made(tmp_path):
+    """A TrainerState is the record of one checkpoint (the loop makes a new one for each save and
+    hands the loaded one to the resume checks): frozen, so no holder can move its step or data
+    position under another."""
+    model, optimizer = _model_and_optimizer(0)
+    path = ckpt.save_checkpoint(tmp_path, model, optimizer, _state(2), keep_last=1)
+    loaded = ckpt.load_training_state(path, model, optimizer)
+    for state in (_state(2), loaded):
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            state.step = 5
+    assert loaded == _state(2)
+
+
+def test_a_weights_file_is_written_where_several_folders_are_still_missing(tmp_path):
+    """save_weights_file makes every missing folder of its path (a fresh export directory), then the
+    file loads back strictly."""
+    torch.manual_seed(0)
+    model = nn.Linear(3, 2)
+    path = tmp_path / "export" / "nested" / "w.safetensors"  # neither folder exists yet
+    save_weights_file(model, path)
+    fresh = nn.Linear(3, 2)
+    load_weights_file(fresh, path)
+    assert torch.equal(fresh.weight, model.weight) and torch.equal(fresh.bias, model.bias)
