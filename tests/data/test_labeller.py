@@ -1,6 +1,7 @@
 """The meta-action labeller: hand-made trajectories, bad input, and agreement with the synthetic
 world's true intent: the README's overall figures pinned, and a recall bound for every class."""
 
+import dataclasses
 import math
 import re
 from collections import Counter
@@ -11,6 +12,7 @@ import pytest
 
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS, KEYFRAME_DT_S
 from occvla.core.meta_action import DirectionAction as D
+from occvla.core.meta_action import MetaAction
 from occvla.core.meta_action import VelocityAction as V
 from occvla.data.labeller import (
     MIN_PAST_STEPS_FOR_PAST_ACTION,
@@ -20,6 +22,9 @@ from occvla.data.labeller import (
     label_past_meta_action,
     past_meta_action_or_unknown,
 )
+from occvla.sim import scenario
+from occvla.sim.ego import ACCEL_MPS2, DECEL_MPS2
+from occvla.sim.intent import TURN_JUDGED_BEFORE_END_STEPS, intent_at
 from occvla.sim.scenario import simulate_scene
 
 CFG = LabellerConfig()
@@ -305,6 +310,130 @@ def test_the_lateral_move_across_a_densely_sampled_centreline_is_exact():
     assert _lane_offset([oblique], along * 2 + left * 0.35, along * 8 - left * 0.35) == pytest.approx(-0.7, abs=1e-9)
 
 
+# --- survivors of the cosmic-ray run of session 3 (results/mutation/survivors.md), one case each -----
+def test_a_flat_list_of_lane_coordinates_is_refused_naming_the_field():
+    # [x0, y0, x1, y1] (a flattened polyline) and a bare number: not (N, 2), refused as such rather than
+    # failing on a missing second axis.
+    for centreline in ([0, 0, 10, 0], 5.0):
+        with pytest.raises(ValueError, match=r"centerline_xy must be \(N >= 2, 2\)"):
+            label_future_meta_action(_straight(10, 0), [10, 0], CFG, lanes=[{"lane_id": "x", "centerline_xy": centreline}])
+
+
+def test_turn_heading_deg_is_accepted_below_180_and_refused_from_180_up():
+    # A wrapped heading change is at most 180 deg: a threshold of 180 or more would silently turn every
+    # turn into something else. Just below it is a valid (if extreme) threshold.
+    assert LabellerConfig(turn_heading_deg=179.5).turn_heading_deg == 179.5
+    for too_large in (180, 200, 360):
+        with pytest.raises(ValueError, match="turn_heading_deg must be < 180"):
+            LabellerConfig(turn_heading_deg=too_large)
+
+
+def test_a_labeller_config_cannot_be_changed_once_validated():
+    # The thresholds are checked once, when the config is made; one changed afterwards (and the one
+    # config prepare hands to every frame) would skip that check.
+    config = LabellerConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.turn_heading_deg = 200.0
+    assert config == LabellerConfig()
+
+
+def test_a_one_degree_wobble_of_the_last_chord_leaves_an_in_lane_drift_going_straight():
+    # 15 m/s, drifting 1.05 m left inside the lane (chords at 3 deg), the last chord 1 deg to the right
+    # (chord noise). Under the start heading (the road: the ego moved along its velocity) the drift is
+    # under half a lane; under the end's, tilted 1 deg, 45 m ahead reads 0.8 m more, 1.83 m: a lane change.
+    # The start is the road only if a chord 1 deg across it counts as aligned (aligned_tolerance_deg).
+    drift = _chords([0, 3, 3, 3, 0, -1], length_m=7.5)
+    assert drift[-1] == pytest.approx([44.968, 1.047], abs=1e-3)
+    assert label_future_meta_action(drift, [15, 0], CFG).direction == D.GO_STRAIGHT
+
+
+def test_a_crossing_lane_is_measured_to_its_end_not_to_its_extension():
+    # The ego drives straight, 0.2 m right of its lane's centreline; a crossing lane starts 8 m to its
+    # left and runs away from it. The crossing lane's nearest point to the ego is its first point, 8 m
+    # off: its line, extended back, passes through the ego, but the lane is not there. So the ego's own
+    # lane is the nearest, and the drive goes straight (measured across the crossing lane, 30 m right).
+    x = np.arange(-20, 60.1, 5.0)
+    own = {"lane_id": "own", "centerline_xy": np.stack([x, np.full_like(x, 0.2)], axis=1).tolist()}
+    crossing = {"lane_id": "crossing", "centerline_xy": [[0.0, 8.0], [0.0, 20.0], [0.0, 32.0]]}
+    assert _lane_offset([crossing, own], np.zeros(2), _straight(10, 0)[-1]) == pytest.approx(0.0, abs=1e-12)
+    assert label_future_meta_action(_straight(10, 0), [10, 0], CFG, lanes=[crossing, own]).direction == D.GO_STRAIGHT
+
+
+
+def _steady_turn(speed_mps, rate_deg_s, side, times_s):
+    """Points of a steady turn (speed, yaw rate) at the given times, in the ego frame of time 0."""
+    omega = math.radians(rate_deg_s)
+    radius = speed_mps / omega
+    theta = omega * np.asarray(times_s, dtype=np.float64)
+    return np.stack([radius * np.sin(theta), side * radius * (1 - np.cos(theta))], axis=1)
+
+
+@pytest.mark.parametrize("rate_deg_s", [20, 25, 30])
+@pytest.mark.parametrize("side, direction", [(+1, D.TURN_LEFT), (-1, D.TURN_RIGHT)], ids=["left", "right"])
+def test_a_steady_turn_reads_as_a_turn_over_its_past_2_s_as_over_its_next_3_s(rate_deg_s, side, direction):
+    # 8 m/s at a steady 20-30 deg/s: 60-90 deg over the next 3 s, 40-60 deg over the past 2 s. A shorter
+    # window turns proportionally less, so the turn threshold scales down with it (45 -> 30 deg over
+    # 2 s), as the stop distance does; scaled up (67.5 deg, the rule before) the past read "go straight".
+    future = _steady_turn(8, rate_deg_s, side, T)
+    past = _steady_turn(8, rate_deg_s, side, -np.arange(HISTORY_STEPS, 0, -1) * KEYFRAME_DT_S)
+    assert label_future_meta_action(future, [8, 0], CFG).direction == direction
+    assert label_past_meta_action(past, [8, 0], CFG).direction == direction
+    # The same at a scene's end: a 3-step future (1.5 s, 30-45 deg) reads the turn against 22.5 deg.
+    assert label_future_meta_action(future[:3], [8, 0], CFG).direction == direction
+
+
+def test_a_gentle_curve_is_not_a_turn_over_the_past_2_s_either():
+    # 18 deg over 3 s (the curve of test_kinematics_by_hand), 12 deg over 2 s (10.5 deg from the first
+    # chord): under the 30 deg the turn threshold scales to. (Without a map, the past has none, the
+    # curve's 2 m of bow may read as a lane change: the map-free rule's known limit on curved roads.)
+    past = _steady_turn(10, 6, +1, -np.arange(HISTORY_STEPS, 0, -1) * KEYFRAME_DT_S)
+    assert label_past_meta_action(past, [10, 0], CFG).direction not in (D.TURN_LEFT, D.TURN_RIGHT)
+
+
+
+@pytest.mark.parametrize("width, direction", [(3.5, D.CHANGE_LANE_LEFT), (-3.5, D.CHANGE_LANE_RIGHT)], ids=["left", "right"])
+def test_a_slow_lane_change_over_the_past_2_s_is_one_though_its_first_chord_is_over_20_deg_off(width, direction):
+    # A 2.5 s lane change at 5.5 m/s that ended 0.5 s ago: the past's first chord is 21.5 deg off the
+    # current (aligned) heading, over the 20 deg ceiling of a 3 s window. Over 2 s the ceiling keeps its
+    # scaling up (30 deg, the turn threshold there): measured, unscaled it loses 15 of 219 past lane
+    # changes of the synthetic world for 11 of 13,200 straight frames, scaled down most of them.
+    history, _, velocity = _lane_change_frames(5.5, 2.5, width, started_s_ago=3.0)
+    first_chord = history[1] - history[0]
+    assert abs(math.degrees(math.atan2(first_chord[1], first_chord[0]))) == pytest.approx(21.5, abs=0.1)
+    assert label_past_meta_action(history, velocity, CFG).direction == direction
+
+
+@pytest.mark.parametrize("lane_y", [0.0, 0.3], ids=["on-the-centreline", "0.3-m-right-of-it"])
+def test_a_straight_drive_into_a_lane_from_before_its_first_point_goes_straight(lane_y):
+    # The ego drives straight at 10 m/s along a lane (points every 5 m) that starts 5 m ahead of it. Its
+    # lateral offset is measured across the lane's line, not as the distance to the first point (5 m,
+    # longitudinal gap included: the rule before read a 5 m move right on the centreline, whose cross
+    # product is 0, and a 4.7 m move left 0.3 m right of it).
+    x = np.arange(5, 60.1, 5.0)
+    lane = {"lane_id": "ahead", "centerline_xy": np.stack([x, np.full_like(x, lane_y)], axis=1).tolist()}
+    assert _lane_offset([lane], np.zeros(2), _straight(10, 0)[-1]) == pytest.approx(0.0, abs=1e-12)
+    assert label_future_meta_action(_straight(10, 0), [10, 0], CFG, lanes=[lane]).direction == D.GO_STRAIGHT
+    # ... and off its far end: a lane ending 10 m before the window's end (the rule before: 10 m left on
+    # the centreline, 9.7 m right 0.3 m right of it).
+    x = np.arange(-20, 20.1, 5.0)
+    short = {"lane_id": "ending", "centerline_xy": np.stack([x, np.full_like(x, lane_y)], axis=1).tolist()}
+    assert _lane_offset([short], np.zeros(2), _straight(10, 0)[-1]) == pytest.approx(0.0, abs=1e-12)
+    assert label_future_meta_action(_straight(10, 0), [10, 0], CFG, lanes=[short]).direction == D.GO_STRAIGHT
+    # A real lane change from before the lane's first point is still one (1.8 m across its line).
+    shifted = _straight(10, 0) + [0, 0]
+    shifted[2:, 1] = [0.9, 1.8, 1.8, 1.8]
+    assert _lane_offset([lane], np.zeros(2), shifted[-1]) == pytest.approx(1.8, abs=1e-12)
+    assert label_future_meta_action(shifted, [10, 0], CFG, lanes=[lane]).direction == D.CHANGE_LANE_LEFT
+
+
+def test_repeated_first_points_of_a_lane_still_give_its_direction():
+    # A map polyline that repeats its first point: the zero-length segment has no direction, so the
+    # offset of an ego before the lane is measured across the first real segment.
+    for centreline in ([[5.0, 0.3], [5.0, 0.3], [10.0, 0.3], [40.0, 0.3]], [[5.0, 0.3], [5.0, 0.3], [40.0, 0.3]]):
+        lane = {"lane_id": "repeated", "centerline_xy": centreline}
+        assert _lane_offset([lane], np.zeros(2), _straight(10, 0)[-1]) == pytest.approx(0.0, abs=1e-12), centreline
+
+
 # --- agreement with the world's true intent ----------------------------------------------------
 # Seed 7: a world in which all six directions occur (seed 11, used before, has no left turn, so the
 # per-class report never covered one).
@@ -381,3 +510,89 @@ def test_labeller_agrees_with_the_worlds_true_intent(with_map):
     assert row and f"velocity {v} %, direction {d} %" in row.group(1), row
     print(f"\nlabeller ({'map-aware' if with_map else 'map-free'}) vs true intent over", n, "frames:\n  "
           + "\n  ".join(report))
+
+
+
+# --- the past 2 s against the world's truth ---------------------------------------------------
+# The world records the intent of the next 3 s only (`sim.intent.intent_at`), so the past's truth is
+# its rule applied to the ego's step log over the past 2 s (the 4 steps before the frame): a turn if the
+# turn arc's midpoint is passed after the middle of the first step (the past's start heading is its
+# first chord's, as the future's end heading is its last chord's), else a lane change if a lane
+# boundary is crossed, else stop if the ego stands or crawls for >= 2/3 of the steps (the future's 4 of
+# 6: here 3 of 4); velocity is the majority of the 4 steps, as in `intent_at`.
+# Measured on this world, per true class, with the turn threshold scaled up to 67.5 deg (the rule
+# before): turn left 0/6, turn right 1/10; on 2 x 200 scenes (seeds 0 and 1) 0/69 and 46/219, with
+# the rule now 54/69 and 215/219 (go straight 13,150 -> 13,014 of 13,200).
+MIN_PAST_RECALL = {
+    "velocity": {"accelerate": 0.99, "decelerate": 0.99, "maintain speed": 0.99},  # 0 / 2 / 0 missed
+    "direction": {
+        "go straight": 0.98,  # 786 frames, 12 missed (windows holding 30-45 deg of a turn, not its midpoint)
+        "stop": 0.97,  # 47 frames, 0 missed
+        "turn left": 0.8,  # 6 frames, 0 missed
+        "turn right": 0.65,  # 10 frames, 3 missed
+        "change lane left": 0.85,  # 7 frames, 0 missed
+        "change lane right": 0.7,  # 8 frames, 2 missed (windows ending at the crossing, where the ego is tilted)
+    },
+}
+
+
+def _truth_over_past(steps) -> MetaAction:
+    direction = D.GO_STRAIGHT
+    turns = [s.turn_mid for k, s in enumerate(steps)
+             if s.turn_mid is not None and k + s.turn_mid_frac >= TURN_JUDGED_BEFORE_END_STEPS]
+    crosses = [s.lane_cross for s in steps if s.lane_cross is not None]
+    if turns:
+        direction = turns[0]
+    elif crosses:
+        direction = crosses[0]
+    elif 3 * sum(s.stopped for s in steps) >= 2 * len(steps):
+        direction = D.STOP
+    n_acc = sum(s.dv >= 0.5 * ACCEL_MPS2 * KEYFRAME_DT_S for s in steps)
+    n_dec = sum(s.dv <= -0.5 * DECEL_MPS2 * KEYFRAME_DT_S for s in steps)
+    n_keep = len(steps) - n_acc - n_dec
+    if n_acc > n_dec and n_acc >= n_keep:
+        velocity = V.ACCELERATE
+    elif n_dec > n_acc and n_dec >= n_keep:
+        velocity = V.DECELERATE
+    elif n_acc == n_dec and n_acc >= n_keep:
+        velocity = V.ACCELERATE if sum(s.accel for s in steps) > 0 else V.DECELERATE
+    else:
+        velocity = V.MAINTAIN_SPEED
+    return MetaAction(velocity, direction)
+
+
+def test_past_labeller_agrees_with_the_worlds_true_past(monkeypatch):
+    logs = []
+
+    def keep_the_log(log, frame):  # simulate_scene reads the truth from the ego's step log
+        if frame == 0:
+            logs.append(log)
+        return intent_at(log, frame)
+
+    monkeypatch.setattr(scenario, "intent_at", keep_the_log)
+    hits = {"velocity": Counter(), "direction": Counter()}
+    totals = {"velocity": Counter(), "direction": Counter()}
+    for scene in range(AGREEMENT_SCENES):
+        sim = simulate_scene(AGREEMENT_SEED, scene, AGREEMENT_FRAMES)
+        log = logs[-1]
+        # the world's own truth, recomputed from the kept log, is the one it recorded
+        assert [intent_at(log, t) for t in (0, AGREEMENT_FRAMES - 1)] == [sim.intents[0], sim.intents[-1]]
+        for t in range(HISTORY_STEPS, AGREEMENT_FRAMES):
+            xy = _ego_xy(sim.ego_poses, t)
+            label = label_past_meta_action(xy[t - HISTORY_STEPS : t], (xy[t] - xy[t - 1]) / KEYFRAME_DT_S, CFG)
+            truth = _truth_over_past(log[t - HISTORY_STEPS : t])
+            for key, got, want in (("velocity", label.velocity, truth.velocity), ("direction", label.direction, truth.direction)):
+                totals[key][want.text] += 1
+                hits[key][want.text] += got == want
+    n = sum(totals["velocity"].values())
+    assert n == AGREEMENT_SCENES * (AGREEMENT_FRAMES - HISTORY_STEPS)
+    assert set(totals["direction"]) == {d.text for d in D} == set(MIN_PAST_RECALL["direction"]), totals["direction"]
+    assert set(totals["velocity"]) == {v.text for v in V} == set(MIN_PAST_RECALL["velocity"]), totals["velocity"]
+    report, low = [], []
+    for key in ("velocity", "direction"):
+        per_class = {c: f"{hits[key][c]}/{totals[key][c]}" for c in sorted(totals[key])}
+        report.append(f"{key}: {sum(hits[key].values()) / n:.3f} overall; per class {per_class}")
+        low += [f"{key} {c}: {hits[key][c]}/{totals[key][c]} < {bound}" for c, bound in MIN_PAST_RECALL[key].items()
+                if hits[key][c] < bound * totals[key][c]]
+    assert not low, "\n".join([*low, *report])
+    print("\npast labeller vs the world's true past over", n, "frames:\n  " + "\n  ".join(report))

@@ -10,6 +10,8 @@ synthetic world's true intent, `tests/data/test_labeller.py`):
   1. stop       — the path is shorter than `stop_distance_m`;
   2. turn       — the heading at the window's end differs from its start by >= `turn_heading_deg`;
   3. lane change — the lateral displacement across the road is >= `lane_change_offset_m`.
+Both thresholds of 1. and 2. are stated for the 3 s window and shrink in proportion for a shorter
+one (the past 2 s: 1.0 m, 30 deg); the lane-change offset does not (see `_label`).
 The road direction for 3. is not the ego's heading when the window starts or ends inside a lane
 change (the ego is tilted by ~5-30 deg there, and 30 m ahead a 10 deg tilt already reads as 5 m
 of "lateral offset"). A lane change is an S-curve between parallel lanes, so in the road frame all
@@ -86,7 +88,10 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
     seg = np.diff(path_P2, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
     travelled = float(seg_len.sum())
-    scale = window_steps / (len(path_P2) - 1)  # thresholds are stated for the 3 s window
+    # The thresholds are stated for the 3 s window; `scale` > 1 for a shorter one (1.5 for the past
+    # 2 s, 6 / T for a T-step future at a scene's end). Quantities that grow with the window's length
+    # (distance travelled, heading change at a steady turn rate) get their threshold divided by it.
+    scale = window_steps / (len(path_P2) - 1)
 
     # velocity
     speed_first, speed_last = seg_len[0] / cfg.dt_s, seg_len[-1] / cfg.dt_s
@@ -117,9 +122,23 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
         ref = outside_heading if outside_heading is not None else h_end
         start_curvature, end_curvature = inner_start, abs(float(_wrap(ref - headings[-1])))
     turn = float(_wrap(h_end - h_start))
-    if abs(turn) >= math.radians(cfg.turn_heading_deg) * scale:
+    # At a steady turn rate a shorter window turns proportionally less, so the turn threshold is
+    # divided by `scale` (45 -> 30 deg over the past 2 s), as the stop distance is. Multiplied (the rule
+    # before, 67.5 deg over 2 s) a steady 20-30 deg/s turn read "turn" over its next 3 s and "go straight"
+    # over its past 2 s. Measured against the synthetic world (2 x 200 scenes, seeds 0 and 1; the past
+    # 2 s judged by the world's own rule on its 4 steps, tests/data/test_labeller.py): past turn recall
+    # 0/39 -> 33/39 and 0/30 -> 21/30 left, 20/85 -> 84/85 and 26/134 -> 131/134 right, for ~1 % of the
+    # past straight frames (windows holding 30-45 deg of a turn but not its midpoint); full 3 s windows
+    # (scale 1) are unchanged.
+    if abs(turn) >= math.radians(cfg.turn_heading_deg) / scale:
         return MetaAction(velocity, DirectionAction.TURN_LEFT if turn > 0 else DirectionAction.TURN_RIGHT)
 
+    # The lane-change heading ceiling bounds the ego's tilt, not a rate, so it is not divided: measured
+    # on the same worlds (219 past lane changes, 13,200 past straight frames), divided by `scale`
+    # (13.3 deg over 2 s) 72 past lane changes are read instead of 171, unscaled (20 deg) 156, for 11
+    # more straight frames (a slow lane change's first chord is up to ~24 deg off, and the past's start
+    # heading is a chord's). So it stays multiplied; from 2 s down it then equals or exceeds the turn
+    # threshold (the check never fires there), and only 5-step windows see it between the two.
     if abs(turn) > math.radians(cfg.lane_change_max_heading_deg) * scale:
         return MetaAction(velocity, DirectionAction.GO_STRAIGHT)
     displacement = path_P2[-1] - path_P2[0]
@@ -142,22 +161,43 @@ def _label(path_P2: np.ndarray, start_heading: float | None, end_heading: float 
         # the aligned end is the straight one (the other sits inside the S-curve); on a tie the
         # smaller displacement (the tilted frame inflates it)
         offset = min(candidates, key=lambda c: (round(c[0] / tol), c[1]))[2]
+    # Not scaled: a window holding the lane-boundary crossing moves at least half a lane across
+    # whatever its length, once it is longer than half a lane change (1.25 s). Measured: the threshold
+    # divided by `scale` (1.17 m over 2 s) reads 20 more of the 219 past lane changes and 141 of the
+    # 13,200 past straight frames (in-lane drift) as lane changes.
     if abs(offset) >= cfg.lane_change_offset_m:
         return MetaAction(velocity, DirectionAction.CHANGE_LANE_LEFT if offset > 0 else DirectionAction.CHANGE_LANE_RIGHT)
     return MetaAction(velocity, DirectionAction.GO_STRAIGHT)
 
 
 def _signed_offset(polyline: np.ndarray, p: np.ndarray) -> tuple[float, float]:
-    """(distance, signed lateral offset, + left) of point p from a polyline's nearest segment."""
+    """(distance, signed lateral offset, + left) of point p from a polyline's nearest segment.
+
+    The distance (to the nearest point of the polyline, its ends included) picks the nearest lane.
+    The offset is the lateral part only: beyond either end of the polyline (the foot clipped to its
+    first or last point) it is the perpendicular distance to the end segment's line, not the distance
+    to the end point, which holds the longitudinal gap too (an ego 5 m before a lane's first point,
+    on its centreline, read as 5 m off it, and a straight drive into the lane as a lane change).
+    Elsewhere it is the distance, signed (at an interior vertex the nearest point is the vertex)."""
+    # repeated points (map polylines have them) dropped, so that the end segments have a direction
+    distinct = polyline[np.concatenate([[True], np.any(polyline[1:] != polyline[:-1], axis=1)])]
+    if len(distinct) >= 2:
+        polyline = distinct
     best = (math.inf, 0.0)
-    for a, b in zip(polyline[:-1], polyline[1:], strict=False):
+    last = len(polyline) - 2
+    for i, (a, b) in enumerate(zip(polyline[:-1], polyline[1:], strict=False)):
         ab = b - a
-        t = float(np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-9), 0, 1))
+        ab2 = float(np.dot(ab, ab))
+        u = float(np.dot(p - a, ab)) / max(ab2, 1e-9)
+        t = float(np.clip(u, 0, 1))
         foot = a + t * ab
         d = float(np.linalg.norm(p - foot))
         if d < best[0]:
             cross = ab[0] * (p - a)[1] - ab[1] * (p - a)[0]
-            best = (d, math.copysign(d, cross) if d > 0 else 0.0)
+            if (i == 0 and u < 0) or (i == last and u > 1):  # (a zero-length segment has u = 0)
+                best = (d, float(cross) / math.sqrt(ab2))  # past the polyline's end: across its line
+            else:
+                best = (d, math.copysign(d, cross) if d > 0 else 0.0)
     return best
 
 
@@ -204,8 +244,8 @@ def label_future_meta_action(future_xy_T2: np.ndarray, velocity_xy: np.ndarray, 
 
 def label_past_meta_action(history_xy_T2: np.ndarray, velocity_xy: np.ndarray, config: LabellerConfig) -> MetaAction:
     """Meta action the ego executed over the past (history T x 2 oldest first, current ego frame,
-    T = 4 for 2 s, the current position being the origin). Uses no future information; the
-    thresholds are scaled to the shorter window."""
+    T = 4 for 2 s, the current position being the origin). Uses no future information; the stop
+    distance and the turn heading are scaled down to the shorter window (see `_label`)."""
     history = _check_path("history_xy_T2", history_xy_T2, 2)
     _check_path("velocity_xy", np.asarray(velocity_xy, dtype=np.float64).reshape(1, 2), 1)
     path = np.vstack([history, np.zeros((1, 2))])
