@@ -45,6 +45,13 @@ def test_the_check_slice_recomputes_to_the_numbers_check_slice_json_states(state
     for name in ("occ_miou_pct", "occ_iou_car_pct", "occ_geometric_iou_pct"):
         assert getattr(found, name) == pytest.approx(getattr(stated, name), abs=IOU_POINTS), name
     assert found.text_loss == pytest.approx(stated.text_loss, rel=LOSS_RELATIVE)
+    # Greedy generation: a near-tie between two tokens may fall the other way under another summation
+    # order, so one item either way (its share of the items) is allowed, never more.
+    assert found.cot_items == stated.cot_items
+    one_item_pct = 100.0 / stated.cot_items
+    for name in ("history_copy_pct", "meta_both_right_pct"):
+        assert getattr(found, name) == pytest.approx(getattr(stated, name), abs=one_item_pct + 1e-9), name
+    assert abs(found.distinct_meta_actions - stated.distinct_meta_actions) <= 1
 
 
 def test_the_card_states_the_numbers_of_check_slice_json(stated):
@@ -59,6 +66,9 @@ def test_the_card_states_the_numbers_of_check_slice_json(stated):
     assert f"geometric IoU {stated.occ_geometric_iou_pct:.2f} %" in section
     assert f"text loss {stated.text_loss:.4f}" in section
     assert f"the {stated.text_tokens} target tokens\n  of the {stated.text_items} stage-1 items" in section
+    assert f"on the {stated.cot_items} CoT items: History line = the prompt's past action on\n  " \
+           f"{stated.history_copy_pct:.1f} %, meta action both-right {stated.meta_both_right_pct:.1f} %, " \
+           f"{stated.distinct_meta_actions} distinct meta actions said" in section
 
 
 def test_the_base_vlm_text_loss_is_far_below_a_random_initialised_models(stated, prepared):

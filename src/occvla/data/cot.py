@@ -245,3 +245,12 @@ def parse_cot(text: str) -> CoT:
         lead=lead,
         action=action,
     )
+
+
+def history_line(text: str) -> str | None:
+    """The History line of a chain of thought (stripped), None where it has none: what a generated CoT
+    is compared on for copying the prompt's past action."""
+    for line in text.splitlines():
+        if line.startswith(HISTORY_PREFIX):
+            return line.strip()
+    return None

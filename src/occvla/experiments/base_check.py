@@ -11,7 +11,10 @@ rewrites BASE/check_slice.json and the card's "Check on a held-out slice" sectio
            frame of the slice
   VLM      the model stage 1 builds from `backbone_dir=BASE` (its own task builder: same model, same
            items), its teacher-forced text cross-entropy averaged over every target token of the
-           slice's stage-1 items (descriptions, QA, CoT; each once, as validation lists them)
+           slice's stage-1 items (descriptions, QA, CoT; each once, as validation lists them); and
+           its generated chain of thought (greedy, as `predict` writes it) on every CoT item: how
+           often the History line copies the prompt's past action, how often the meta action is
+           right (both parts), and how many distinct meta actions it says
 
 All on the CPU in float32, batches in dataset order: the numbers follow from the base and the slice
 (up to float summation order), so tests/experiments/test_base.py can recompute and compare them.
@@ -30,6 +33,8 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from occvla.atomic_write import write_text_atomic
+from occvla.data.cot import history_line
+from occvla.data.dataset_options import TextTask
 from occvla.data.prepare import SPLITS, PrepareConfig, PrepareSources, prepare_split
 from occvla.data.tokenizer import IGNORE_INDEX
 from occvla.models.checkpoint import load_model_weights, load_state_strict, resolve_checkpoint
@@ -60,7 +65,7 @@ class CheckSlice:
 
     seed: int = 2027
     scenes: int = 2
-    frames_per_scene: int = 8
+    frames_per_scene: int = 14  # 8 labelled (CoT) frames per scene: 6 of a scene's last frames lack the 3 s future
     image_size: int = 112
 
 
@@ -77,6 +82,11 @@ class CheckNumbers:
     text_items: int
     text_tokens: int
     text_loss: float  # mean next-token cross-entropy (nats) over the `text_tokens` target tokens
+    cot_items: int
+    # None on a slice without CoT items (every frame lacks the 3 s future a meta-action label needs)
+    history_copy_pct: float | None  # generated History line == the target's (the prompt's past action)
+    meta_both_right_pct: float | None  # generated meta action == the label, both parts
+    distinct_meta_actions: int
 
 
 def prepare_slice(check: CheckSlice, tokenizer_from: Path, work: Path) -> Path:
@@ -133,6 +143,28 @@ def text_loss(prepared: Path, backbone_dir: Path | None) -> tuple[int, int, floa
     return len(_every_item(task)), tokens, summed / tokens
 
 
+@torch.no_grad()
+def cot_generation(prepared: Path, backbone_dir: Path | None) -> tuple[int, float | None, float | None, int]:
+    """(CoT items, History-copy %, meta-action both-right %, distinct meta actions) of stage 1's model
+    generating every CoT item of the slice."""
+    task = build_occvla_task(stage1_config(backbone_dir), _CPU, prepared)
+    task.model.eval()
+    items = _every_item(task)
+    cot = [i for i in range(len(items)) if items[i].task == TextTask.COT.value]
+    copied = right = 0
+    actions = set()
+    for start in range(0, len(cot), BATCH_SIZE):
+        samples = [items[i] for i in cot[start:start + BATCH_SIZE]]
+        prediction = task.model.predict(task.collate(samples).observation, with_occupancy=False)
+        for sample, text, action in zip(samples, prediction.texts, prediction.meta_actions, strict=True):
+            copied += history_line(text) == history_line(sample.target_text)
+            right += (int(action.velocity), int(action.direction)) == (sample.meta_velocity, sample.meta_direction)
+            actions.add(action.joint_id)
+    if not cot:
+        return 0, None, None, 0
+    return len(cot), 100.0 * copied / len(cot), 100.0 * right / len(cot), len(actions)
+
+
 def measure(base: Path, check: CheckSlice = HELD_OUT, work: Path | None = None) -> CheckNumbers:
     """The check numbers of base folder `base` (the slice is written under `work`, else a temp folder)."""
     if work is None:
@@ -146,9 +178,11 @@ def measure_prepared(base: Path, check: CheckSlice, prepared: Path) -> CheckNumb
     base = Path(base)
     frames, occ = vqvae_reconstruction(base / VQVAE_DIR, prepared)
     items, tokens, loss = text_loss(prepared, base)
+    cot_items, copy_pct, right_pct, distinct = cot_generation(prepared, base)
     return CheckNumbers(slice=check, occ_frames=frames, occ_miou_pct=occ["occ_miou_pct"],
                         occ_iou_car_pct=occ["occ_iou_car_pct"], occ_geometric_iou_pct=occ["occ_geometric_iou_pct"],
-                        text_items=items, text_tokens=tokens, text_loss=loss)
+                        text_items=items, text_tokens=tokens, text_loss=loss, cot_items=cot_items,
+                        history_copy_pct=copy_pct, meta_both_right_pct=right_pct, distinct_meta_actions=distinct)
 
 
 def write_numbers(path: Path, numbers: CheckNumbers) -> Path:
@@ -158,6 +192,14 @@ def write_numbers(path: Path, numbers: CheckNumbers) -> Path:
 def read_numbers(path: Path) -> CheckNumbers:
     data = json.loads(Path(path).read_text())
     return CheckNumbers(**{**data, "slice": CheckSlice(**data["slice"])})
+
+
+def _cot_text(numbers: CheckNumbers) -> str:
+    if numbers.cot_items == 0:
+        return "no CoT item in the slice (no frame has the 3 s future a meta-action label needs)"
+    return (f"its generated\n  chain of thought on the {numbers.cot_items} CoT items: History line = the prompt's past action on\n"
+            f"  {numbers.history_copy_pct:.1f} %, meta action both-right {numbers.meta_both_right_pct:.1f} %, "
+            f"{numbers.distinct_meta_actions} distinct meta actions said")
 
 
 def card_section(numbers: CheckNumbers, base: Path) -> str:
@@ -179,7 +221,7 @@ occvla prepare --synthetic WORLD --split val --out SLICE/val --tokenizer-from {w
   mIoU {numbers.occ_miou_pct:.2f} %, car IoU {numbers.occ_iou_car_pct:.2f} %, geometric IoU {numbers.occ_geometric_iou_pct:.2f} %
 - **VLM** (the model stage 1 of the `{STAGE1_PRESET.value}` recipe builds from `backbone_dir={where}`):
   text loss {numbers.text_loss:.4f}, teacher-forced: the mean cross-entropy over the {numbers.text_tokens} target tokens
-  of the {numbers.text_items} stage-1 items of both splits (descriptions, QA and CoT, each once)
+  of the {numbers.text_items} stage-1 items of both splits (descriptions, QA and CoT, each once); {_cot_text(numbers)}
 
 `tests/experiments/test_base.py` recomputes these and compares; this section and `{CHECK_FILE}` (nothing
 else) are rewritten by

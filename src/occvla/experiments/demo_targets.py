@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from occvla.data.cot import HISTORY_PREFIX
+from occvla.data.cot import history_line
 from occvla.data.records import FrameRecord, read_index, read_record
 from occvla.eval.baselines import BaselineL2
 from occvla.eval.ego_status_planner import future_BT2, plan_BT2, train_ego_status_planner
@@ -51,20 +51,13 @@ class References:
     vqvae_frames: int
 
 
-def _history_line(text: str) -> str | None:
-    for line in text.splitlines():
-        if line.startswith(HISTORY_PREFIX):
-            return line.strip()
-    return None
-
-
 def read_predictions(path: Path) -> list[dict]:
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
 def history_copy(predictions: Sequence[dict]) -> tuple[float | None, int]:
     """% of frames whose generated History line equals the target's (the prompt's past action)."""
-    pairs = [(_history_line(p["text"]), _history_line(p.get("gt_text") or "")) for p in predictions]
+    pairs = [(history_line(p["text"]), history_line(p.get("gt_text") or "")) for p in predictions]
     pairs = [(g, t) for g, t in pairs if t is not None]
     if not pairs:
         return None, 0
