@@ -16,14 +16,14 @@ from occvla.eval.results import PREDICTIONS_FILE
 from occvla.eval.trained_model import load_trained_model
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig
 from occvla.experiments.ablation_plan import eval_dir, seed_dir
-from occvla.experiments.ablation_report import constant_meta_actions
+from occvla.experiments.ablation_report import COMPARISONS, constant_meta_actions, paired_differences
 from occvla.train.metrics_log import read_metrics
 
 SEEDS = (0, 1)
 MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--seeds", *map(str, SEEDS), "--vqvae-steps", "1",
          "--stage1-steps", "1", "--stage2-steps", "1", "--stage3-steps", "1", "--global-batch-size", "1",
          "--micro-batch-size", "1", "--eval-max-questions", "2"]
-SHARED_RUNS = ("vqvae", "stage1")
+SHARED_RUNS = ("stage1",)  # from the shipped base: no VQ-VAE trained here
 
 
 def _run(out: Path) -> str:
@@ -70,7 +70,15 @@ def test_report_holds_table4_and_table5_with_mean_and_sd_for_every_variant(ablat
         assert set(variant["scalars"]) == {str(s) for s in SEEDS}
         assert "l2_mean_upto_avg_m" in variant["mean"] and variant["sd"]["l2_mean_upto_avg_m"] is not None
     assert f"report: {out / 'ablation.md'}" in printed
-    assert len(content["timings"]) == 2 * 8 and all(t["seconds_per_step"] > 0 for t in content["timings"])
+    # Each finding carries the paired comparison over the seeds, and the report the no-model references
+    # and the learning indicators of every variant.
+    assert all(f["paired"] is not None and set(f["paired"]["per_seed"]) == {str(s) for s in SEEDS}
+               for f in content["findings"] if "paired" in f)
+    assert "paired over 2 seeds" in report and "## What needs no model, and what the variants learnt" in report
+    assert set(content["learning"]) == {v.key for v in VARIANTS}
+    for v in VARIANTS:
+        assert re.search(rf"^\| {v.key} \| ", report, re.M), v.key
+    assert len(content["timings"]) == 2 * 7 and all(t["seconds_per_step"] > 0 for t in content["timings"])
 
 
 @pytest.mark.slow
@@ -111,10 +119,17 @@ def test_rerun_reuses_every_run_and_a_different_config_is_refused(ablation_run):
     assert (out / "ablation.md").is_file()
     # The reused runs keep the timings measured when they were trained.
     content = json.loads((out / "ablation.json").read_text())
-    assert len(first) == 2 * 8 and content["timings"] == first
-    # A variant whose generated meta action is one value on every frame is named in the report. After one
-    # step no variant writes a readable meta action, so every frame gets the same fallback and all are.
-    assert len(content["constant_meta_actions"]) == len(VARIANTS) * len(SEEDS)
+    assert len(first) == 2 * 7 and content["timings"] == first
+    # A variant whose generated meta action is one value on every frame is named in the report: after one
+    # step from the base, some are (which ones depends on the seed; the rule itself is pinned on hand-made
+    # predictions below), and exactly those are named.
+    constant = []
+    for variant in VARIANTS:
+        for seed in SEEDS:
+            rows = [json.loads(line) for line in (eval_dir(out, seed, variant) / PREDICTIONS_FILE).read_text().splitlines()]
+            if len({(r["meta_action"]["velocity"], r["meta_action"]["direction"]) for r in rows}) == 1:
+                constant.append((variant.key, seed))
+    assert constant and [(e["variant"], e["seed"]) for e in content["constant_meta_actions"]] == constant
     for entry in content["constant_meta_actions"]:
         assert f"{entry['variant']} seed {entry['seed']}: {entry['action']}" in (out / "ablation.md").read_text()
     err = io.StringIO()
@@ -143,6 +158,23 @@ def test_the_constant_meta_action_warning_names_exactly_the_evaluations_that_nev
     _write_predictions(tmp_path, SEEDS[1], VARIANTS[2], constant)
     assert constant_meta_actions(tmp_path, config) == [
         {"variant": VARIANTS[2].key, "seed": SEEDS[1], "action": "decelerate, stop"}]
+
+
+def test_the_paired_comparison_is_the_per_seed_difference_and_its_t_test():
+    # Hand case: on - off per seed is +1, +2, +3 -> mean 2, sd 1, t = 2 / (1 / sqrt 3) = 3.464 with 2
+    # degrees of freedom; two-sided p = 1 - t / sqrt(2 + t^2) = 0.0742 (Student's t with 2 df in closed form).
+    c = COMPARISONS[0]
+    on = {"0": {c.metric: 11.0}, "1": {c.metric: 12.0}, "2": {c.metric: 13.0}}
+    off = {"0": {c.metric: 10.0}, "1": {c.metric: 10.0}, "2": {c.metric: 10.0}}
+    paired = paired_differences(c, {c.a.key: {"scalars": on}, c.b.key: {"scalars": off}})
+    assert paired["per_seed"] == {"0": 1.0, "1": 2.0, "2": 3.0}
+    assert (paired["mean"], paired["sd"], paired["seeds_higher"], paired["seeds_lower"]) == (2.0, 1.0, 3, 0)
+    assert paired["t"] == pytest.approx(3.4641, abs=1e-4) and paired["p"] == pytest.approx(0.0742, abs=1e-4)
+    # One seed: no paired comparison; the same shift on every seed: no spread, t undefined.
+    assert paired_differences(c, {c.a.key: {"scalars": {"0": on["0"]}}, c.b.key: {"scalars": {"0": off["0"]}}}) is None
+    same = paired_differences(c, {c.a.key: {"scalars": on}, c.b.key: {"scalars": {k: {c.metric: v[c.metric] - 1}
+                                                                                   for k, v in on.items()}}})
+    assert (same["sd"], same["t"], same["p"]) == (0.0, None, 0.0)
 
 
 def test_config_is_validated():

@@ -5,6 +5,7 @@ pipeline's modules import at the top, with no circle between the ablation and it
 from __future__ import annotations
 
 import ast
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,7 @@ from occvla.experiments import pipeline
 from occvla.experiments.ablation_config import AblationConfig
 from occvla.experiments.ablation_plan import plan_runs, seed_dir
 from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
-from occvla.experiments.pipeline_config import BatchConfig, StageBudget
+from occvla.experiments.pipeline_config import SHIPPED_BASE, BatchConfig, StageBudget
 from occvla.models.stage import Stage
 from occvla.train.stages import resolve_config
 
@@ -49,7 +50,7 @@ def test_demo_stage_configs_equal_the_old_set_overrides(tmp_path, config):
 
 
 def test_ablation_plan_configs_equal_the_old_set_overrides(tmp_path):
-    config = AblationConfig(seeds=(0, 3), stage2_lr=0.0, occ_loss_weight=0.5, cot_repeats=2)
+    config = AblationConfig(seeds=(0, 3), stage2_lr=0.0, occ_loss_weight=0.5, cot_repeats=2, base=None)
     out = tmp_path.resolve()
     runs = plan_runs(tmp_path, config)
     assert [(r.seed, r.name) for r in runs][:8] == [(0, n) for n in (
@@ -75,6 +76,36 @@ def test_ablation_plan_configs_equal_the_old_set_overrides(tmp_path):
                 f"init_from={base / stage2}", f"use_ego_history={str(history).lower()}"]
             assert run.switches == (f"use_ego_history={str(history).lower()}",)
         assert run.config == resolve_config(config.model_preset, run.stage, strings), (run.seed, run.name)
+
+
+def test_ablation_plan_from_a_base_trains_no_vqvae_and_starts_every_seed_from_the_base(tmp_path):
+    config = AblationConfig(seeds=(0, 3), base=str(SHIPPED_BASE))
+    runs = plan_runs(tmp_path, config)
+    assert [r.name for r in runs if r.seed == 0] == ["stage1", "stage2_occ", "stage2_no_occ", "stage3_occ_hist",
+                                                      "stage3_occ_no_hist", "stage3_no_occ_hist", "stage3_no_occ_no_hist"]
+    for run in runs:
+        base_fields = (run.config.backbone_dir, run.config.vqvae_from)
+        if run.name == "stage1":
+            assert base_fields == (str(SHIPPED_BASE.resolve()), None)
+        elif run.name.startswith("stage2"):
+            assert base_fields == (None, str((SHIPPED_BASE / "vqvae").resolve()))
+            assert run.config.init_from == str(seed_dir(tmp_path.resolve(), run.seed) / "stage1")
+        else:
+            assert base_fields == (None, None)
+    # Everything else is the random-start plan's, run by run.
+    random_start = {(r.seed, r.name): r.config for r in plan_runs(tmp_path, AblationConfig(seeds=(0, 3), base=None))}
+    for run in runs:
+        expected = random_start[(run.seed, run.name)]
+        if run.name == "stage1":
+            expected = replace(expected, backbone_dir=str(SHIPPED_BASE.resolve()))
+        elif run.name.startswith("stage2"):
+            expected = replace(expected, vqvae_from=str((SHIPPED_BASE / "vqvae").resolve()))
+        assert run.config == expected, (run.seed, run.name)
+
+
+def test_the_ablation_refuses_a_base_folder_without_its_vqvae(tmp_path):
+    with pytest.raises(ValueError, match=r"AblationConfig.base: .* is not a base folder \(no vqvae/"):
+        AblationConfig(base=str(tmp_path))
 
 
 def test_stage_config_keeps_the_named_learning_rate_at_zero_and_sets_fields_last():

@@ -4,11 +4,15 @@ seeds and the same optimizer-step budget for every variant.
 
 Per seed the stages that do not depend on a switch are trained once and shared:
 
-    vqvae, stage 1                      shared by all four variants
+    stage 1 (and vqvae without a base)  shared by all four variants
     stage2_occ / stage2_no_occ          lambda = occ_loss_weight / lambda = 0, both from stage 1
     stage3_{occ,no_occ}_{hist,no_hist}  use_ego_history on / off, from the matching stage 2
 
-then each stage-3 checkpoint is evaluated on the val split, and `ablation.md` puts the four variants
+By default every seed starts from the shipped base (base/tiny-synthetic), as the paper starts from
+PaliGemma2 and OccWorld's VQ-VAE: stage 1 from its backbone, stage 2 decoding through its VQ-VAE
+(no VQ-VAE is trained here); `--no-base` trains everything from random weights.
+
+Then each stage-3 checkpoint is evaluated on the val split, and `ablation.md` puts the four variants
 side by side with `occvla.eval.compare` (mean ± sd over seeds), `ablation.json` holding the same
 numbers and every run's resolved config.
 
@@ -30,8 +34,8 @@ per step of each stage, t_cot per cached train frame and t_eval per evaluation, 
 
     K_vq t_vq + K_1 t_1 + 2 K_2 t_2 + 4 K_3 t_3 + 2 t_cot x train frames + 4 t_eval
 
-The defaults are the `small` experiment: 60 scenes x 16 frames (270 train / 72 val frames), 40 / 300 /
-100 / 100 steps, seeds 0, 1, 2.
+The defaults are the `small` experiment: 24 scenes x 16 frames (304 train / 80 val frames), from the
+base, 150 / 50 / 100 steps of stages 1-3, seeds 0-4.
 
     occvla ablation --out runs/ablation_small
 
@@ -141,7 +145,8 @@ def _prepare_world(out: Path, config: AblationConfig) -> str:
     world = WorldConfig(scenes=config.scenes, frames_per_scene=config.frames_per_scene,
                         image_size=config.image_size, seed=config.world_seed, workers=config.workers)
     pipeline.synth_world(out / pipeline.WORLD_DIR, world)
-    return pipeline.prepare_world(out / pipeline.WORLD_DIR, out / pipeline.PREPARED_DIR)
+    return pipeline.prepare_world(out / pipeline.WORLD_DIR, out / pipeline.PREPARED_DIR,
+                                  tokenizer_from=None if config.base is None else Path(config.base))
 
 
 def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,

@@ -39,6 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-max-frames", type=int, default=d.eval_max_frames, help="0: the whole val split")
     parser.add_argument("--eval-max-questions", type=int, default=d.eval_max_questions)
     parser.add_argument("--workers", type=int, default=d.workers, help="synth processes")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--base", default=d.base,
+                       help="the base every seed's stage 1 starts from and whose VQ-VAE stage 2 uses (default: "
+                            f"the shipped {d.base or 'base/tiny-synthetic (not found)'}; --vqvae-steps unused)")
+    start.add_argument("--no-base", dest="base", action="store_const", const=None,
+                       help="every seed from random weights, its VQ-VAE trained for --vqvae-steps")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
 
@@ -56,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             cot_repeats=args.cot_repeats, global_batch_size=args.global_batch_size,
             micro_batch_size=args.micro_batch_size, occ_loss_weight=args.occ_loss_weight,
             eval_max_frames=args.eval_max_frames, eval_max_questions=args.eval_max_questions, workers=args.workers,
+            base=args.base,
         )
         run_ablation(args.out, config, overwrite=args.overwrite)
     except (ValueError, FileExistsError, FileNotFoundError, RuntimeError, OutOfSpaceError) as exc:

@@ -58,21 +58,25 @@ def _run_config(config: AblationConfig, seed: int, stage: Stage, steps: int, lr:
 
 def plan_runs(out: Path, config: AblationConfig) -> list[RunSpec]:
     """Every training run, in dependency order; init_from / vqvae_from are absolute so each run's
-    lineage (the report's occupancy column) reads the same from anywhere."""
+    lineage (the report's occupancy column) reads the same from anywhere. With a base, no VQ-VAE
+    run: stage 1 starts from the base's backbone and stage 2 decodes through the base's VQ-VAE."""
     out = Path(out).resolve()
     prepared, occ3d = out / PREPARED_DIR, out / WORLD_DIR / "occ3d"
     text = cot_mixture(config.cot_repeats)
     runs: list[RunSpec] = []
+    start = {} if config.base is None else {"backbone_dir": str(Path(config.base).resolve())}
     for seed in config.seeds:
         base = seed_dir(out, seed)
         run = functools.partial(_run_config, config, seed)
-        runs.append(RunSpec(seed, "vqvae", occ3d, run(Stage.VQVAE, config.vqvae_steps), "VQ-VAE (shared)"))
+        if config.base_vqvae is None:
+            runs.append(RunSpec(seed, "vqvae", occ3d, run(Stage.VQVAE, config.vqvae_steps), "VQ-VAE (shared)"))
+        vqvae = base / "vqvae" if config.base_vqvae is None else config.base_vqvae.resolve()
         runs.append(RunSpec(seed, "stage1", prepared, run(Stage.DRIVING_FINETUNE, config.stage1_steps,
-                                                          config.stage1_lr, **text), "stage 1 (shared)"))
+                                                          config.stage1_lr, **text, **start), "stage 1 (shared)"))
         for occupancy in (True, False):
             weight = config.occ_loss_weight if occupancy else 0.0
             stage2 = run(Stage.JOINT_OCC_LANGUAGE, config.stage2_steps, config.stage2_lr, **text,
-                         **lineage(base / "stage1", vqvae_from=base / "vqvae"), occ_loss_weight=weight)
+                         **lineage(base / "stage1", vqvae_from=vqvae), occ_loss_weight=weight)
             runs.append(RunSpec(seed, Variant(occupancy, True).stage2_run, prepared, stage2,
                                 f"stage 2, lambda {weight:g}"))
         for variant in VARIANTS:

@@ -5,21 +5,28 @@ accuracy in the shape of Table 4, QA and occupancy), one row per variant, mean �
 numbers are read back from each evaluation's metrics.json. The findings section states each switch's
 effect on the metric the paper reports for it, whichever way it falls, beside the spread over seeds
 ("larger than the spread" = |difference of means| > the larger of the two sample sds: a screen for
-which differences are worth more seeds, not a significance test).
+which differences are worth more seeds), and the paired comparison the seeds allow: both variants of a
+seed share its world, its stage 1 and (for the ego-history switch) its stage 2, so the per-seed
+differences on - off are what the switch changed; their mean, sd, how many seeds each way, and a
+two-sided paired t-test over seeds.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import statistics
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from scipy import stats as scipy_stats
 
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.eval.compare import ComparedRun, comparison_report
 from occvla.eval.results import METRICS_FILE, PREDICTIONS_FILE
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
 from occvla.experiments.ablation_plan import RunSpec, eval_dir, seed_dir
+from occvla.experiments.demo_targets import distinct_meta_actions, history_copy, read_predictions, references
 from occvla.experiments.pipeline import PREPARED_DIR, eval_frame_baselines
 from occvla.models.presets import preset
 from occvla.train.loop import RESOLVED_CONFIG_FILE
@@ -76,6 +83,25 @@ def _scalars(out: Path, seed: int, variant: Variant) -> dict[str, float]:
     return json.loads((eval_dir(out, seed, variant) / METRICS_FILE).read_text())["scalars"]
 
 
+def paired_differences(c: Comparison, per_variant: dict[str, dict]) -> dict | None:
+    """Per seed `on - off` of `c.metric` (seeds where both have it), with the paired t-test over seeds;
+    None below two seeds."""
+    on, off = per_variant[c.a.key]["scalars"], per_variant[c.b.key]["scalars"]
+    diffs = {seed: on[seed][c.metric] - off[seed][c.metric]
+             for seed in on if seed in off and c.metric in on[seed] and c.metric in off[seed]}
+    if len(diffs) < 2:
+        return None
+    values = list(diffs.values())
+    mean, sd = statistics.fmean(values), statistics.stdev(values)
+    if sd > 0:
+        t = mean / (sd / math.sqrt(len(values)))
+        p = float(2 * scipy_stats.t.sf(abs(t), df=len(values) - 1))
+    else:  # every seed moved by the same amount: no spread to test against
+        t, p = (math.inf if mean else 0.0), (0.0 if mean else 1.0)
+    return {"per_seed": diffs, "mean": mean, "sd": sd, "seeds_higher": sum(v > 0 for v in values),
+            "seeds_lower": sum(v < 0 for v in values), "t": t if math.isfinite(t) else None, "p": p}
+
+
 def _finding(c: Comparison, per_variant: dict[str, dict]) -> dict:
     stats = {}
     for side, variant in (("on", c.a), ("off", c.b)):
@@ -98,8 +124,15 @@ def _finding(c: Comparison, per_variant: dict[str, dict]) -> dict:
 
     text = (f"{c.switch} ({c.context}): {c.label} {show(mean_on, sd_on)} with vs {show(mean_off, sd_off)} "
             f"without (difference {diff:+.3f} {c.unit}; {verdict})")
+    paired = paired_differences(c, per_variant)
+    if paired is not None:
+        n = len(paired["per_seed"])
+        t = "t undefined (no spread)" if paired["t"] is None else f"t = {paired['t']:+.2f}"
+        text += (f"; paired over {n} seeds: {paired['mean']:+.3f} ± {paired['sd']:.3f} {c.unit}, higher with it "
+                 f"in {paired['seeds_higher']} of {n}, lower in {paired['seeds_lower']}, {t}, p = {paired['p']:.3f}")
     return {"switch": c.switch, "context": c.context, "metric": c.metric, "with": variant_stats(mean_on, sd_on),
-            "without": variant_stats(mean_off, sd_off), "difference": diff, "verdict": verdict, "text": text}
+            "without": variant_stats(mean_off, sd_off), "difference": diff, "verdict": verdict,
+            "paired": paired, "text": text}
 
 
 def variant_stats(mean: float, sd: float | None) -> dict:
@@ -133,7 +166,11 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
     content = {"config": asdict(config), "variants": per_variant, "findings": findings, "baselines": baselines,
                "runs": run_configs}
 
-    budget = (f"VQ-VAE {config.vqvae_steps}, stage 1 {config.stage1_steps}, stage 2 {config.stage2_steps}, "
+    vqvae = "the base's VQ-VAE (not trained here)" if config.base is not None else f"VQ-VAE {config.vqvae_steps}"
+    start = (f"Every seed starts from the base `{config.base}` (stage 1 from its backbone, stage 2 decoding "
+             "through its VQ-VAE; splits tokenized with its tokenizer)." if config.base is not None
+             else "Every seed starts from random weights.")
+    budget = (f"{vqvae}, stage 1 {config.stage1_steps}, stage 2 {config.stage2_steps}, "
               f"stage 3 {config.stage3_steps} optimizer steps of global batch {config.global_batch_size}")
     lines = [comparison_report(compared, TITLE), "## Setup", "",
              f"One synthetic world ({config.scenes} scenes x {config.frames_per_scene} key frames, "
@@ -141,8 +178,8 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
              f"{', '.join(map(str, config.seeds))}; model preset `{config.model_preset}`; budget per variant: {budget}. "
              f"Occupancy ✓ is stage 2 with lambda = {config.occ_loss_weight:g}, ✗ with lambda = 0 (the occupancy "
              "loss is computed and logged but carries no weight); Ego trajectory is the planning head's history "
-             "input. Per seed, the VQ-VAE and stage 1 are shared by the four variants and each stage 2 by the two "
-             "variants of its lambda. Evaluated on the val split; rows print mean ± sd over seeds.", "",
+             "input. Per seed, stage 1 (and a VQ-VAE trained here) is shared by the four variants and each stage 2 by the two "
+             "variants of its lambda. Evaluated on the val split; rows print mean ± sd over seeds. " + start, "",
              "## Findings", ""]
     lines += [f"- {f['text']}" for f in findings]
     constant = constant_meta_actions(out, config)
@@ -154,10 +191,60 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
     lines += ["", "Kinematic baselines on the same val frames (no model): "
               + "; ".join(f"{b['name']} planning L2 avg (ST-P3) {b['l2_mean_upto_avg_m']:.3f} m, "
                           f"(UniAD) {b['l2_at_avg_m']:.3f} m" for b in baselines) + "."]
+    content["learning"] = learning_indicators(out, config)
+    lines += ["", "## What needs no model, and what the variants learnt", ""]
+    lines += no_model_lines(out, config, content)
+    lines += ["", "| variant | generated History line = prompt's past action | distinct meta actions predicted |",
+              "| --- | ---: | ---: |"]
+    for key, row in content["learning"].items():
+        lines.append(f"| {key} | {_mean_sd_text(row['history_copy_pct'], '%')} | "
+                     f"{_mean_sd_text(row['distinct_meta_actions'], '')} |")
     lines += ["", "## Runs", "", "| seed | run | stage | overrides |", "| ---: | --- | --- | --- |"]
     lines += [f"| {r.seed} | `seed_{r.seed}/{r.name}/` | {r.stage.value} | {' '.join(f'`{o}`' for o in r.switches)} |"
               for r in runs]
     return content, "\n".join(lines) + "\n"
+
+
+def _mean_sd_text(values: list[float], unit: str) -> str:
+    if not values:
+        return "-"
+    mean, sd = _mean_sd(values)
+    return f"{mean:.1f}" + ("" if sd is None else f" ± {sd:.1f}") + (f" {unit}" if unit else "")
+
+
+def learning_indicators(out: Path, config: AblationConfig) -> dict[str, dict]:
+    """Per variant, over seeds: how often the generated History line copies the prompt's past action,
+    and how many distinct meta actions were predicted (1 = the accuracy is a class share)."""
+    found = {}
+    for variant in VARIANTS:
+        copies, distinct = [], []
+        for seed in config.seeds:
+            predictions = read_predictions(eval_dir(out, seed, variant) / PREDICTIONS_FILE)
+            copy_pct, _ = history_copy(predictions)
+            if copy_pct is not None:
+                copies.append(copy_pct)
+            distinct.append(float(distinct_meta_actions(predictions)))
+        found[variant.key] = {"history_copy_pct": copies, "distinct_meta_actions": distinct}
+    return found
+
+
+def no_model_lines(out: Path, config: AblationConfig, content: dict) -> list[str]:
+    """The ego-status MLP planner (AD-MLP) and the no-model meta-action classifiers, trained on the train
+    split and scored on the frames seed 0's full model was evaluated on (every variant's are the same)."""
+    predictions = read_predictions(eval_dir(out, config.seeds[0], VARIANTS[0]) / PREDICTIONS_FILE)
+    try:
+        refs = references(Path(out) / PREPARED_DIR, predictions, config.world_seed, config.frames_per_scene, (), None)
+    except ValueError as exc:  # a micro world without labelled frames in a split
+        content["no_model"] = {"error": str(exc)}
+        return [f"Not measured: {exc}."]
+    content["no_model"] = {"ego_status_mlp_l2_m": refs.ego_status_mlp_l2_m,
+                           "classifiers": [asdict(c) for c in refs.classifiers]}
+    mlp = "-" if refs.ego_status_mlp_l2_m is None else f"{refs.ego_status_mlp_l2_m:.3f} m"
+    lines = [f"- Ego-status MLP planner (AD-MLP, ego history + velocity + acceleration only): planning L2 avg "
+             f"(ST-P3) {mlp}."]
+    lines += [f"- Meta action from {c.name}: both-right {c.both_right_pct:.1f} %, velocity {c.velocity_acc_pct:.1f} %, "
+              f"direction {c.direction_acc_pct:.1f} % ({c.frames} frames)." for c in refs.classifiers]
+    return lines
 
 
 def kinematic_baselines(out: Path, config: AblationConfig) -> list[dict]:

@@ -7,15 +7,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from occvla.config_validation import non_negative_int, positive_int
-from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig
+from occvla.experiments.pipeline_config import (
+    SHIPPED_BASE,
+    BatchConfig,
+    EvalSettings,
+    StageBudget,
+    WorldConfig,
+    base_vqvae,
+    check_base,
+    shipped_base,
+)
+
+__all__ = ["SHIPPED_BASE", "STAGE_DIRS", "STAGE_KEYS", "DemoConfig"]
 
 # Stage keys in the order the demo trains them, and each one's run folder under OUT/.
 STAGE_KEYS = ("vqvae", "1", "2", "3")
 STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
-# The base shipped with the project (base/tiny-synthetic: the synthetic world's "PaliGemma2" and
-# "OccWorld"), found beside the source tree of a clone or an editable install.
-SHIPPED_BASE = Path(__file__).resolve().parents[3] / "base" / "tiny-synthetic"
-BASE_VQVAE_DIR = "vqvae"  # the base's scene VQ-VAE run, what `vqvae_from` accepts
 
 
 @dataclass(frozen=True)
@@ -47,7 +54,7 @@ class DemoConfig:
     # model learned the answers but started every CoT with the commonest answer ("no").
     cot_repeats: int = 8
     model_preset: str = "tiny"
-    base: str | None = field(default_factory=lambda: str(SHIPPED_BASE) if SHIPPED_BASE.is_dir() else None)
+    base: str | None = field(default_factory=shipped_base)
     batch: BatchConfig = field(default_factory=BatchConfig)
     eval: EvalSettings = field(default_factory=EvalSettings)
 
@@ -60,13 +67,11 @@ class DemoConfig:
         self.eval.check(f"{owner}.eval")
         non_negative_int(owner, "steps_per_stage", self.steps_per_stage)
         positive_int(owner, "cot_repeats", self.cot_repeats)
-        if self.base is not None and not (Path(self.base) / BASE_VQVAE_DIR).is_dir():
-            raise ValueError(f"{owner}.base: {self.base} is not a base folder (no {BASE_VQVAE_DIR}/ in it); "
-                             "pass a folder built by benchmarks/pretrain_base.sh, or --no-base")
+        check_base(owner, self.base)
 
     @property
     def base_vqvae(self) -> Path | None:
-        return None if self.base is None else Path(self.base) / BASE_VQVAE_DIR
+        return base_vqvae(self.base)
 
     def _budget(self, stage_key: str) -> StageBudget:
         return {"vqvae": self.vqvae, "1": self.stage1, "2": self.stage2, "3": self.stage3}[stage_key]

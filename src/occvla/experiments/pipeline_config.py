@@ -5,11 +5,33 @@ defaults for `--help` without loading torch."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from occvla.config_validation import fraction, non_negative_int, positive_int
 
 # What a peak learning rate of 0 means (the named stage config's is kept), in the messages that refuse one.
 ZERO_LR_NOTE = " (0: the stage's default)"
+# The base shipped with the project (base/tiny-synthetic: the synthetic world's "PaliGemma2" and
+# "OccWorld"), found beside the source tree of a clone or an editable install. The demo and the
+# ablation start from it, as the paper starts from PaliGemma2 and OccWorld's VQ-VAE.
+SHIPPED_BASE = Path(__file__).resolve().parents[3] / "base" / "tiny-synthetic"
+BASE_VQVAE_DIR = "vqvae"  # the base's scene VQ-VAE run, what `vqvae_from` accepts
+
+
+def shipped_base() -> str | None:
+    """The default `base` of the demo and the ablation: the shipped folder where it exists."""
+    return str(SHIPPED_BASE) if SHIPPED_BASE.is_dir() else None
+
+
+def check_base(owner: str, base: str | None) -> None:
+    """A base is a folder holding the VQ-VAE run beside the exported backbone (pretrain_base.sh's output)."""
+    if base is not None and not (Path(base) / BASE_VQVAE_DIR).is_dir():
+        raise ValueError(f"{owner}.base: {base} is not a base folder (no {BASE_VQVAE_DIR}/ in it); "
+                         "pass a folder built by benchmarks/pretrain_base.sh, or --no-base")
+
+
+def base_vqvae(base: str | None) -> Path | None:
+    return None if base is None else Path(base) / BASE_VQVAE_DIR
 
 
 @dataclass(frozen=True)

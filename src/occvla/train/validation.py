@@ -1,7 +1,8 @@
 """The periodic validation pass: mean loss terms plus the task's metrics on a few batches.
 
-Each process takes its own `val_batches` micro-batches (rank-strided, the same every pass), loss
-terms are averaged over processes and the metric accumulators all-reduce their own sums.
+Each process takes its own `val_batches` micro-batches (rank-strided, spread evenly over the split,
+the same every pass), loss terms are averaged over processes and the metric accumulators all-reduce
+their own sums.
 """
 
 from __future__ import annotations
@@ -18,11 +19,19 @@ from occvla.train.task import StageTask
 
 def _val_indices(num_samples: int, micro_batch: int, batches: int, info: DistInfo) -> list[list[int]]:
     """Every rank gets exactly `batches` micro-batches (wrapping round a small split), so the
-    collective reductions below always line up."""
+    collective reductions below always line up. The samples are spread evenly over the split, not
+    taken from its start: a split is stored scene by scene, frame by frame, so its first samples are
+    a few frames of one scene (one meta action), which made validation accuracy a property of
+    that scene."""
+    total = batches * info.world_size * micro_batch
     out = []
     for b in range(batches):
         start = (b * info.world_size + info.rank) * micro_batch
-        out.append([(start + i) % num_samples for i in range(micro_batch)])
+        positions = range(start, start + micro_batch)
+        if total <= num_samples:
+            out.append([g * num_samples // total for g in positions])
+        else:
+            out.append([g % num_samples for g in positions])
     return out
 
 
