@@ -86,6 +86,7 @@ def test_use_ego_history_false_makes_the_planning_head_ignore_history(micro_prep
     args = (torch.tensor([0, 1, 2]), torch.tensor([0, 1, 2]), torch.randn(b, 2, generator=g), torch.randn(b, d, generator=g))
     hist_a, hist_b = torch.randn(b, h, 2, generator=g) * 5, torch.randn(b, h, 2, generator=g) * 5
     valid = torch.ones(b, h, dtype=torch.bool)
+    model.eval(), with_history.eval()  # no visual dropout: equal inputs give equal plans
     with torch.no_grad():
         assert torch.equal(model.planning_head(*args, hist_a, valid), model.planning_head(*args, hist_b, valid))
         assert not torch.allclose(with_history.planning_head(*args, hist_a, valid),

@@ -73,6 +73,9 @@ def test_occ_loss_mask_is_read_from_its_value():
         ({"visual_dim": 0}, "visual_dim"),
         ({"use_ego_history": 1}, "use_ego_history"),
         ({"position_scale_m": 0.0}, "position_scale_m"),
+        ({"acceleration_scale_mps2": -1.0}, "acceleration_scale_mps2"),
+        ({"visual_dropout": 1.0}, "visual_dropout"),
+        ({"loss": "l1"}, "loss"),  # a Python caller passes the member, PlanningLoss.L1
     ],
 )
 def test_planning_head_config_rejects_bad_fields_by_name(kwargs, field):

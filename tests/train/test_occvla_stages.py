@@ -18,7 +18,7 @@ import torch
 from safetensors.torch import load_file
 
 from occvla.data.dataset import DrivingDataset
-from occvla.models.checkpoint import MODEL_FILE, load_model_weights
+from occvla.models.checkpoint import MODEL_FILE, load_model_weights, load_state_strict
 from occvla.models.stage import Stage
 from occvla.train import plan_cache
 from occvla.train.loop import train
@@ -43,13 +43,19 @@ OVERFIT = ["global_batch_size=3", "micro_batch_size=1", "optim.warmup_steps=1", 
            "text_tasks=[cot]", "checkpoint_every=100"]
 
 
-STEPS = {"1": 4, "2": 6, "3": 4}
+# Stage 3 steps are the head's MLP on cached VLM outputs (a few ms each), so it runs many.
+STEPS = {"1": 4, "2": 6, "3": 100}
 # Each term of a stage's loss, last step over first, must fall by at least about half of what this
-# seed measures (stage 1 text 6.34 -> 4.73; stage 2 text 4.67 -> 3.93, occ 3.07 -> 2.85; stage 3 plan
-# 38.2 -> 35.7). The occupancy bound is what makes stage 2's meaningful: with lambda = 0 (the term
-# computed, logged and not trained) its total still falls by 15 % through the text, while occ ends at
-# 3.07, where it started.
-MAX_LAST_OVER_FIRST = {"1": {"text": 0.87}, "2": {"text": 0.92, "occ": 0.96}, "3": {"plan": 0.965}}
+# seed measures (stage 1 text 6.34 -> 4.73; stage 2 text 4.67 -> 3.93, occ 3.07 -> 2.85). The occupancy
+# bound is what makes stage 2's meaningful: with lambda = 0 (the term computed, logged and not trained)
+# its total still falls by 15 % through the text, while occ ends at 3.07, where it started.
+MAX_LAST_OVER_FIRST = {"1": {"text": 0.87}, "2": {"text": 0.92, "occ": 0.96}}
+# Stage 3's logged losses carry the visual dropout's noise (a new mask every step), so its fall is
+# measured on the batch without dropout (eval mode), starting head against trained head: L1 2.27 ->
+# 1.88 on this seed. Two of the 3 frames are already the constant-velocity rollout (zero residual,
+# where L1's gradient is a sign); the third is a scene's first key frame (velocity 0, no history)
+# whose 23 m offset the head must learn from the padding flags.
+STAGE3_MAX_TRAINED_OVER_START = 0.91
 
 
 def _run(stage: str, data, out, overrides: list[str]):
@@ -70,7 +76,7 @@ def staged_runs(micro_data, tmp_path_factory):
     runs["1"], _ = _run("1", data, root / "s1", [f"max_steps={STEPS['1']}", "optim.lr=2e-3"])
     runs["2"], _ = _run("2", data, root / "s2", [f"max_steps={STEPS['2']}", "optim.lr=1e-3",
                                                    f"init_from={root / 's1'}", f"vqvae_from={root / 'vqvae'}"])
-    runs["3"], _ = _run("3", data, root / "s3", [f"max_steps={STEPS['3']}", "optim.lr=1e-3", f"init_from={root / 's2'}"])
+    runs["3"], _ = _run("3", data, root / "s3", [f"max_steps={STEPS['3']}", "optim.lr=3e-3", f"init_from={root / 's2'}"])
     return root, runs
 
 
@@ -84,22 +90,40 @@ def test_split_sizes_are_what_the_overfit_batches_assume(micro_data):
 
 
 @pytest.mark.parametrize("stage", ["1", "2", "3"])
-def test_each_stage_loss_falls(staged_runs, stage):
+def test_each_stage_loss_falls(staged_runs, micro_data, stage):
     root, runs = staged_runs
     losses = runs[stage].train_losses
     steps = STEPS[stage]
     assert sorted(losses) == list(range(1, steps + 1))
-    # Same batch every step. Stage 2 restarts Adam on the stage-1 adapters, so its first update may
-    # overshoot the text loss once; the trend must still end at the lowest loss, clearly below the start.
-    assert losses[steps] == min(losses.values()), losses
-    records = {r["step"]: r for r in read_metrics(root / f"s{stage}", "train")}
-    for term, bound in MAX_LAST_OVER_FIRST[stage].items():
-        first, last = records[1][term], records[steps][term]
-        assert last <= bound * first, (term, first, last)
+    if stage == "3":
+        _check_stage_3_lowers_its_batch_loss(root, micro_data["prepared"])
+    else:
+        # Same batch every step. Stage 2 restarts Adam on the stage-1 adapters, so its first update may
+        # overshoot the text loss once; the trend must still end at the lowest loss, clearly below the start.
+        assert losses[steps] == min(losses.values()), losses
+        records = {r["step"]: r for r in read_metrics(root / f"s{stage}", "train")}
+        for term, bound in MAX_LAST_OVER_FIRST[stage].items():
+            first, last = records[1][term], records[steps][term]
+            assert last <= bound * first, (term, first, last)
     assert "meta_velocity_acc_pct" in runs[stage].validation  # predict() ran in the validation pass
     # The run holds what inference needs: the tokenizer and the resolved config beside the checkpoints.
     assert (root / f"s{stage}" / "tokenizer" / "tokenizer.json").is_file()
     assert json.loads((root / f"s{stage}" / "config.json").read_text())["stage"] == stage
+
+
+def _check_stage_3_lowers_its_batch_loss(root: Path, data: Path) -> None:
+    """The planning loss on stage 3's one batch (its cached predicted meta actions, no dropout) with the
+    head stage 2 left against the head stage 3 trained."""
+    config = resolve_config("tiny", Stage.PLANNING_HEAD, [*OVERFIT, f"init_from={root / 's2'}"])
+    task = build_occvla_task(config, None, data)
+    model = task.model.eval()
+    with torch.no_grad(), one_thread():
+        task.prepare(model, torch.device("cpu"), root / "s3")  # reuses s3's plan cache (same source weights)
+        batch = task.transform_batch(task.collate([task.train_dataset[i] for i in range(len(task.train_dataset))]))
+        start = task.loss_fn(model, batch).terms["plan"].item()
+        load_state_strict(model, load_model_weights(root / "s3"), source="s3")
+        trained = task.loss_fn(model, batch).terms["plan"].item()
+    assert trained <= STAGE3_MAX_TRAINED_OVER_START * start, (start, trained)
 
 
 def test_stage_2_keeps_the_vqvae_decoder_and_trains_the_projector_and_queries_through_it(staged_runs):
@@ -172,12 +196,41 @@ def test_stage_3_trains_on_the_cached_predicted_meta_actions(staged_runs, micro_
     assert seen == {t: e[:2] for t, e in edited.items()}
 
 
-def test_stage_3_with_ground_truth_meta_actions_plans_from_the_labels(micro_data):
+def test_stage_3_with_ground_truth_meta_actions_plans_from_the_labels(micro_data, tmp_path):
     config = resolve_config("tiny", Stage.PLANNING_HEAD, [*OVERFIT, "meta_action_source=ground_truth"])
     task = build_occvla_task(config, None, micro_data["prepared"])
-    # No cache and no batch rewriting; the model plans from the batch, never generating in a step.
-    assert task.prepare is None and task.transform_batch is None
+    # No batch rewriting and no meta-action cache; the model plans from the batch, never generating in
+    # a step (prepare caches the VLM's pooled visual vectors only).
+    assert task.transform_batch is None
     assert task.model.config.planning_meta_source.value == "ground_truth"
+    with one_thread():
+        task.prepare(task.model, torch.device("cpu"), tmp_path)
+    assert not (tmp_path / plan_cache.PLAN_CACHE_FILE).exists()
+
+
+def test_stage_3_loss_on_the_cached_visual_vectors_is_the_uncached_loss(staged_runs, micro_data, tmp_path):
+    """Stage 3 prefills every training frame once (task.prepare) and its loss then reads the pooled
+    visual vectors from that cache: the same loss as running the frozen VLM in the step, without it."""
+    root, _ = staged_runs
+    config = resolve_config("tiny", Stage.PLANNING_HEAD,
+                            [*OVERFIT, f"init_from={root / 's2'}", "meta_action_source=ground_truth"])
+    task = build_occvla_task(config, None, micro_data["prepared"])
+    model = task.model.eval()  # no visual dropout: both losses are deterministic
+    batch = task.collate([task.train_dataset[i] for i in range(len(task.train_dataset))])
+    with one_thread(), torch.no_grad():
+        uncached = task.loss_fn(model, batch)  # before prepare(): the VLM runs in the loss
+        task.prepare(model, torch.device("cpu"), tmp_path)
+        real_prefill = model.prefill
+        model.prefill = None  # a step must not run the VLM any more
+        try:
+            cached = task.loss_fn(model, batch)
+        finally:
+            model.prefill = real_prefill
+        assert torch.allclose(cached.total, uncached.total, rtol=1e-5, atol=1e-6), (cached.total, uncached.total)
+        assert torch.allclose(cached.terms["plan"], uncached.terms["plan"], rtol=1e-5, atol=1e-6)
+        # A batch with a frame the cache does not hold (validation's) runs the VLM as before.
+        val_batch = task.collate([task.val_dataset[0]])
+        assert torch.isfinite(task.loss_fn(model, val_batch).total)
 
 
 def test_fsdp2_two_processes_train_the_tiny_preset_like_one_process(staged_runs, micro_data, tmp_path):

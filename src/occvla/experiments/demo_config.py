@@ -48,8 +48,12 @@ class DemoConfig:
     # Text from scratch (the paper's fine-tuning 1e-4 barely moved it; 3e-3 ended higher).
     stage1: StageBudget = field(default_factory=lambda: StageBudget(steps=200, lr=1e-3))
     stage2: StageBudget = field(default_factory=lambda: StageBudget(steps=40, lr=1e-3))
-    # An MLP on cached features: cheap, and the planning numbers need it.
-    stage3: StageBudget = field(default_factory=lambda: StageBudget(steps=40))
+    # The planning head alone, on the frozen VLM's cached outputs (plan_cache.FeatureCache): a step is
+    # ~20 ms, so it gets what an MLP on ~60 frames needs. Measured on the demo world (issue 13, real head
+    # offline on the cached features, 5 seeds, ST-P3 L2 on the 20 val frames): 40 steps at 1e-3 stayed
+    # at constant velocity (1.8 m); 1000 at 1e-3 0.69 m, 1500 at 2e-3 0.59 m (worst seed 0.63 m). The
+    # whole demo with these: 0.657 m against constant velocity 1.819 m and AD-MLP 0.810 m, stage 3 51 s.
+    stage3: StageBudget = field(default_factory=lambda: StageBudget(steps=1500, lr=2e-3))
     # Stages 1 and 2 list each frame's one CoT this many times beside its 8 questions: at 1 the tiny
     # model learned the answers but started every CoT with the commonest answer ("no").
     cot_repeats: int = 8

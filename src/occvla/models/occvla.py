@@ -244,6 +244,12 @@ class OccVLA(nn.Module):
                 pooled_BD = self.pooled_visual(out.final_hidden_BLD, observation.prompt_ids_BP)
                 # Teacher forcing: the labelled meta action (or stage 3's cached prediction of it).
                 velocity_B, direction_B = targets.meta_velocity_B, targets.meta_direction_B
+        return self.planning_loss_from(observation, targets, pooled_BD, velocity_B, direction_B)
+
+    def planning_loss_from(self, observation: Observation, targets: Targets, pooled_BD: torch.Tensor,
+                           velocity_B: torch.Tensor, direction_B: torch.Tensor) -> LossOutput:
+        """Stage 3's loss given the VLM's side (pooled visual vectors, meta actions): what
+        `compute_loss` computes after running the VLM, and what stage 3 computes from its cache of them."""
         waypoints_BT2 = self._plan(observation, velocity_B, direction_B, pooled_BD)
         # Frames without a meta-action label (too little future, see PrepareConfig.min_future_steps)
         # are not planner training frames; the missing waypoints of the others are masked.

@@ -5,27 +5,46 @@ constant-velocity rollout (see `PlanningHeadConfig.constant_velocity_prior`).
 Shape legend: B batch; D pooled visual feature width; H history steps (4); T future waypoints (6);
 2 = (x forward, y left) in the current ego frame, metres (velocity: m/s).
 
-History near a scene's start is padded: with the ego history on, the head reads H validity flags
-beside the H positions and the padded positions as 0 whatever the data holds, so a padded step never
-reads as "the car stood there" (a real standing car has valid flags). The flags widen the first
-layer's input by H (UniAD's past-trajectory mask, as an input).
+Ego inputs (each divided by its scale in the config): the current velocity always; with the ego
+history on, also the H history positions, H validity flags, and the history's kinematics: the H - 1
+step velocities between consecutive history positions and the H - 1 accelerations between consecutive
+step velocities (the last one against the current velocity: the data's backward-difference
+acceleration, `occvla.data.trajectory`). The kinematics are a fixed reparametrisation of the history,
+read only when it is: with the history off the head sees the current velocity alone. Measured on the
+demo world (issue 13), positions alone left the head at 0.85 m ST-P3 L2, with the kinematics 0.65 m.
+
+History near a scene's start is padded: the head reads the padded positions as 0 whatever the data
+holds, a step velocity or acceleration as 0 unless both its ends are real, and the H validity flags
+beside them, so a padded step never reads as "the car stood there" (a real standing car has valid
+flags). The flags are UniAD's past-trajectory mask, as an input.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from torch import nn
 
 from occvla.constants import KEYFRAME_DT_S
 from occvla.core.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
-from occvla.models.planning_head_config import PlanningHeadConfig
+from occvla.models.planning_head_config import PlanningHeadConfig, PlanningLoss
 
-__all__ = ["PlanningHead", "PlanningHeadConfig", "waypoint_mse"]
+__all__ = ["PlanningHead", "PlanningHeadConfig", "PlanningLoss", "ego_input_width", "waypoint_l1", "waypoint_mse"]
 
 XY = 2  # planar coordinates per waypoint / velocity
 # With the constant-velocity prior the output layer starts this small (not zero, so every input
 # still moves the plan): the untrained head is then the kinematic rollout within centimetres.
 RESIDUAL_INIT_GAIN = 0.01
+
+
+def ego_input_width(config: PlanningHeadConfig) -> int:
+    """Ego numbers the first layer reads: the velocity, and with the history its positions, flags,
+    step velocities and accelerations."""
+    if not config.use_ego_history:
+        return XY
+    h = config.history_steps
+    return XY + h * XY + h + 2 * (h - 1) * XY
 
 
 class PlanningHead(nn.Module):
@@ -36,9 +55,8 @@ class PlanningHead(nn.Module):
         self.direction_embed = nn.Embedding(NUM_DIRECTION_ACTIONS, config.direction_embed_dim)
         # VLM hidden states have arbitrary scale per channel; normalise before mixing with metres.
         self.visual_norm = nn.LayerNorm(config.visual_dim)
-        in_dim = config.velocity_embed_dim + config.direction_embed_dim + XY + config.visual_dim
-        if config.use_ego_history:
-            in_dim += config.history_steps * (XY + 1)  # positions + one validity flag per step
+        self.visual_dropout = nn.Dropout(config.visual_dropout)
+        in_dim = config.velocity_embed_dim + config.direction_embed_dim + config.visual_dim + ego_input_width(config)
         layers: list[nn.Module] = []
         for _ in range(config.num_layers - 1):
             layers += [nn.Linear(in_dim, config.hidden_dim), nn.GELU()]
@@ -86,26 +104,9 @@ class PlanningHead(nn.Module):
         parts = [
             self.velocity_embed(meta_velocity_B.long()).to(dtype),
             self.direction_embed(meta_direction_B.long()).to(dtype),
-            (velocity_B2 / cfg.velocity_scale_mps).to(dtype),
-            self.visual_norm(visual_BD),
+            self.visual_dropout(self.visual_norm(visual_BD)),
+            self._ego_inputs(velocity_B2, ego_history_BH2, history_valid_BH).to(dtype),
         ]
-        if cfg.use_ego_history:
-            if ego_history_BH2 is None or ego_history_BH2.shape != (b, cfg.history_steps, XY):
-                got = None if ego_history_BH2 is None else tuple(ego_history_BH2.shape)
-                raise ValueError(
-                    f"PlanningHead: use_ego_history=True needs ego_history_BH2 of shape "
-                    f"({b}, {cfg.history_steps}, {XY}), got {got}"
-                )
-            if history_valid_BH is None or history_valid_BH.shape != (b, cfg.history_steps) \
-                    or history_valid_BH.dtype != torch.bool:
-                got = None if history_valid_BH is None else (tuple(history_valid_BH.shape), history_valid_BH.dtype)
-                raise ValueError(
-                    f"PlanningHead: use_ego_history=True needs history_valid_BH, bool of shape "
-                    f"({b}, {cfg.history_steps}), got {got}"
-                )
-            history_BH2 = torch.where(history_valid_BH[..., None], ego_history_BH2, 0.0)
-            parts.append((history_BH2 / cfg.position_scale_m).reshape(b, -1).to(dtype))
-            parts.append(history_valid_BH.to(dtype))
         out_BK = self.mlp(torch.cat(parts, dim=-1))
         waypoints_BT2 = out_BK.reshape(b, cfg.num_waypoints, XY) * cfg.position_scale_m
         if cfg.constant_velocity_prior:
@@ -113,7 +114,57 @@ class PlanningHead(nn.Module):
             waypoints_BT2 = waypoints_BT2 + velocity_B2.to(dtype)[:, None, :] * times_T[None, :, None]
         return waypoints_BT2
 
+    def _ego_inputs(
+        self,
+        velocity_B2: torch.Tensor,
+        ego_history_BH2: torch.Tensor | None,
+        history_valid_BH: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """(B, ego_input_width) float32, each input divided by its scale (module docstring)."""
+        cfg = self.config
+        velocity_B2 = velocity_B2.float()
+        if not cfg.use_ego_history:
+            return velocity_B2 / cfg.velocity_scale_mps
+        b = velocity_B2.shape[0]
+        if ego_history_BH2 is None or ego_history_BH2.shape != (b, cfg.history_steps, XY):
+            got = None if ego_history_BH2 is None else tuple(ego_history_BH2.shape)
+            raise ValueError(
+                f"PlanningHead: use_ego_history=True needs ego_history_BH2 of shape "
+                f"({b}, {cfg.history_steps}, {XY}), got {got}"
+            )
+        if history_valid_BH is None or history_valid_BH.shape != (b, cfg.history_steps) \
+                or history_valid_BH.dtype != torch.bool:
+            got = None if history_valid_BH is None else (tuple(history_valid_BH.shape), history_valid_BH.dtype)
+            raise ValueError(
+                f"PlanningHead: use_ego_history=True needs history_valid_BH, bool of shape "
+                f"({b}, {cfg.history_steps}), got {got}"
+            )
+        valid_BH = history_valid_BH
+        # where() before any arithmetic: padding (even NaN) reaches neither the inputs nor the gradient.
+        history_BH2 = torch.where(valid_BH[..., None], ego_history_BH2.float(), 0.0)
+        step_valid_BK = valid_BH[:, 1:] & valid_BH[:, :-1]  # K = H - 1 intervals
+        step_velocity_BK2 = torch.where(
+            step_valid_BK[..., None], (history_BH2[:, 1:] - history_BH2[:, :-1]) / KEYFRAME_DT_S, 0.0
+        )
+        # The current velocity closes the sequence: valid iff the last history step is real.
+        velocity_BH2 = torch.cat([step_velocity_BK2, velocity_B2[:, None]], dim=1)
+        velocity_valid_BH = torch.cat([step_valid_BK, valid_BH[:, -1:]], dim=1)
+        accel_valid_BK = velocity_valid_BH[:, 1:] & velocity_valid_BH[:, :-1]
+        accel_BK2 = torch.where(
+            accel_valid_BK[..., None], (velocity_BH2[:, 1:] - velocity_BH2[:, :-1]) / KEYFRAME_DT_S, 0.0
+        )
+        return torch.cat([
+            velocity_B2 / cfg.velocity_scale_mps,
+            (history_BH2 / cfg.position_scale_m).reshape(b, -1),
+            valid_BH.float(),
+            (step_velocity_BK2 / cfg.velocity_scale_mps).reshape(b, -1),
+            (accel_BK2 / cfg.acceleration_scale_mps2).reshape(b, -1),
+        ], dim=-1)
+
     def loss(self, pred_BT2: torch.Tensor, target_BT2: torch.Tensor, valid_BT: torch.Tensor) -> torch.Tensor:
+        """The configured waypoint loss (`PlanningHeadConfig.loss`) over valid waypoints."""
+        if self.config.loss is PlanningLoss.L1:
+            return waypoint_l1(pred_BT2, target_BT2, valid_BT)
         return waypoint_mse(pred_BT2, target_BT2, valid_BT)
 
 
@@ -122,14 +173,25 @@ def waypoint_mse(pred_BT2: torch.Tensor, target_BT2: torch.Tensor, valid_BT: tor
 
     Invalid waypoints (scene ended) contribute nothing; no valid waypoint gives 0, no host sync.
     """
+    return _masked_mean(pred_BT2, target_BT2, valid_BT, "waypoint_mse", lambda d: d.pow(2))
+
+
+def waypoint_l1(pred_BT2: torch.Tensor, target_BT2: torch.Tensor, valid_BT: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error in m over the coordinates of valid waypoints (x and y each count once);
+    invalid waypoints contribute nothing, no valid waypoint gives 0, as `waypoint_mse`."""
+    return _masked_mean(pred_BT2, target_BT2, valid_BT, "waypoint_l1", torch.abs)
+
+
+def _masked_mean(pred_BT2: torch.Tensor, target_BT2: torch.Tensor, valid_BT: torch.Tensor, name: str,
+                 elementwise: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
     if pred_BT2.shape != target_BT2.shape or valid_BT.shape != pred_BT2.shape[:-1]:
         raise ValueError(
-            f"waypoint_mse: pred {tuple(pred_BT2.shape)}, target {tuple(target_BT2.shape)} and valid "
+            f"{name}: pred {tuple(pred_BT2.shape)}, target {tuple(target_BT2.shape)} and valid "
             f"{tuple(valid_BT.shape)} must be (B, T, 2), (B, T, 2), (B, T)"
         )
     valid_BT1 = valid_BT.unsqueeze(-1).bool()
-    # Mask the difference with where() before squaring: a NaN target at an invalid waypoint then
-    # reaches neither the sum nor (through the square's backward) the gradient.
+    # Mask the difference with where() before squaring (or abs): a NaN target at an invalid waypoint
+    # then reaches neither the sum nor (through the backward) the gradient.
     diff_BT2 = torch.where(valid_BT1, pred_BT2.float() - target_BT2.float(), 0.0)
     denom = valid_BT1.sum().to(torch.float32) * pred_BT2.shape[-1]
-    return diff_BT2.pow(2).sum() / torch.where(denom > 0, denom, torch.ones_like(denom))
+    return elementwise(diff_BT2).sum() / torch.where(denom > 0, denom, torch.ones_like(denom))

@@ -3,10 +3,24 @@ pooled visual tokens and (switchable, paper Table 5) ego history to 6 future way
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
-from occvla.config_validation import check_bool_fields, positive_int, positive_number
+from occvla.config_validation import (
+    check_bool_fields,
+    fraction,
+    positive_int,
+    positive_number,
+    require_enum,
+)
 from occvla.constants import FUTURE_STEPS, HISTORY_STEPS
+
+
+class PlanningLoss(enum.Enum):
+    """The waypoint regression loss (over the coordinates of valid waypoints, metres)."""
+
+    L1 = "l1"  # mean absolute error (AD-MLP's loss); the default, see PlanningHeadConfig.loss
+    MSE = "mse"  # mean squared error
 
 
 @dataclass(frozen=True)
@@ -19,10 +33,25 @@ class PlanningHeadConfig:
     history_steps: int = HISTORY_STEPS
     velocity_embed_dim: int = 16  # embedding of the meta action's velocity id
     direction_embed_dim: int = 16  # embedding of the meta action's direction id
-    # Positions and speeds are divided by these before the MLP (and outputs multiplied back) so the
-    # network sees O(1) numbers: nuScenes 3 s futures span ~0-40 m, speeds ~0-15 m/s.
-    position_scale_m: float = 10.0
-    velocity_scale_mps: float = 10.0
+    # Inputs are divided by these before the MLP so that the spread *between frames* of each ego
+    # input is O(1) next to the 256+-wide layer-normed visual vector: 10 m/s and 10 m (the range of
+    # the quantities) left the velocity/history inputs at ~0.1-0.3 across frames and the head
+    # learned little from them in a short schedule (demo world, issue 13: ST-P3 L2 0.78 m at 10 / 10,
+    # 0.65 m at 2.5 / 5 with acceleration at 0.5, over 5 seeds). Past step velocities from the
+    # history share the velocity scale.
+    position_scale_m: float = 5.0  # ego history positions (input) and the MLP's output offsets
+    velocity_scale_mps: float = 2.5
+    # Accelerations (finite differences of the step velocities the ego history gives; read only with
+    # use_ego_history): AD-MLP's strongest ego-state input after the velocity.
+    acceleration_scale_mps2: float = 0.5
+    # Dropout on the layer-normed pooled visual vector while training. With ~100 training frames the
+    # 256+ visual inputs let the MLP fit frames instead of motion (demo world: ridge regression on the
+    # visual vector alone scored worse than constant velocity on val); 0.5 was best of 0 / 0.3 / 0.5 / 0.8.
+    visual_dropout: float = 0.5
+    # L1 rather than the squared error: frames whose speed is unknown (a scene's first key frame has
+    # velocity 0 and no history) carry irreducible errors of 10-20 m that dominate a squared loss
+    # (stage 3's per-batch MSE ranged 0.12-109); with L1 the demo head reached 0.65 m against 0.82 m.
+    loss: PlanningLoss = PlanningLoss.L1
     # The MLP predicts the offset from the constant-velocity rollout (current velocity x t) instead of
     # absolute positions: an absolute-metre output starts as noise of ~position_scale_m at every
     # horizon, and a short schedule left it with a larger error at 1 s than at 3 s. With the prior the
@@ -42,5 +71,7 @@ class PlanningHeadConfig:
         ):
             positive_int(owner, name, getattr(self, name))
         check_bool_fields(self)  # use_ego_history, constant_velocity_prior
-        for name in ("position_scale_m", "velocity_scale_mps"):
+        for name in ("position_scale_m", "velocity_scale_mps", "acceleration_scale_mps2"):
             positive_number(owner, name, getattr(self, name))
+        fraction(owner, "visual_dropout", self.visual_dropout)
+        require_enum(owner, "loss", self.loss, PlanningLoss)

@@ -2,7 +2,8 @@
 
   stage 1  driving-domain VLM fine-tuning: text loss on CoT, QA and scene descriptions
   stage 2  L = L_text + lambda * L_occ; the VQ-VAE decoder sits in the graph at learning rate 0
-  stage 3  the planning head (MSE on 6 waypoints) on the meta actions the VLM predicts, cached once
+  stage 3  the planning head (its waypoint loss on 6 waypoints) on the meta actions the VLM predicts,
+           with those and the VLM's pooled visual vectors cached once (the VLM is frozen)
 
 Which parameters train, and the decoder's lr 0, come from `occvla.models.trainable.configure_stage`
 (decided there and nowhere else); this file only wires data, weights and metrics to the loop.
@@ -13,6 +14,7 @@ checkpoint or run) and `vqvae_from` (the stage-0 VQ-VAE, whose decoder goes into
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,7 +35,6 @@ from occvla.metrics.scalars import to_scalars
 from occvla.models.checkpoint import (
     MODEL_FILE,
     TRAINER_FILE,
-    checkpoint_model_config,
     load_model_weights,
     load_state_strict,
     load_trainer_state,
@@ -43,6 +44,7 @@ from occvla.models.checkpoint import (
 from occvla.models.config import OccVLAConfig, PlanningMetaSource
 from occvla.models.config_io import MODEL_CONFIG_FILE, ModelConfigError, read_model_config
 from occvla.models.occvla import OccVLA
+from occvla.models.outputs import LossOutput
 from occvla.models.stage import Stage
 from occvla.models.trainable import configure_stage
 from occvla.models.vqvae_config import VQVAEConfig
@@ -116,22 +118,25 @@ def _check_vqvae_matches(source: Path, expected: VQVAEConfig) -> None:
 
 
 def _with_fresh_planning_head(config: TrainConfig, model: OccVLA, weights: dict, source: Path) -> dict:
-    """Stage 3 with the ego-history switch flipped against its init_from run (the Table 5 ablation):
-    the source's planning head has another input width, and was never trained (stages 1 and 2
-    freeze it), so this run's freshly initialised head replaces it; every other key loads strictly."""
+    """Stage 3 from a run whose planning head never trained (stages 1 and 2 freeze it) and does not fit
+    this model's (the ego-history switch flipped against the source: the Table 5 ablation; or a head of
+    another input layout, from before a change to its inputs): this run's freshly initialised head
+    replaces it; every other key loads strictly. A trained head (a stage-3 source) that does not fit
+    is an error."""
     if config.stage is not Stage.PLANNING_HEAD:
         return weights
-    where = str(source / TRAINER_FILE)
-    source_config = load_trainer_state(source).config
-    source_history = checkpoint_model_config(source).planning.use_ego_history
-    if source_history == model.config.planning.use_ego_history:
-        return weights
-    if str(source_config.get("stage")) == Stage.PLANNING_HEAD.value:
-        raise ValueError(f"{where}: a trained planning head with use_ego_history={source_history} cannot "
-                         f"initialise one with use_ego_history={model.config.planning.use_ego_history}")
     prefix = "planning_head."
+    fresh = {k: v for k, v in model.state_dict().items() if k.startswith(prefix)}
+    found = {k: v for k, v in weights.items() if k.startswith(prefix)}
+    if found.keys() == fresh.keys() and all(found[k].shape == fresh[k].shape for k in fresh):
+        return weights
+    where = str(source / TRAINER_FILE)
+    if str(load_trainer_state(source).config.get("stage")) == Stage.PLANNING_HEAD.value:
+        history = model.config.planning.use_ego_history
+        raise ValueError(f"{where}: a trained planning head cannot initialise this one (use_ego_history={history}): "
+                         "its parameters have other names or shapes (the ego-history switch, or the head's inputs, differ)")
     kept = {k: v for k, v in weights.items() if not k.startswith(prefix)}
-    kept.update({k: v for k, v in model.state_dict().items() if k.startswith(prefix)})
+    kept.update(fresh)
     return kept
 
 
@@ -236,20 +241,53 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
         describe_item=describe,
         save_run_files=save_tokenizer,
     )
-    if stage is Stage.PLANNING_HEAD and config.meta_action_source is MetaActionSource.PREDICTED:
-        source = _weights_fingerprint(Path(config.init_from) if config.init_from else None)
-        holder: dict[str, plan_cache.PlanCache] = {}
+    if stage is Stage.PLANNING_HEAD:
+        _cache_stage3_inputs(task, config, train_set, token_of)
+    return task
 
-        def prepare(m: nn.Module, device: torch.device, run_dir: Path) -> None:
-            holder["cache"] = plan_cache.load_or_build(
+
+def _cache_stage3_inputs(task: StageTask, config: TrainConfig, train_set: DrivingDataset,
+                         token_of: Callable[[int], str]) -> None:
+    """Stage 3 reads two things from the frozen VLM, both computed once before the first step
+    (`task.prepare`): the pooled visual vector of every training frame (`plan_cache.FeatureCache`),
+    which the loss then reads instead of running the VLM, and, with meta_action_source=predicted,
+    the meta action the VLM predicts for it (`plan_cache.PlanCache`), swapped into every training
+    batch in place of the label."""
+    predicted = config.meta_action_source is MetaActionSource.PREDICTED
+    source = _weights_fingerprint(Path(config.init_from) if config.init_from else None)
+    holder: dict[str, plan_cache.PlanCache | plan_cache.FeatureCache] = {}
+
+    def prepare(m: nn.Module, device: torch.device, run_dir: Path) -> None:
+        if predicted:
+            holder["actions"] = plan_cache.load_or_build(
                 run_dir, m, train_set, train_set.collate_fn, token_of, device, config.plan_cache_batch_size, source
             )
+        holder["features"] = plan_cache.FeatureCache.build(
+            m, train_set, train_set.collate_fn, token_of, device, config.plan_cache_batch_size
+        )
 
-        task.prepare = prepare
+    def loss_fn(m: nn.Module, batch: DrivingBatch) -> LossOutput:
+        features = holder.get("features")
+        pooled_BD = None if features is None else features.lookup(batch.sample_tokens)
+        if pooled_BD is None:  # a validation batch, or a task used without prepare(): the VLM runs
+            return m.compute_loss(batch.observation, batch.targets, Stage.PLANNING_HEAD)
+        return cached_planning_loss(m, batch, pooled_BD)
+
+    task.prepare = prepare
+    task.loss_fn = loss_fn
+    if predicted:
         # Training batches only: validation keeps the labelled meta actions (its loss is the head's
         # error given the right action; its metrics score what predict() produces).
-        task.transform_batch = lambda batch: holder["cache"].apply(batch)
-    return task
+        task.transform_batch = lambda batch: holder["actions"].apply(batch)
+
+
+def cached_planning_loss(model: OccVLA, batch: DrivingBatch, pooled_BD: torch.Tensor) -> LossOutput:
+    """`OccVLA.compute_loss(..., Stage.PLANNING_HEAD)` with the pooled visual vectors given instead of
+    computed: stage 3's model plans from the batch's meta-action fields (`build_model`), so the two
+    differ only in where `pooled_BD` comes from."""
+    targets = batch.targets
+    return model.planning_loss_from(batch.observation, targets, pooled_BD, targets.meta_velocity_B,
+                                    targets.meta_direction_B)
 
 
 def shard_units(model: nn.Module) -> list[nn.Module]:

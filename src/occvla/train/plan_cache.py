@@ -8,6 +8,13 @@ strided share of the frames; the ids are all-gathered as a tensor), written to
 
 A resumed run reuses the file when it was made from the same starting weights (the SHA-256 of the
 checkpoint's model file, or "random-init"), so the cache never silently goes stale.
+
+`FeatureCache` holds the other thing stage 3 reads from the frozen VLM: each training frame's pooled
+visual vector (the planning head's visual input). Nothing but the head trains in stage 3 and the
+frames are not augmented, so the vector of a frame is the same at every step; computing it once
+(one prefill per frame, before the first step) instead of in every step's forward makes a step the
+head's MLP alone, so a schedule of thousands of steps costs what tens did. It lives in memory only
+(a resumed run recomputes it: a prefill per frame, what one epoch of the uncached loss cost).
 """
 
 from __future__ import annotations
@@ -136,3 +143,74 @@ def load_or_build(
     if dist.is_initialized():
         dist.barrier()
     return cache
+
+
+class FeatureCache:
+    """Pooled visual vectors (the planning head's visual input) of every training frame, by sample
+    token, computed by the frozen VLM's prefill exactly as the uncached stage-3 loss computes them
+    (`OccVLA.prefill` + `OccVLA.pooled_visual` on the generation layout, as `predict` sees them)."""
+
+    def __init__(self, features_ND: torch.Tensor, row_of: dict[str, int]):
+        self.features_ND = features_ND
+        self.row_of = row_of
+
+    def __len__(self) -> int:
+        return len(self.row_of)
+
+    @classmethod
+    def build(cls, model: nn.Module, dataset, collate, token_of: Callable[[int], str], device: torch.device,
+              batch_size: int) -> FeatureCache:
+        """Each process prefills a strided share of `dataset` (one item per frame) and every process
+        ends with all of them (all-gathered), kept on `device` in float32."""
+        rank = dist.get_rank() if dist.is_initialized() else 0
+        world = dist.get_world_size() if dist.is_initialized() else 1
+        mine = list(range(rank, len(dataset), world))
+        # Every process runs the same number of prefills (under FSDP2 each layer gathers its parameters
+        # in its forward, with every process): a shorter share repeats a frame, dropped again below.
+        per_rank = -(-len(dataset) // world)
+        padded = mine + [mine[-1] if mine else 0] * (per_rank - len(mine)) if len(dataset) else []
+        chunks = []
+        was_training = model.training
+        model.eval()
+        try:
+            with torch.no_grad():
+                for start in range(0, len(padded), batch_size):
+                    chunk = padded[start : start + batch_size]
+                    observation = collate([dataset[i] for i in chunk]).observation.to(device)
+                    out = model.prefill(observation)
+                    chunks.append(model.pooled_visual(out.final_hidden_BLD, observation.prompt_ids_BP).float())
+        finally:
+            model.train(was_training)
+        width = model.config.planning.visual_dim
+        local_ND = torch.cat(chunks)[: len(mine)] if chunks else torch.zeros(0, width, device=device)
+        index_N, features_ND = _gather_features(torch.tensor(mine, dtype=torch.long), local_ND, len(dataset))
+        row_of = {token_of(int(i)): row for row, i in enumerate(index_N.tolist())}
+        return cls(features_ND.to(device), row_of)
+
+    def lookup(self, sample_tokens: list[str]) -> torch.Tensor | None:
+        """(B, D) float32 on the cache's device, or None when any frame is not cached (a validation
+        batch: those frames are not training frames)."""
+        rows = [self.row_of.get(t) for t in sample_tokens]
+        if any(r is None for r in rows):
+            return None
+        return self.features_ND[torch.tensor(rows, dtype=torch.long, device=self.features_ND.device)]
+
+
+def _gather_features(index_N: torch.Tensor, features_ND: torch.Tensor, total: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every process's (dataset index, feature row) pairs, concatenated; padded rows dropped."""
+    if not (dist.is_initialized() and dist.get_world_size() > 1):
+        return index_N, features_ND
+    world = dist.get_world_size()
+    per_rank = -(-total // world)
+    device = comm_device()
+    padded_index = torch.full((per_rank,), _MISSING, dtype=torch.long, device=device)
+    padded_index[: index_N.shape[0]] = index_N.to(device)
+    padded = torch.zeros(per_rank, features_ND.shape[1], dtype=torch.float32, device=device)
+    padded[: features_ND.shape[0]] = features_ND.to(device)
+    indices = [torch.empty_like(padded_index) for _ in range(world)]
+    rows = [torch.empty_like(padded) for _ in range(world)]
+    dist.all_gather(indices, padded_index)
+    dist.all_gather(rows, padded)
+    index_all, rows_all = torch.cat(indices).cpu(), torch.cat(rows)
+    keep = index_all != _MISSING
+    return index_all[keep], rows_all[keep.to(rows_all.device)]
