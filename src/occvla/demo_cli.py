@@ -11,7 +11,13 @@ import sys
 from pathlib import Path
 
 from occvla.experiments.demo_config import DemoConfig
-from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig
+from occvla.experiments.pipeline_config import (
+    BatchConfig,
+    EvalSettings,
+    StageBudget,
+    WorldConfig,
+    add_base_arguments,
+)
 
 # (attribute of DemoConfig, flag stem, name in the help)
 _STAGE_FLAGS = (("vqvae", "vqvae", "VQ-VAE"), ("stage1", "stage-1", "stage 1"),
@@ -41,12 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=d.world.workers, help="synth processes")
     parser.add_argument("--cot-repeats", type=int, default=d.cot_repeats,
                         help="stages 1-2 list each frame's CoT this many times beside its questions")
-    start = parser.add_mutually_exclusive_group()
-    start.add_argument("--base", default=d.base,
-                       help="the base stage 1 starts from and whose VQ-VAE stage 2 uses (default: the shipped "
-                            f"{d.base or 'base/tiny-synthetic (not found)'})")
-    start.add_argument("--no-base", dest="base", action="store_const", const=None,
-                       help="start from random weights and train the VQ-VAE here (the demo before the base)")
+    add_base_arguments(parser, d.base, "the base stage 1 starts from and whose VQ-VAE stage 2 uses",
+                       "start from random weights and train the VQ-VAE here (the demo before the base)")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
 

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from occvla.experiments.ablation_config import AblationConfig
+from occvla.experiments.pipeline_config import add_base_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,12 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-max-frames", type=int, default=d.eval_max_frames, help="0: the whole val split")
     parser.add_argument("--eval-max-questions", type=int, default=d.eval_max_questions)
     parser.add_argument("--workers", type=int, default=d.workers, help="synth processes")
-    start = parser.add_mutually_exclusive_group()
-    start.add_argument("--base", default=d.base,
-                       help="the base every seed's stage 1 starts from and whose VQ-VAE stage 2 uses (default: "
-                            f"the shipped {d.base or 'base/tiny-synthetic (not found)'}; --vqvae-steps unused)")
-    start.add_argument("--no-base", dest="base", action="store_const", const=None,
-                       help="every seed from random weights, its VQ-VAE trained for --vqvae-steps")
+    add_base_arguments(parser, d.base, "the base every seed's stage 1 starts from and whose VQ-VAE stage 2 "
+                       "uses (--vqvae-steps unused)", "every seed from random weights, its VQ-VAE trained for --vqvae-steps")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
 

@@ -4,6 +4,7 @@ defaults for `--help` without loading torch."""
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +33,14 @@ def check_base(owner: str, base: str | None) -> None:
 
 def base_vqvae(base: str | None) -> Path | None:
     return None if base is None else Path(base) / BASE_VQVAE_DIR
+
+
+def add_base_arguments(parser: argparse.ArgumentParser, default: str | None, base_help: str, no_base_help: str) -> None:
+    """`--base DIR` (default: `default`, the shipped base where it exists) or `--no-base` (dest `base`, None)."""
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--base", default=default,
+                       help=f"{base_help} (default: the shipped {default or 'base/tiny-synthetic (not found)'})")
+    start.add_argument("--no-base", dest="base", action="store_const", const=None, help=no_base_help)
 
 
 @dataclass(frozen=True)
