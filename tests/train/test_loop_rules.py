@@ -4,7 +4,9 @@
 - a parameter that gets no gradient in a step is not moved by that step;
 - an lr-0 parameter group (stage 2's VQ-VAE decoder) does not count in the gradient clip;
 - a non-finite gradient names the step it happened in;
-- a resume on another process count reseeds every stream by its documented rule.
+- a resume on another process count reseeds every stream by its documented rule;
+- a non-finite loss names (at most 16 of) the step's frames;
+- under FSDP2 every shard unit the task names is sharded apart (a 2-process gloo run).
 """
 
 from __future__ import annotations
@@ -12,7 +14,11 @@ from __future__ import annotations
 import json
 import math
 import random
-from dataclasses import dataclass
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,6 +39,8 @@ from occvla.models.vqvae_config import VQVAEConfig
 from occvla.train.config import OptimConfig, TrainConfig
 from occvla.train.loop import NonFiniteLossError, train
 from occvla.train.task import ParamGroup, StageTask
+
+from .runs import subprocess_env
 
 
 @dataclass
@@ -190,3 +198,50 @@ def test_a_resume_on_another_process_count_reseeds_rank_r_with_seed_plus_7919_ti
     assert seeds[0]["torch"] == seed  # the fresh run's rank 0: seed + 7919 * rank
     assert seeds[1] == {"torch": expected, "python": random.Random(expected).random(),
                         "numpy": np.random.RandomState(expected).random_sample()}
+
+
+class _ManyFrames(_Frames):
+    def __len__(self) -> int:
+        return 20
+
+
+def test_a_non_finite_loss_names_at_most_16_of_the_steps_frames_and_says_how_many_there_were(tmp_path):
+    """A global batch may hold thousands of frames: the error quotes the first 16 and the count; a
+    step of one frame is quoted whole, without a count."""
+    def nan_loss(model, batch, call):
+        return (model.main * batch.x).sum() * float("nan")
+
+    def many(config, info):
+        task = _builder(nan_loss)(config, info)
+        task.train_dataset = _ManyFrames()
+        return task
+
+    twenty = replace(_config(1), global_batch_size=20, micro_batch_size=20)
+    with pytest.raises(NonFiniteLossError) as error:
+        train(twenty, many, tmp_path / "twenty", progress=False)
+    quoted = str(error.value).split("the step's frames (process 0): ")[1]
+    assert quoted.endswith(", ... (20 in all)") and quoted.count("frame") == 16, quoted
+    with pytest.raises(NonFiniteLossError) as error:
+        train(_config(1), _builder(nan_loss), tmp_path / "one", progress=False)
+    quoted = str(error.value).split("the step's frames (process 0): ")[1]
+    assert "in all" not in quoted and quoted.count("frame") == 1, quoted
+
+
+def test_under_fsdp2_the_loop_shards_every_unit_the_task_names_apart(tmp_path):
+    """FSDP2 shards each of the task's shard units as its own module (only one unit's parameters are
+    gathered at a time) and then the module it calls; the numbers are the same however it is sharded, so this
+    looks at the structure of the model `train()` trained, in a real 2-process gloo run."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    worker = Path(__file__).resolve().parent / "loop_fsdp2_worker.py"
+    outs = [tmp_path / f"rank{r}.json" for r in range(2)]
+    procs = []
+    for rank in range(2):
+        env = {**subprocess_env(), "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2",
+               "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+        procs.append(subprocess.Popen([sys.executable, str(worker), str(tmp_path / "run"), str(outs[rank])], env=env))
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    for out in outs:
+        # The model itself is not a root: the loop shards the module it calls (the loss module around it).
+        assert json.loads(out.read_text()) == {"root": False, "0": True, "1": False, "2": True}
