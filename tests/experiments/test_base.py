@@ -16,6 +16,7 @@ from occvla.experiments.base_check import (
     measure_prepared,
     prepare_slice,
     read_numbers,
+    stage1_task,
     text_loss,
 )
 
@@ -73,7 +74,7 @@ def test_the_card_states_the_numbers_of_check_slice_json(stated):
 
 def test_the_base_vlm_text_loss_is_far_below_a_random_initialised_models(stated, prepared):
     torch.manual_seed(0)
-    items, tokens, random_loss = text_loss(prepared, backbone_dir=None)
+    items, tokens, random_loss = text_loss(stage1_task(prepared, backbone_dir=None))
     assert (items, tokens) == (stated.text_items, stated.text_tokens)  # the same items, the same targets
     # A random model scores near a uniform guess (ln of the vocabulary); a trained one far below it.
     assert stated.text_loss < random_loss / 4

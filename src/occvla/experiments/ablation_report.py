@@ -262,8 +262,7 @@ def constant_meta_actions(out: Path, config: AblationConfig) -> list[dict]:
     found = []
     for variant in VARIANTS:
         for seed in config.seeds:
-            rows = [json.loads(line) for line in
-                    (eval_dir(out, seed, variant) / PREDICTIONS_FILE).read_text().splitlines() if line]
+            rows = read_predictions(eval_dir(out, seed, variant) / PREDICTIONS_FILE)
             actions = {(r["meta_action"]["velocity"], r["meta_action"]["direction"]) for r in rows}
             if len(rows) > 1 and len(actions) == 1:
                 found.append({"variant": variant.key, "seed": seed, "action": ", ".join(actions.pop())})

@@ -129,11 +129,16 @@ def stage1_config(backbone_dir: Path | None) -> TrainConfig:
                    backbone_dir=None if backbone_dir is None else str(backbone_dir))
 
 
-@torch.no_grad()
-def text_loss(prepared: Path, backbone_dir: Path | None) -> tuple[int, int, float]:
-    """(items, target tokens, mean token cross-entropy) of stage 1's model and loss on every item."""
+def stage1_task(prepared: Path, backbone_dir: Path | None) -> StageTask:
+    """Stage 1's task on the slice (model from `backbone_dir`, every item once), the model in eval mode."""
     task = build_occvla_task(stage1_config(backbone_dir), _CPU, prepared)
     task.model.eval()
+    return task
+
+
+@torch.no_grad()
+def text_loss(task: StageTask) -> tuple[int, int, float]:
+    """(items, target tokens, mean token cross-entropy) of stage 1's model and loss on every item."""
     summed, tokens = 0.0, 0
     for batch in _batches(task):
         # The loss is a mean over the batch's target tokens: weighted back to a sum over the slice.
@@ -144,11 +149,9 @@ def text_loss(prepared: Path, backbone_dir: Path | None) -> tuple[int, int, floa
 
 
 @torch.no_grad()
-def cot_generation(prepared: Path, backbone_dir: Path | None) -> tuple[int, float | None, float | None, int]:
+def cot_generation(task: StageTask) -> tuple[int, float | None, float | None, int]:
     """(CoT items, History-copy %, meta-action both-right %, distinct meta actions) of stage 1's model
     generating every CoT item of the slice."""
-    task = build_occvla_task(stage1_config(backbone_dir), _CPU, prepared)
-    task.model.eval()
     items = _every_item(task)
     cot = [i for i in range(len(items)) if items[i].task == TextTask.COT.value]
     copied = right = 0
@@ -177,8 +180,9 @@ def measure_prepared(base: Path, check: CheckSlice, prepared: Path) -> CheckNumb
     """`measure` on the slice `check` already prepared (prepare_slice's output) at `prepared`."""
     base = Path(base)
     frames, occ = vqvae_reconstruction(base / VQVAE_DIR, prepared)
-    items, tokens, loss = text_loss(prepared, base)
-    cot_items, copy_pct, right_pct, distinct = cot_generation(prepared, base)
+    task = stage1_task(prepared, base)
+    items, tokens, loss = text_loss(task)
+    cot_items, copy_pct, right_pct, distinct = cot_generation(task)
     return CheckNumbers(slice=check, occ_frames=frames, occ_miou_pct=occ["occ_miou_pct"],
                         occ_iou_car_pct=occ["occ_iou_car_pct"], occ_geometric_iou_pct=occ["occ_geometric_iou_pct"],
                         text_items=items, text_tokens=tokens, text_loss=loss, cot_items=cot_items,
