@@ -9,6 +9,10 @@
 # The two trainings run side by side, one thread each (OMP_NUM_THREADS=1), so that each takes one core;
 # SEQUENTIAL=1 runs them one after the other on a single core.
 #
+# The VLM trains in two phases: phase 1 (tiny_vlm.yaml, ROOT/vlm) on the stage-1 mixture; its export
+# (ROOT/vlm_phase1) starts phase 2 (tiny_vlm_actions.yaml, ROOT/vlm_actions): the same mixture with the
+# chain of thought's action words weighted in the text loss. The base is phase 2's VLM.
+#
 # The world: 160 scenes x 40 frames (6,400 frames; 128 train / 32 val scenes) at the tiny preset's
 # 112 px, seed 2026. Choices and their measurements: configs/pretrain/README.md (quoted in the card).
 set -euo pipefail
@@ -43,12 +47,20 @@ train_vlm() {
     "$OCCVLA" train --config configs/pretrain/tiny_vlm.yaml --data "$ROOT/prepared" --out "$ROOT/vlm" \
         --resume --no-progress >> "$ROOT/vlm.log" 2>&1
 }
+train_vlm_actions() {
+    if [ ! -f "$ROOT/vlm_phase1/config.json" ]; then
+        "$PY" -m occvla.eval.export_backbone "$ROOT/vlm" --out "$ROOT/vlm_phase1"
+    fi
+    "$OCCVLA" train --config configs/pretrain/tiny_vlm_actions.yaml --data "$ROOT/prepared" --out "$ROOT/vlm_actions" \
+        --set "backbone_dir=$ROOT/vlm_phase1" --resume --no-progress >> "$ROOT/vlm_actions.log" 2>&1
+}
 if [ "${SEQUENTIAL:-0}" = 1 ]; then
     train_vqvae
     train_vlm
+    train_vlm_actions
 else
     train_vqvae & vq_pid=$!
-    train_vlm & vlm_pid=$!
+    { train_vlm && train_vlm_actions; } & vlm_pid=$!
     wait "$vq_pid"
     wait "$vlm_pid"
 fi

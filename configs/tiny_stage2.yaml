@@ -41,3 +41,4 @@ text_task_repeats:
 - - cot
   - 8
 max_text_length: null
+cot_action_loss_weight: 10.0

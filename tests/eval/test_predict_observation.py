@@ -31,7 +31,7 @@ OBSERVATION_FIELDS = {"images_BVCHW", "prompt_ids_BP", "prompt_mask_BP", "ego_hi
                       "velocity_B2", "acceleration_B2"}
 TARGET_FIELDS = {"occ_labels_BXYZ", "occ_mask_BXYZ", "ego_future_BT2", "future_valid_BT", "meta_velocity_B",
                  "meta_direction_B", "meta_action_valid_B", "input_ids_BL", "attention_mask_BL", "token_type_ids_BL",
-                 "labels_BL"}
+                 "labels_BL", "label_weights_BL"}
 
 
 def test_the_observation_holds_no_label_field_and_the_batch_pairs_it_with_the_targets():

@@ -2,17 +2,19 @@
 that states the runs' own steps and validation numbers; a rebuild replaces only a folder it wrote."""
 
 import json
+import shutil
 from dataclasses import replace
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.experiments.base_card import VQVAE_DIR, build_base, learning_curve
 from occvla.experiments.base_check import CHECK_FILE, SECTION_TITLE, CheckSlice, read_numbers
 from occvla.models.checkpoint import CHECKPOINTS_DIR, TrainerState, load_model_weights, resolve_checkpoint
 from occvla.models.config import AdapterConfig, AdapterKind
-from occvla.models.config_io import config_to_json
+from occvla.models.config_io import config_to_json, read_model_config
 from occvla.models.occvla import OccVLA
 from occvla.models.presets import tiny
 from occvla.models.stage import Stage
@@ -107,3 +109,50 @@ def test_a_folder_it_did_not_write_or_another_worlds_seed_is_refused(root, tmp_p
         build_base(root, tmp_path / "base", command="pretrain", seed=8, check=SMALL_CHECK)
     with pytest.raises(ValueError, match="seed 7 is the training world's"):
         build_base(root, tmp_path / "base", command="pretrain", check=CheckSlice(seed=7, frames_per_scene=2))
+
+
+def _phase2(root, seed: int):
+    """A phase-2 run (other weights than phase 1's) beside phase 1, as tiny_vlm_actions.yaml writes it."""
+    run = root / "vlm_actions"
+    config_json = (resolve_checkpoint(root / "vlm") / "config.json").read_text()
+    torch.manual_seed(seed)
+    model = OccVLA(read_model_config(resolve_checkpoint(root / "vlm") / "config.json"))
+    _save(run, model, config_json, TrainConfig(stage=Stage.DRIVING_FINETUNE, max_steps=3, global_batch_size=4,
+                                               micro_batch_size=2, cot_action_loss_weight=10.0,
+                                               backbone_dir="ROOT/vlm_phase1"), step=3)
+    _metrics(run, [{"kind": "train", "step": 3, "loss": 1.5}, {"kind": "val", "step": 3, "loss": 1.75}])
+    load_tokenizer(root / "vlm" / TOKENIZER_DIRNAME).save_pretrained(run / TOKENIZER_DIRNAME)
+    return model
+
+
+def _exported_embeddings(out):
+    weights = load_file(str(out / "model.safetensors"))
+    return next(v for k, v in weights.items() if k.endswith("embed_tokens.weight"))
+
+
+def test_phase_two_is_exported_and_the_card_states_both_phases(root, tmp_path):
+    model = _phase2(root, seed=5)
+    out = build_base(root, tmp_path / "base", command="pretrain", check=SMALL_CHECK)
+    assert torch.equal(_exported_embeddings(out), model.backbone.get_input_embeddings().weight.detach())
+    card = (out / "README.md").read_text()
+    assert "- **VLM phase 1**: step 4 of 6" in card
+    assert "- **VLM phase 2**: step 3 of 3 (finished)" in card and "weighted 10 in the text loss" in card
+    assert "backbone_dir=ROOT/vlm_phase1" in card and "tiny_vlm_actions.yaml" in card
+    assert [json.loads(x)["step"] for x in (out / "vlm_actions_metrics.jsonl").read_text().splitlines()] == [3, 3]
+    assert (out / "vlm_metrics.jsonl").read_text().count("\n") == 3  # phase 1's curve
+
+
+def test_without_phase_ones_run_the_card_quotes_the_base_folder_phase_two_started_from(root, tmp_path):
+    _phase2(root, seed=5)
+    phase1 = root / "vlm_phase1"
+    phase1.mkdir()
+    (phase1 / "README.md").write_text("# old base\n\n- **VLM**: step 750 of 750 (finished), 3000 samples\n")
+    (phase1 / "vlm_metrics.jsonl").write_text(json.dumps({"kind": "val", "step": 750, "loss": 0.6}) + "\n")
+    shutil.rmtree(root / "vlm")
+    out = build_base(root, tmp_path / "base", command="pretrain", check=SMALL_CHECK)
+    card = (out / "README.md").read_text()
+    assert "an earlier base folder, whose card says: step 750 of 750 (finished), 3000 samples" in card
+    assert json.loads((out / "vlm_metrics.jsonl").read_text())["step"] == 750
+    (phase1 / "README.md").write_text("# no VLM line\n")
+    with pytest.raises(FileNotFoundError, match="has no '- \\*\\*VLM\\*\\*:' line"):
+        build_base(root, tmp_path / "base2", command="pretrain", check=SMALL_CHECK)

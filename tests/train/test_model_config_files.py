@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -30,6 +31,23 @@ def test_every_preset_round_trips_through_json_exactly(name):
     back = config_from_dict(json.loads(config_to_json(config)), "x")
     assert back == config
     assert back.vqvae == config.vqvae and config_from_dict(config_to_dict(config.vqvae), "v") == config.vqvae
+
+
+SHIPPED_MODEL_FILES = sorted((Path(__file__).resolve().parents[2] / "configs").rglob("*_model.json"))
+
+
+@pytest.mark.parametrize("path", SHIPPED_MODEL_FILES, ids=[p.name for p in SHIPPED_MODEL_FILES])
+def test_every_shipped_model_config_file_reads_under_the_current_fields(path):
+    # configs/pretrain/tiny_vlm_model.json once fell behind a planning-head change and refused to load.
+    config = read_model_config(path)
+    assert config_from_dict(config_to_dict(config), str(path)) == config
+
+
+def test_the_pretraining_model_file_is_the_tiny_preset_as_a_plain_paligemma2():
+    config = read_model_config(Path(__file__).resolve().parents[2] / "configs" / "pretrain" / "tiny_vlm_model.json")
+    plain = replace(preset("tiny"), adapters=config.adapters)
+    assert config.adapters.kind.value == "none"
+    assert replace(config, backbone=plain.backbone) == plain  # the vocabulary is the base's own
 
 
 def _written(tmp_path, data) -> object:

@@ -91,6 +91,8 @@ class Targets:
       attention_mask_BL  int64 (B, L): 1 for real tokens.
       token_type_ids_BL  int64 (B, L): 0 for image + prompt (the bidirectional prefix), 1 for target.
       labels_BL          int64 (B, L): target token ids, -100 on image, prompt and padding.
+      label_weights_BL   float32 (B, L) or None: each label's weight in the text loss (a weighted
+                         mean; `DatasetConfig.cot_action_loss_weight`). None: the plain mean.
     """
 
     occ_labels_BXYZ: torch.Tensor
@@ -104,6 +106,7 @@ class Targets:
     attention_mask_BL: torch.Tensor
     token_type_ids_BL: torch.Tensor
     labels_BL: torch.Tensor
+    label_weights_BL: torch.Tensor | None = None
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Targets:
         return _map_tensors(self, lambda t: t.to(device, non_blocking=non_blocking))

@@ -247,6 +247,22 @@ def parse_cot(text: str) -> CoT:
     )
 
 
+def action_spans(text: str) -> tuple[tuple[int, int], ...]:
+    """(start, end) character spans of the words of a CoT that are actions: the History line (the
+    prompt's past action, copied), the reasoning's conclusion ("so the ego vehicle will ...": where the
+    action is decided) and the Meta action line (which repeats it). What `cot_action_loss_weight`
+    weighs: ~20 of a CoT's ~80 target tokens, which under the plain token mean a small model learns as
+    their class prior instead of reading the prompt and its own reasoning (configs/pretrain/README.md)."""
+    spans, start = [], 0
+    for line in text.split("\n"):
+        if line.startswith((HISTORY_PREFIX, META_ACTION_PREFIX)):
+            spans.append((start, start + len(line)))
+        elif line.startswith(REASONING_PREFIX) and ACTION_LINK in line:
+            spans.append((start + line.rindex(ACTION_LINK), start + len(line)))
+        start += len(line) + 1
+    return tuple(spans)
+
+
 def history_line(text: str) -> str | None:
     """The History line of a chain of thought (stripped), None where it has none: what a generated CoT
     is compared on for copying the prompt's past action."""

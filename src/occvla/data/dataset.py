@@ -28,15 +28,28 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from occvla.config_validation import check_bool_fields, non_negative_int, positive_int, require_enum
+from occvla.config_validation import (
+    check_bool_fields,
+    non_negative_int,
+    positive_int,
+    positive_number,
+    require_enum,
+)
 from occvla.constants import NUM_VIEWS, OCC_GRID_SHAPE
 from occvla.core.meta_action import FALLBACK_META_ACTION
 from occvla.data.batch import DrivingBatch, Observation, Targets
+from occvla.data.cot import action_spans
 from occvla.data.dataset_options import OccMaskMode, TextTask
 from occvla.data.errors import DataFormatError
 from occvla.data.occ3d import load_occ3d_label
 from occvla.data.occ_pool import block_factors, pool_mask, pool_semantics
-from occvla.data.processor import DrivingProcessor, normalize_views, pad_prompts, pad_training_texts
+from occvla.data.processor import (
+    DrivingProcessor,
+    normalize_views,
+    pad_label_weights,
+    pad_prompts,
+    pad_training_texts,
+)
 from occvla.data.records import FrameRecord, SplitIndex, read_index, read_record
 from occvla.data.tokenizer import TokenizedText
 
@@ -61,6 +74,11 @@ class DatasetConfig:
     # A "cot" item for frames without a meta-action label too (their target is empty): evaluation runs
     # every frame's prompt (occupancy is scored on every key frame); training must not (no target).
     cot_on_every_frame: bool = False
+    # Weight of a CoT target's action words in the text loss (`cot.action_spans`: the History line, the
+    # reasoning's conclusion, the Meta action line; the loss is then the weighted mean). 1.0: the plain
+    # mean over target tokens. Training sets it; the validation and evaluation sets keep 1.0, so their
+    # losses compare across recipes.
+    cot_action_loss_weight: float = 1.0
 
     def __post_init__(self):
         owner = "DatasetConfig"
@@ -69,6 +87,7 @@ class DatasetConfig:
             positive_int(owner, name, getattr(self, name))
         for name in ("image_tokens_per_view", "frame_cache_mib"):
             non_negative_int(owner, name, getattr(self, name))
+        positive_number(owner, "cot_action_loss_weight", self.cot_action_loss_weight)
         if not (isinstance(self.occ_grid_xyz, tuple) and len(self.occ_grid_xyz) == 3):
             raise ValueError(f"{owner}.occ_grid_xyz must be a tuple (x, y, z), got {self.occ_grid_xyz!r}")
         block_factors(OCC_GRID_SHAPE, self.occ_grid_xyz)  # ValueError naming the axis that does not divide
@@ -114,6 +133,7 @@ class DrivingSample:
     token_type_ids: list[int]
     labels: list[int]
     prompt_ids: list[int]
+    label_weights: list[float] | None  # None: every label weighs 1.0
     sample_token: str
     prompt_text: str
     target_text: str
@@ -268,7 +288,9 @@ class DrivingDataset(Dataset):
         images_VCHW = normalize_views(arrays.images_VHWC)
         prompt, target = self._text(record, item)
         label = record.meta_action if record.meta_action is not None else FALLBACK_META_ACTION
-        text = self.processor.encode_training(prompt, target, where=f"{where} task {item.task.value}")
+        spans = action_spans(target) if item.task is TextTask.COT else ()
+        text = self.processor.encode_training(prompt, target, where=f"{where} task {item.task.value}",
+                                              weighted_spans=spans, span_weight=self.config.cot_action_loss_weight)
         return DrivingSample(
             images_VCHW=images_VCHW,
             occ_labels_XYZ=torch.from_numpy(arrays.semantics_XYZ.astype(np.int64)),
@@ -287,6 +309,7 @@ class DrivingDataset(Dataset):
             token_type_ids=text.token_type_ids,
             labels=text.labels,
             prompt_ids=text.prompt_ids,
+            label_weights=text.label_weights,
             sample_token=record.sample_token,
             prompt_text=prompt,
             target_text=target,
@@ -298,7 +321,7 @@ def collate_driving(samples: list[DrivingSample], pad_token_id: int) -> DrivingB
     """Stack samples; text right-padded for training (Targets), prompts left-padded for generation
     (Observation)."""
     prompt_ids, prompt_mask = pad_prompts([s.prompt_ids for s in samples], pad_token_id)
-    texts = [TokenizedText(s.input_ids, s.token_type_ids, s.labels, s.prompt_ids) for s in samples]
+    texts = [TokenizedText(s.input_ids, s.token_type_ids, s.labels, s.prompt_ids, s.label_weights) for s in samples]
     input_ids, attention, token_types, labels = pad_training_texts(texts, pad_token_id)
     observation = Observation(
         images_BVCHW=torch.stack([s.images_VCHW for s in samples]),
@@ -321,6 +344,7 @@ def collate_driving(samples: list[DrivingSample], pad_token_id: int) -> DrivingB
         attention_mask_BL=attention,
         token_type_ids_BL=token_types,
         labels_BL=labels,
+        label_weights_BL=pad_label_weights(texts),
     )
     return DrivingBatch(
         observation=observation,

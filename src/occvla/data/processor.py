@@ -73,6 +73,18 @@ def pad_training_texts(
     return input_ids, attention, token_types, labels
 
 
+def pad_label_weights(texts: Sequence[TokenizedText]) -> torch.Tensor | None:
+    """The training layout's label weights right-padded -> float32 (B, L), 1.0 wherever a text has none;
+    None when no text is weighted (the text loss is then the plain mean)."""
+    if all(t.label_weights is None for t in texts):
+        return None
+    weights = torch.ones(len(texts), max(len(t.input_ids) for t in texts), dtype=torch.float32)
+    for row, t in enumerate(texts):
+        if t.label_weights is not None:
+            weights[row, : len(t.label_weights)] = torch.tensor(t.label_weights)
+    return weights
+
+
 class DrivingProcessor:
     """Images and text of one model's geometry (image size, image tokens, text length) -> tensors."""
 
@@ -88,9 +100,11 @@ class DrivingProcessor:
         sizes = expected_wh if expected_wh is not None else [None] * len(paths)
         return np.stack([load_image(Path(p), self.image_size, where, wh) for p, wh in zip(paths, sizes, strict=True)])
 
-    def encode_training(self, prompt: str, target: str, where: str = "text") -> TokenizedText:
-        """Both layouts of a (prompt, target) pair; refuses a text longer than max_text_length."""
-        return self.layout.encode(prompt, target, where=where)
+    def encode_training(self, prompt: str, target: str, where: str = "text",
+                        weighted_spans: tuple[tuple[int, int], ...] = (), span_weight: float = 1.0) -> TokenizedText:
+        """Both layouts of a (prompt, target) pair; refuses a text longer than max_text_length. The
+        target's `weighted_spans` (character spans) weigh `span_weight` in the text loss."""
+        return self.layout.encode(prompt, target, where=where, weighted_spans=weighted_spans, span_weight=span_weight)
 
     def encode_prompt(self, prompt: str, where: str = "text") -> list[int]:
         """The generation layout of a prompt alone: [<image> x N][<bos> prompt \\n]. It is the training

@@ -88,6 +88,8 @@ class TokenizedText:
     token_type_ids: list[int]
     labels: list[int]
     prompt_ids: list[int]  # the generation prefix: image tokens, bos, prompt, separator
+    # Per-position weight of the label in the text loss (1.0 where unweighted); None: every label 1.0.
+    label_weights: list[float] | None = None
 
 
 class TextLayout:
@@ -113,10 +115,34 @@ class TextLayout:
             return self._backend.encode(text, add_special_tokens=False).ids
         return self.tokenizer(text, add_special_tokens=False)["input_ids"]
 
-    def encode(self, prompt: str, target: str, where: str = "text") -> TokenizedText:
+    def _ids_and_offsets(self, text: str) -> tuple[list[int], list[tuple[int, int]]]:
+        """Token ids of `text` and each token's (start, end) character span in it."""
+        if self._backend is not None:
+            encoding = self._backend.encode(text, add_special_tokens=False)
+            return encoding.ids, encoding.offsets
+        if not getattr(self.tokenizer, "is_fast", False):
+            raise ValueError(f"{type(self.tokenizer).__name__} is a slow tokenizer: weighting target spans "
+                             "needs the character offsets only a fast tokenizer gives")
+        encoding = self.tokenizer(text, add_special_tokens=False, return_offsets_mapping=True)
+        return encoding["input_ids"], encoding["offset_mapping"]
+
+    def encode(self, prompt: str, target: str, where: str = "text",
+               weighted_spans: tuple[tuple[int, int], ...] = (), span_weight: float = 1.0) -> TokenizedText:
+        """`weighted_spans`: (start, end) character spans of `target` whose tokens (every token that
+        overlaps one) get `span_weight` in the text loss; the other labels keep 1.0. The ids do not depend
+        on the spans: the target is tokenized whole, as without them."""
         prefix = [self.image_token_id] * self.num_image_tokens + [self.tokenizer.bos_token_id]
         prefix += self._ids(prompt + PROMPT_SEPARATOR)
-        suffix = self._ids(target) + [self.tokenizer.eos_token_id]
+        weights = None
+        if weighted_spans and span_weight != 1.0:
+            target_ids, offsets = self._ids_and_offsets(target)
+            weights = [1.0] * len(prefix)
+            weights += [span_weight if any(s < end and e > start for start, end in weighted_spans) else 1.0
+                        for s, e in offsets]
+            weights.append(1.0)  # eos
+        else:
+            target_ids = self._ids(target)
+        suffix = target_ids + [self.tokenizer.eos_token_id]
         total = len(prefix) + len(suffix)
         if total > self.max_length:
             # Truncating would cut the meta-action line off the end of a CoT: refuse instead.
@@ -129,4 +155,5 @@ class TextLayout:
             token_type_ids=[PREFIX_TOKEN_TYPE] * len(prefix) + [TARGET_TOKEN_TYPE] * len(suffix),
             labels=[IGNORE_INDEX] * len(prefix) + suffix,
             prompt_ids=prefix,
+            label_weights=weights,
         )

@@ -10,8 +10,11 @@
     OUT/check_slice.json                 the check on a held-out slice (occvla.experiments.base_check)
     OUT/README.md                        the model card: command, world, steps, time, check, curves, validation
 
-Everything is read from ROOT (world/synth_meta.json, prepared/*/summary.json, vlm/, vqvae/); nothing is
-re-derived from a preset. The folder is built under a temporary name and renamed into place, so an
+Everything is read from ROOT (world/synth_meta.json, prepared/*/summary.json, vlm/, vqvae/, and
+vlm_actions/: the VLM's phase 2, which starts from vlm_phase1/, phase 1 exported); nothing is re-derived
+from a preset. The exported VLM is phase 2's where ROOT has it, else phase 1's. Phase 1's run may be
+absent where phase 2 started from an earlier base folder copied to vlm_phase1/: the card then quotes
+that folder's own card line and carries its learning curve. The folder is built under a temporary name and renamed into place, so an
 interrupted build leaves the previous one whole. Weights are stored as trained (float32) unless
 `--dtype bfloat16` is given.
 """
@@ -54,7 +57,10 @@ from occvla.train import checkpoint as ckpt
 
 COMMAND = "base-card"  # the name in the folder's marker (occvla/output_dir.py)
 METRICS_FILE = "metrics.jsonl"
-VLM_METRICS_FILE = "vlm_metrics.jsonl"
+VLM_METRICS_FILE = "vlm_metrics.jsonl"  # phase 1's learning curve
+VLM_ACTIONS_METRICS_FILE = "vlm_actions_metrics.jsonl"  # phase 2's
+PHASE1_RUN, PHASE2_RUN = "vlm", "vlm_actions"  # under ROOT
+PHASE1_EXPORT = "vlm_phase1"  # phase 1 as a PaliGemma2 directory: phase 2's backbone_dir
 MIB = 1 << 20
 
 
@@ -130,6 +136,30 @@ def _demote_headings(markdown: str) -> str:
     return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip() + "\n"
 
 
+def _has_checkpoints(run: Path) -> bool:
+    return (run / CHECKPOINTS_DIR).is_dir() and any((run / CHECKPOINTS_DIR).iterdir())
+
+
+def phase1_records(root: Path) -> list[dict]:
+    """Phase 1's metrics: its run's, or those the base folder it was exported to carried."""
+    if _has_checkpoints(root / PHASE1_RUN):
+        return read_metrics(root / PHASE1_RUN)
+    carried = root / PHASE1_EXPORT / VLM_METRICS_FILE
+    if not carried.is_file():
+        raise FileNotFoundError(f"{root}: neither {PHASE1_RUN}/ (phase 1's run) nor {PHASE1_EXPORT}/{VLM_METRICS_FILE}")
+    return [json.loads(line) for line in carried.read_text().splitlines() if line.strip()]
+
+
+def _carried_phase1_line(root: Path) -> str:
+    """The VLM line of the card of the base folder phase 2 started from (ROOT/vlm_phase1/README.md)."""
+    card = root / PHASE1_EXPORT / CARD_FILE
+    lines = card.read_text().splitlines() if card.is_file() else []
+    line = next((ln for ln in lines if ln.startswith("- **VLM**: ")), None)
+    if line is None:
+        raise FileNotFoundError(f"{card}: phase 1's run is not in {root} and this card has no '- **VLM**:' line")
+    return line[len("- **VLM**: "):]
+
+
 def _folder_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
@@ -141,12 +171,13 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
     does `check` (base_check.card_section's), before the learning curves."""
     meta = json.loads((root / "world" / "synth_meta.json").read_text())
     summaries = {s: json.loads((root / "prepared" / s / "summary.json").read_text()) for s in ("train", "val")}
-    vlm_state, vq_state = load_trainer_state(vlm_ckpt), load_trainer_state(vq_ckpt)
-    vlm_records, vq_records = read_metrics(root / "vlm"), read_metrics(root / "vqvae")
+    vq_state = load_trainer_state(vq_ckpt)
+    vlm_records, vq_records = phase1_records(root), read_metrics(root / "vqvae")
     vlm_metrics = ("loss", "meta_overall_acc_pct", "meta_velocity_acc_pct", "meta_direction_acc_pct",
                    "meta_unparsed_pct")
     vq_metrics = ("loss", "occ_miou_pct", "occ_geometric_iou_pct", "occ_iou_car_pct")
     vlm_curve, vq_curve = learning_curve(vlm_records, vlm_metrics), learning_curve(vq_records, vq_metrics)
+    phase2 = root / PHASE2_RUN if _has_checkpoints(root / PHASE2_RUN) else None
     counts = meta["counts"]
     args = meta["args"]
 
@@ -160,13 +191,34 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
                 f"{state.samples_seen} samples, global batch {config['global_batch_size']}, lr {config['optim']['lr']}, "
                 f"{seconds / 60:.1f} min of wall time; latest validation (step {vals[-1]['step'] if vals else '-'}): {last}\n")
 
+    if _has_checkpoints(root / PHASE1_RUN):
+        phase1_line = run_line("VLM" if phase2 is None else "VLM phase 1", root / PHASE1_RUN,
+                               load_trainer_state(resolve_checkpoint(root / PHASE1_RUN)), vlm_records, vlm_metrics)
+    else:
+        phase1_line = (f"- **VLM phase 1**: its run is not in `{root.as_posix()}`; phase 2 started from "
+                       f"`{PHASE1_EXPORT}/`, an earlier base folder, whose card says: {_carried_phase1_line(root)}\n")
+    phase2_line = phase2_curve = ""
+    if phase2 is not None:
+        phase2_state = load_trainer_state(vlm_ckpt)
+        phase2_records = read_metrics(phase2)
+        weight = phase2_state.config.get("cot_action_loss_weight", 1.0)
+        phase2_line = run_line("VLM phase 2", phase2, phase2_state, phase2_records, vlm_metrics).rstrip("\n") + (
+            f"; from phase 1 (`backbone_dir={phase2_state.config.get('backbone_dir')}`), the CoT's action words "
+            f"weighted {_fmt(float(weight))} in the text loss (`configs/pretrain/tiny_vlm_actions.yaml`)\n")
+        phase2_curve = (f"VLM phase 2 (`{VLM_ACTIONS_METRICS_FILE}`; validation unweighted):\n\n"
+                        f"{_table(learning_curve(phase2_records, vlm_metrics))}\n")
+    phase2_intro = phase2_config = ""
+    if phase2 is not None:
+        phase2_intro = (" in two phases (the second with the chain of thought's action words weighted in the text "
+                        "loss, so that it reads the prompt's past action)")
+        phase2_config = " then `configs/pretrain/tiny_vlm_actions.yaml`"
     size = _folder_bytes(folder)
     return f"""# tiny-synthetic: the synthetic world's "PaliGemma2" and "OccWorld"
 
 The `tiny` preset's VLM pretrained as a plain PaliGemma2 (no adapters; SigLIP, projector and Gemma2
 decoder all trained) on the stage-1 text mixture (descriptions, NuScenes-QA questions, chains of
-thought, CoT listed 8 times per frame) of a large synthetic world, and the `tiny` preset's scene VQ-VAE
-trained on the same world's occupancy. It plays, for the synthetic world, the part that
+thought, CoT listed 8 times per frame) of a large synthetic world{phase2_intro}, and the `tiny` preset's
+scene VQ-VAE trained on the same world's occupancy. It plays, for the synthetic world, the part that
 `google/paligemma2-3b-pt-224` and OccWorld's VQ-VAE play for real nuScenes, and loads through the
 same paths:
 
@@ -186,18 +238,19 @@ The vocabulary is the base's (its config.json), so data must be prepared with it
   ({counts['frames']} frames; {counts['train_scenes']} train / {counts['val_scenes']} val scenes), {args['image_size']} px
   views, {counts['questions']} questions; prepared: {summaries['train']['num_frames']} train /
   {summaries['val']['num_frames']} val frames.
-- Configs: `configs/pretrain/tiny_vlm.yaml` (model `configs/pretrain/tiny_vlm_model.json`),
+- Configs: `configs/pretrain/tiny_vlm.yaml`{phase2_config} (model `configs/pretrain/tiny_vlm_model.json`),
   `configs/pretrain/tiny_vqvae.yaml`; one thread each (OMP_NUM_THREADS=1), on a shared 2-core CPU.
-{run_line('VLM', root / 'vlm', vlm_state, vlm_records, vlm_metrics)}{run_line('VQ-VAE', root / 'vqvae', vq_state, vq_records, vq_metrics)}
+{phase1_line}{phase2_line}{run_line('VQ-VAE', root / 'vqvae', vq_state, vq_records, vq_metrics)}
 - Stored: weights {dtype}; {size / MIB:.1f} MiB in all.
 
 {check + chr(10) if check else ""}## Learning curves (validation on the first val batches; the full logs are `{VLM_METRICS_FILE}` and `{VQVAE_DIR}/{METRICS_FILE}`)
 
-VLM (val loss = text cross-entropy over the first val items, mostly QA and descriptions; the meta-action
-columns score the generated chains of thought among them, one or two rows: a wiring check, not a measure):
+VLM{" phase 1" if phase2 is not None else ""} (val loss = text cross-entropy over val items, mostly QA and descriptions; the
+meta-action columns score the generated chains of thought among them, one or two rows: a wiring check,
+not a measure):
 
 {_table(vlm_curve)}
-VQ-VAE (val mIoU / IoU in % of the reconstruction inside the camera mask):
+{phase2_curve}VQ-VAE (val mIoU / IoU in % of the reconstruction inside the camera mask):
 
 {_table(vq_curve)}
 {"## Choices and the measurements behind them" + chr(10) + chr(10) + notes if notes else ""}"""
@@ -215,7 +268,8 @@ def build_base(root: Path, out: Path, command: str, dtype: str = "float32", seed
     if check.seed == world_seed:
         raise ValueError(f"the check slice's seed {check.seed} is the training world's: it would not be held out")
     notes_text = _demote_headings(Path(notes).read_text()) if notes is not None else ""
-    vlm_ckpt = resolve_checkpoint(root / "vlm")
+    phase2 = root / PHASE2_RUN
+    vlm_ckpt = resolve_checkpoint(phase2 if _has_checkpoints(phase2) else root / PHASE1_RUN)
     vq_ckpt = resolve_checkpoint(root / "vqvae")
     if out.exists():
         check_replaceable(out, COMMAND, {"--root": root})
@@ -226,7 +280,9 @@ def build_base(root: Path, out: Path, command: str, dtype: str = "float32", seed
         vq_run = tmp / VQVAE_DIR
         copy_vqvae(vq_ckpt, vq_run)
         shutil.copyfile(root / "vqvae" / METRICS_FILE, vq_run / METRICS_FILE)
-        shutil.copyfile(root / "vlm" / METRICS_FILE, tmp / VLM_METRICS_FILE)
+        (tmp / VLM_METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in phase1_records(root)))
+        if _has_checkpoints(phase2):
+            shutil.copyfile(phase2 / METRICS_FILE, tmp / VLM_ACTIONS_METRICS_FILE)
         write_marker(tmp, COMMAND)
         numbers = measure(tmp, check)
         write_numbers(tmp / CHECK_FILE, numbers)

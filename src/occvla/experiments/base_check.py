@@ -124,9 +124,11 @@ def vqvae_reconstruction(vqvae_run: Path, prepared: Path) -> tuple[int, dict[str
 
 
 def stage1_config(backbone_dir: Path | None) -> TrainConfig:
-    """Stage 1 of the `tiny` recipe from `backbone_dir` (None: random-initialised), each item listed once."""
+    """Stage 1 of the `tiny` recipe from `backbone_dir` (None: random-initialised), each item listed once
+    and weighed once."""
+    # Unweighted (cot_action_loss_weight 1): the text loss is the plain token mean, as validation's.
     return replace(named_config(STAGE1_PRESET.value, Stage.DRIVING_FINETUNE), text_task_repeats=(),
-                   backbone_dir=None if backbone_dir is None else str(backbone_dir))
+                   cot_action_loss_weight=1.0, backbone_dir=None if backbone_dir is None else str(backbone_dir))
 
 
 def stage1_task(prepared: Path, backbone_dir: Path | None) -> StageTask:

@@ -133,6 +133,7 @@ class OccVLA(nn.Module):
         pixel_values: torch.Tensor,
         labels_BL: torch.Tensor | None = None,
         with_occupancy: bool = False,
+        label_weights_BL: torch.Tensor | None = None,
     ) -> JointOutput:
         n_img = self.config.backbone.num_image_tokens
         length = input_ids_BL.shape[1]
@@ -153,13 +154,21 @@ class OccVLA(nn.Module):
         finally:
             handle.remove()
         text_loss = None
-        if labels_BL is not None:
+        if labels_BL is not None and label_weights_BL is None:
             targets = labels_BL[:, n_img + 1 :].flatten()  # the logit at position t predicts token t + 1
             summed = F.cross_entropy(
                 out.logits[:, :-1].float().flatten(0, 1), targets, ignore_index=IGNORE_INDEX, reduction="sum"
             )
             # Mean over labelled tokens; a batch without any gives 0, not NaN, and no host sync.
             text_loss = summed / (targets != IGNORE_INDEX).sum().clamp(min=1)
+        elif labels_BL is not None:
+            targets = labels_BL[:, n_img + 1 :].flatten()
+            token_loss = F.cross_entropy(
+                out.logits[:, :-1].float().flatten(0, 1), targets, ignore_index=IGNORE_INDEX, reduction="none"
+            )
+            # The weighted mean over labelled tokens (ignored ones give 0 loss and weigh 0).
+            weights = label_weights_BL[:, n_img + 1 :].flatten().to(token_loss.dtype) * (targets != IGNORE_INDEX)
+            text_loss = (token_loss * weights).sum() / weights.sum().clamp(min=1e-6)
         result = JointOutput(out.logits, text_loss, capture.value, out.cache)
         if with_occupancy:
             result.query_hidden_BQD = self.occupancy_from_cache(out.cache, input_ids_BL, attention_mask_BL)
@@ -175,6 +184,7 @@ class OccVLA(nn.Module):
             self._pixel_values(observation),
             labels_BL=targets.labels_BL,
             with_occupancy=with_occupancy,
+            label_weights_BL=targets.label_weights_BL,
         )
 
     def prefill(self, observation: Observation, with_occupancy: bool = False) -> JointOutput:

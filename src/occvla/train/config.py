@@ -37,6 +37,7 @@ from occvla.config_validation import (
     optional_path,
     parse_config,
     positive_int,
+    positive_number,
     require_enum,
 )
 from occvla.data.dataset_options import OccMaskMode, TextTask
@@ -199,6 +200,9 @@ class TrainConfig:
     # frame's one chain of thought as often as its 8 questions together. Validation lists each item once.
     text_task_repeats: Annotated[tuple[tuple[TextTask, int], ...], NamedPairs] = ()
     max_text_length: int | None = None  # tokens incl. image tokens; None = the backbone's positions
+    # Weight of the CoT's action words (cot.action_spans) in the training text loss (validation keeps
+    # 1.0); DatasetConfig.cot_action_loss_weight. Why: configs/pretrain/README.md.
+    cot_action_loss_weight: Number = 1.0
     # Model overrides (None = the preset's value); see ModelOverrides. Part of the model, so a run
     # initialised from another must agree on use_ego_history unless it trains a fresh planning head.
     occ_loss_weight: Number | None = None
@@ -234,6 +238,7 @@ class TrainConfig:
         _set(self, "text_task_repeats", tuple(repeats))
         if self.max_text_length is not None:
             positive_int(owner, "max_text_length", self.max_text_length)
+        positive_number(owner, "cot_action_loss_weight", self.cot_action_loss_weight)
         require_enum(owner, "meta_action_source", self.meta_action_source, MetaActionSource)
         ModelOverrides(self.occ_loss_weight, self.use_ego_history)  # validates both
         if self.model_config is not None and self.init_from is not None:

@@ -194,7 +194,8 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
     )
     try:
         train_config = replace(dataset_config,
-                               task_repeats=tuple((TextTask(t), n) for t, n in config.text_task_repeats))
+                               task_repeats=tuple((TextTask(t), n) for t, n in config.text_task_repeats),
+                               cot_action_loss_weight=float(config.cot_action_loss_weight))
     except ValueError as exc:
         raise ValueError(f"TrainConfig.text_task_repeats: {exc} (the run's tasks are "
                          f"{[t.value for t in dataset_config.tasks]})") from None
