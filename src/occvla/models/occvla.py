@@ -17,7 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from torch import nn
+from torch.distributed.fsdp import FSDPModule
 from torch.nn import functional as F
 from transformers import PaliGemmaForConditionalGeneration
 from transformers.cache_utils import Cache
@@ -324,7 +326,8 @@ class OccVLA(nn.Module):
         handle = self.language_model.norm.register_forward_hook(capture)
         try:
             out = self.backbone.generate(
-                **self.generate_inputs(observation, max_new_tokens), return_dict_in_generate=True
+                **self.generate_inputs(observation, max_new_tokens), return_dict_in_generate=True,
+                synced_gpus=self._sharded_across_processes(),
             )
         finally:
             handle.remove()
@@ -336,6 +339,15 @@ class OccVLA(nn.Module):
             texts.append(self.tokenizer.decode(row, skip_special_tokens=True))
         pooled_BD = self.pooled_visual(capture.value, observation.prompt_ids_BP)
         return _Generated(texts=texts, pooled_BD=pooled_BD, cache=out.cache)
+
+    def _sharded_across_processes(self) -> bool:
+        """Under FSDP2 every forward gathers each layer's parameters with every process, so a process
+        whose rows reached <eos> must keep stepping until all have (Hugging Face's `synced_gpus`).
+        Transformers turns it on by itself only for modules it sharded itself; ours are sharded by
+        `occvla.train.distributed`, so it is asked for here."""
+        if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+            return False
+        return any(isinstance(m, FSDPModule) for m in self.modules())
 
     def generate_inputs(self, observation: Observation, max_new_tokens: int) -> dict:
         """The exact `generate` arguments predict() uses (the benchmark's stock baseline uses them too)."""

@@ -73,13 +73,19 @@ class PlanCache:
         rank = dist.get_rank() if dist.is_initialized() else 0
         world = dist.get_world_size() if dist.is_initialized() else 1
         mine = list(range(rank, len(dataset), world))
+        # Every process runs the same number of predict() calls (FSDP2 gathers each layer with every
+        # process, and generation keeps the processes in step: OccVLA._sharded_across_processes): a
+        # shorter share repeats its last frame, whose extra rows are dropped again below.
+        per_rank = -(-len(dataset) // world)
+        padded = mine + [mine[-1] if mine else 0] * (per_rank - len(mine)) if len(dataset) else []
         rows = []
-        for start in range(0, len(mine), batch_size):
-            chunk = mine[start : start + batch_size]
+        for start in range(0, len(padded), batch_size):
+            chunk = padded[start : start + batch_size]
             batch: DrivingBatch = collate([dataset[i] for i in chunk]).to(device)
             prediction = model.predict(batch.observation)
             for i, action, parsed in zip(chunk, prediction.meta_actions, prediction.meta_action_parsed, strict=True):
                 rows.append([i, int(action.velocity), int(action.direction), int(parsed)])
+        rows = rows[: len(mine)]
         rows_N4 = torch.tensor(rows, dtype=torch.long).reshape(-1, _FIELDS)
         all_rows = _gather_rows(rows_N4, len(dataset))
         entries = {}
