@@ -24,11 +24,9 @@ COT = ("Scene: car 12 m ahead (moving).\nHistory: decelerate, go straight.\n"
 PROMPT = "Past meta action: decelerate, go straight. Describe the scene and predict the ego vehicle's meta action."
 
 
-def test_action_spans_are_the_history_line_the_reasonings_conclusion_and_the_meta_action_line():
+def test_action_spans_are_the_history_and_meta_action_lines():
     spans = action_spans(COT)
-    assert [COT[s:e] for s, e in spans] == ["History: decelerate, go straight.",
-                                            "so the ego vehicle will accelerate and go straight.",
-                                            "Meta action: accelerate, go straight."]
+    assert [COT[s:e] for s, e in spans] == ["History: decelerate, go straight.", "Meta action: accelerate, go straight."]
     assert action_spans("How many cars are there?") == ()
 
 
@@ -43,11 +41,9 @@ def test_layout_weighs_the_tokens_of_the_spans_and_keeps_the_ids():
     n_prompt = len(weighted.prompt_ids)
     heavy = [i for i, w in enumerate(weighted.label_weights) if w == 5.0]
     assert set(weighted.label_weights) == {1.0, 5.0} and min(heavy) >= n_prompt
-    # The weighted tokens spell exactly the spans (a newline is its own token here; the reasoning's
-    # conclusion starts with its space-prefixed first word, which overlaps the span).
+    # The weighted tokens spell exactly the two lines (a newline is its own token here).
     lines = tokenizer.decode([weighted.input_ids[i] for i in heavy])
-    assert lines == ("History: decelerate, go straight. so the ego vehicle will accelerate and go straight."
-                     "Meta action: accelerate, go straight.")
+    assert lines == "History: decelerate, go straight.Meta action: accelerate, go straight."
     assert weighted.label_weights[-1] == 1.0  # eos
     # Weight 1 or no spans: the unweighted encoding.
     assert layout.encode(PROMPT, COT, weighted_spans=action_spans(COT), span_weight=1.0).label_weights is None
@@ -71,9 +67,8 @@ def test_the_dataset_weighs_cot_items_only_and_collates_ones_elsewhere(micro_spl
     assert weights.shape == labels.shape and weights.dtype == torch.float32
     assert torch.all(weights[1] == 1.0)
     heavy_ids = batch.targets.input_ids_BL[0][weights[0] == 4.0]
-    text = batch.target_texts[0]
-    assert tokenizer.decode(heavy_ids) == "".join(
-        (" " if text[s - 1] == " " else "") + text[s:e] for s, e in action_spans(text))
+    history, meta = (line for line in batch.target_texts[0].split("\n") if line.startswith(("History:", "Meta action:")))
+    assert tokenizer.decode(heavy_ids) == history + meta
     assert plain.collate_fn([plain[cot], plain[qa]]).targets.label_weights_BL is None
     with pytest.raises(ValueError, match="cot_action_loss_weight must be a positive number"):
         DatasetConfig.tiny(cot_action_loss_weight=0.0)

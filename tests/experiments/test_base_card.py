@@ -8,6 +8,7 @@ from dataclasses import replace
 import pytest
 import torch
 from safetensors.torch import load_file
+from torch.utils.tensorboard import SummaryWriter  # the card's wall times come from a run's events
 
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.experiments.base_card import VQVAE_DIR, build_base, learning_curve
@@ -38,6 +39,9 @@ def _save(run, model, config_json, train_config, step):
 
 def _metrics(run, records):
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    with SummaryWriter(str(run / "tensorboard")) as writer:
+        for r in records:
+            writer.add_scalar(f"{r['kind']}/loss", r["loss"], r["step"])
 
 
 @pytest.fixture
@@ -136,7 +140,7 @@ def test_phase_two_is_exported_and_the_card_states_both_phases(root, tmp_path):
     assert torch.equal(_exported_embeddings(out), model.backbone.get_input_embeddings().weight.detach())
     card = (out / "README.md").read_text()
     assert "- **VLM phase 1**: step 4 of 6" in card
-    assert "- **VLM phase 2**: step 3 of 3 (finished)" in card and "weighted 10 in the text loss" in card
+    assert "- **VLM phase 2**: step 3 of 3 (finished)" in card and "lines weighted 10 in the text loss" in card
     assert "backbone_dir=ROOT/vlm_phase1" in card and "tiny_vlm_actions.yaml" in card
     assert [json.loads(x)["step"] for x in (out / "vlm_actions_metrics.jsonl").read_text().splitlines()] == [3, 3]
     assert (out / "vlm_metrics.jsonl").read_text().count("\n") == 3  # phase 1's curve
@@ -146,12 +150,15 @@ def test_without_phase_ones_run_the_card_quotes_the_base_folder_phase_two_starte
     _phase2(root, seed=5)
     phase1 = root / "vlm_phase1"
     phase1.mkdir()
-    (phase1 / "README.md").write_text("# old base\n\n- **VLM**: step 750 of 750 (finished), 3000 samples\n")
+    (phase1 / "README.md").write_text("# old base\n\n- **VLM**: step 750 of 750 (finished), 3000 samples\n"
+                                      "- **VQ-VAE**: step 1500 of 1500 (finished), 61.5 min\n")
     (phase1 / "vlm_metrics.jsonl").write_text(json.dumps({"kind": "val", "step": 750, "loss": 0.6}) + "\n")
     shutil.rmtree(root / "vlm")
+    shutil.rmtree(root / "vqvae" / "tensorboard")  # an earlier base's vqvae/ folder: weights, no run logs
     out = build_base(root, tmp_path / "base", command="pretrain", check=SMALL_CHECK)
     card = (out / "README.md").read_text()
     assert "an earlier base folder, whose card says: step 750 of 750 (finished), 3000 samples" in card
+    assert "holds an earlier base's VQ-VAE, not its run; that base's card says: step 1500 of 1500 (finished), 61.5 min" in card
     assert json.loads((out / "vlm_metrics.jsonl").read_text())["step"] == 750
     (phase1 / "README.md").write_text("# no VLM line\n")
     with pytest.raises(FileNotFoundError, match="has no '- \\*\\*VLM\\*\\*:' line"):

@@ -248,17 +248,17 @@ def parse_cot(text: str) -> CoT:
 
 
 def action_spans(text: str) -> tuple[tuple[int, int], ...]:
-    """(start, end) character spans of the words of a CoT that are actions: the History line (the
-    prompt's past action, copied), the reasoning's conclusion ("so the ego vehicle will ...": where the
-    action is decided) and the Meta action line (which repeats it). What `cot_action_loss_weight`
-    weighs: ~20 of a CoT's ~80 target tokens, which under the plain token mean a small model learns as
-    their class prior instead of reading the prompt and its own reasoning (configs/pretrain/README.md)."""
+    """(start, end) character spans of a CoT's History and Meta action lines: the words that follow
+    from what the model is given, by copying (the History line is the prompt's past action; the Meta
+    action line repeats the reasoning's conclusion). What `cot_action_loss_weight` weighs: ~12 of a CoT's
+    ~80 target tokens, which under the plain token mean a small model learns as their class prior
+    instead of reading the prompt and its own reasoning (configs/pretrain/README.md). The reasoning's
+    own conclusion is not weighted: weighting the decision too (a guess from the scene, not a copy)
+    taught no copy in 200 steps where the two lines alone had taught one."""
     spans, start = [], 0
     for line in text.split("\n"):
         if line.startswith((HISTORY_PREFIX, META_ACTION_PREFIX)):
             spans.append((start, start + len(line)))
-        elif line.startswith(REASONING_PREFIX) and ACTION_LINK in line:
-            spans.append((start + line.rindex(ACTION_LINK), start + len(line)))
         start += len(line) + 1
     return tuple(spans)
 

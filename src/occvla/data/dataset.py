@@ -74,8 +74,8 @@ class DatasetConfig:
     # A "cot" item for frames without a meta-action label too (their target is empty): evaluation runs
     # every frame's prompt (occupancy is scored on every key frame); training must not (no target).
     cot_on_every_frame: bool = False
-    # Weight of a CoT target's action words in the text loss (`cot.action_spans`: the History line, the
-    # reasoning's conclusion, the Meta action line; the loss is then the weighted mean). 1.0: the plain
+    # Weight of a CoT target's action words in the text loss (`cot.action_spans`: the History and
+    # Meta action lines; the loss is then the weighted mean). 1.0: the plain
     # mean over target tokens. Training sets it; the validation and evaluation sets keep 1.0, so their
     # losses compare across recipes.
     cot_action_loss_weight: float = 1.0

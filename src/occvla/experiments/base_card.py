@@ -150,14 +150,19 @@ def phase1_records(root: Path) -> list[dict]:
     return [json.loads(line) for line in carried.read_text().splitlines() if line.strip()]
 
 
-def _carried_phase1_line(root: Path) -> str:
-    """The VLM line of the card of the base folder phase 2 started from (ROOT/vlm_phase1/README.md)."""
+def _carried_line(root: Path, name: str, why: str) -> str:
+    """The `- **name**:` line of the card of the base folder phase 2 started from (ROOT/vlm_phase1/README.md)."""
     card = root / PHASE1_EXPORT / CARD_FILE
     lines = card.read_text().splitlines() if card.is_file() else []
-    line = next((ln for ln in lines if ln.startswith("- **VLM**: ")), None)
+    prefix = f"- **{name}**: "
+    line = next((ln for ln in lines if ln.startswith(prefix)), None)
     if line is None:
-        raise FileNotFoundError(f"{card}: phase 1's run is not in {root} and this card has no '- **VLM**:' line")
-    return line[len("- **VLM**: "):]
+        raise FileNotFoundError(f"{card}: {why}, and this card has no '{prefix.strip()}' line")
+    return line[len(prefix):]
+
+
+def _has_events(run: Path) -> bool:
+    return any((run / "tensorboard").glob("events.out.tfevents.*"))
 
 
 def _folder_bytes(folder: Path) -> int:
@@ -196,22 +201,29 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
                                load_trainer_state(resolve_checkpoint(root / PHASE1_RUN)), vlm_records, vlm_metrics)
     else:
         phase1_line = (f"- **VLM phase 1**: its run is not in `{root.as_posix()}`; phase 2 started from "
-                       f"`{PHASE1_EXPORT}/`, an earlier base folder, whose card says: {_carried_phase1_line(root)}\n")
+                       f"`{PHASE1_EXPORT}/`, an earlier base folder, whose card says: "
+                       f"{_carried_line(root, 'VLM', f'phase 1 run is not in {root}')}\n")
     phase2_line = phase2_curve = ""
     if phase2 is not None:
         phase2_state = load_trainer_state(vlm_ckpt)
         phase2_records = read_metrics(phase2)
         weight = phase2_state.config.get("cot_action_loss_weight", 1.0)
         phase2_line = run_line("VLM phase 2", phase2, phase2_state, phase2_records, vlm_metrics).rstrip("\n") + (
-            f"; from phase 1 (`backbone_dir={phase2_state.config.get('backbone_dir')}`), the CoT's action words "
-            f"weighted {_fmt(float(weight))} in the text loss (`configs/pretrain/tiny_vlm_actions.yaml`)\n")
+            f"; from phase 1 (`backbone_dir={phase2_state.config.get('backbone_dir')}`), text tasks "
+            f"{', '.join(phase2_state.config.get('text_tasks') or ['the stage default'])}, the CoT's History and Meta "
+            f"action lines weighted {_fmt(float(weight))} in the text loss (`configs/pretrain/tiny_vlm_actions.yaml`)\n")
         phase2_curve = (f"VLM phase 2 (`{VLM_ACTIONS_METRICS_FILE}`; validation unweighted):\n\n"
                         f"{_table(learning_curve(phase2_records, vlm_metrics))}\n")
     phase2_intro = phase2_config = ""
     if phase2 is not None:
-        phase2_intro = (" in two phases (the second with the chain of thought's action words weighted in the text "
-                        "loss, so that it reads the prompt's past action)")
+        phase2_intro = (" in two phases (the second with the chain of thought's History and Meta action lines "
+                        "weighted in the text loss, so that it reads the prompt's past action; see below)")
         phase2_config = " then `configs/pretrain/tiny_vlm_actions.yaml`"
+    if _has_events(root / "vqvae"):
+        vq_line = run_line("VQ-VAE", root / "vqvae", vq_state, vq_records, vq_metrics)
+    else:  # the weights of an earlier base's VQ-VAE (its vqvae/ folder: no logs of the run that trained it)
+        vq_line = (f"- **VQ-VAE**: `{(root / 'vqvae').as_posix()}` holds an earlier base's VQ-VAE, not its run; that "
+                   f"base's card says: {_carried_line(root, 'VQ-VAE', 'the VQ-VAE run has no logs in ROOT')}\n")
     size = _folder_bytes(folder)
     return f"""# tiny-synthetic: the synthetic world's "PaliGemma2" and "OccWorld"
 
@@ -240,7 +252,7 @@ The vocabulary is the base's (its config.json), so data must be prepared with it
   {summaries['val']['num_frames']} val frames.
 - Configs: `configs/pretrain/tiny_vlm.yaml`{phase2_config} (model `configs/pretrain/tiny_vlm_model.json`),
   `configs/pretrain/tiny_vqvae.yaml`; one thread each (OMP_NUM_THREADS=1), on a shared 2-core CPU.
-{phase1_line}{phase2_line}{run_line('VQ-VAE', root / 'vqvae', vq_state, vq_records, vq_metrics)}
+{phase1_line}{phase2_line}{vq_line}
 - Stored: weights {dtype}; {size / MIB:.1f} MiB in all.
 
 {check + chr(10) if check else ""}## Learning curves (validation on the first val batches; the full logs are `{VLM_METRICS_FILE}` and `{VQVAE_DIR}/{METRICS_FILE}`)

@@ -41,10 +41,10 @@ _STAGE_LR = {
 # with the text base trained, 1e-3 and the CoT listed 8 times.
 _RANDOM_INIT_TEXT_LR = 1e-3
 _RANDOM_INIT_COT_REPEATS = 8
-# ...and, under the plain token mean, learned the CoT's action words (History line, the reasoning's
-# conclusion, Meta action line: ~20 of ~80 tokens) as their class prior: one meta action for every frame,
-# the prompt's past action never read. Weighting them 10 times taught the copy (synthetic world, 400
-# CoT-only steps from the base: History copy 52 -> 81 %, 1 -> 2 distinct actions; configs/pretrain/README.md).
+# ...and, under the plain token mean, learned the CoT's History and Meta action lines (~12 of ~80 tokens)
+# as their class prior: one meta action for every frame, the prompt's past action never read. Weighting
+# them 10 times taught the copy (synthetic world, 400 CoT-only steps from the base: History copy
+# 52 -> 81 %, 1 -> 2 distinct actions; configs/pretrain/README.md).
 _RANDOM_INIT_COT_ACTION_WEIGHT = 10.0
 _TEXT_STAGES = (Stage.DRIVING_FINETUNE, Stage.JOINT_OCC_LANGUAGE)
 _STAGE_STEPS = {Stage.VQVAE: 300, Stage.DRIVING_FINETUNE: 200, Stage.JOINT_OCC_LANGUAGE: 200, Stage.PLANNING_HEAD: 200}
