@@ -288,7 +288,8 @@ class DrivingDataset(Dataset):
         images_VCHW = normalize_views(arrays.images_VHWC)
         prompt, target = self._text(record, item)
         label = record.meta_action if record.meta_action is not None else FALLBACK_META_ACTION
-        spans = action_spans(target) if item.task is TextTask.COT else ()
+        weighted = item.task is TextTask.COT and self.config.cot_action_loss_weight != 1.0
+        spans = action_spans(target) if weighted else ()  # an unweighted item skips the offsets too
         text = self.processor.encode_training(prompt, target, where=f"{where} task {item.task.value}",
                                               weighted_spans=spans, span_weight=self.config.cot_action_loss_weight)
         return DrivingSample(

@@ -47,6 +47,20 @@ class CachedAction:
     parsed: bool
 
 
+def _equal_share(total: int) -> tuple[list[int], list[int]]:
+    """(this process's strided share of `total` items, that share padded to every process's length).
+    Both caches run the model once per padded item: under FSDP2 every forward gathers each layer's
+    parameters with every process, and synced generation all-reduces at each step
+    (OccVLA._sharded_across_processes), so every process must make the same calls. A shorter share
+    repeats its last item; its extra results are dropped again (results[: len(share)])."""
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    world = dist.get_world_size() if dist.is_initialized() else 1
+    mine = list(range(rank, total, world))
+    per_rank = -(-total // world)
+    padded = mine + [mine[-1] if mine else 0] * (per_rank - len(mine)) if total else []
+    return mine, padded
+
+
 def _gather_rows(rows_N4: torch.Tensor, total: int) -> torch.Tensor:
     if not (dist.is_initialized() and dist.get_world_size() > 1):
         return rows_N4
@@ -70,14 +84,7 @@ class PlanCache:
     def build(cls, model: nn.Module, dataset, collate, token_of: Callable[[int], str], device: torch.device,
               batch_size: int, source: str) -> PlanCache:
         """Predict every item of `dataset` (one per frame: the stage-3 dataset holds CoT items only)."""
-        rank = dist.get_rank() if dist.is_initialized() else 0
-        world = dist.get_world_size() if dist.is_initialized() else 1
-        mine = list(range(rank, len(dataset), world))
-        # Every process runs the same number of predict() calls (FSDP2 gathers each layer with every
-        # process, and generation keeps the processes in step: OccVLA._sharded_across_processes): a
-        # shorter share repeats its last frame, whose extra rows are dropped again below.
-        per_rank = -(-len(dataset) // world)
-        padded = mine + [mine[-1] if mine else 0] * (per_rank - len(mine)) if len(dataset) else []
+        mine, padded = _equal_share(len(dataset))
         rows = []
         for start in range(0, len(padded), batch_size):
             chunk = padded[start : start + batch_size]
@@ -168,13 +175,7 @@ class FeatureCache:
               batch_size: int) -> FeatureCache:
         """Each process prefills a strided share of `dataset` (one item per frame) and every process
         ends with all of them (all-gathered), kept on `device` in float32."""
-        rank = dist.get_rank() if dist.is_initialized() else 0
-        world = dist.get_world_size() if dist.is_initialized() else 1
-        mine = list(range(rank, len(dataset), world))
-        # Every process runs the same number of prefills (under FSDP2 each layer gathers its parameters
-        # in its forward, with every process): a shorter share repeats a frame, dropped again below.
-        per_rank = -(-len(dataset) // world)
-        padded = mine + [mine[-1] if mine else 0] * (per_rank - len(mine)) if len(dataset) else []
+        mine, padded = _equal_share(len(dataset))
         chunks = []
         was_training = model.training
         model.eval()
