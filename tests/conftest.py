@@ -3,7 +3,12 @@ worker avoids oversubscription (measured ~4x slower with torch's default threads
 
 Hypothesis runs derandomised by default (profile "ci": the examples follow from each test's source,
 so CI and every rerun draw the same ones; a failure prints its `@reproduce_failure` blob). The
-"explore" profile draws fresh examples each run: `pytest --hypothesis-profile explore`."""
+"explore" profile draws fresh examples each run: `pytest --hypothesis-profile explore`.
+
+The Makefile runs `--dist loadgroup`: the tests of a module that uses a module-scoped fixture are put in
+one xdist group, so that fixture (a staged training, an ablation, a demo run) is built once, not once
+per worker that happens to receive one of its tests (measured: the stage tests' fixture, 45 s, ran on
+both workers)."""
 
 import pytest
 import torch
@@ -14,6 +19,15 @@ torch.set_num_threads(1)
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
 settings.register_profile("explore", derandomize=False, print_blob=True)
 settings.load_profile("ci")
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        fixtures = getattr(item, "_fixtureinfo", None)
+        if fixtures is None:
+            continue
+        if any(d.scope == "module" for defs in fixtures.name2fixturedefs.values() for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
 @pytest.fixture(scope="session")

@@ -22,7 +22,7 @@ from occvla.train.metrics_log import read_metrics
 SEEDS = (0, 1)
 MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--seeds", *map(str, SEEDS), "--vqvae-steps", "1",
          "--stage1-steps", "1", "--stage2-steps", "1", "--stage3-steps", "1", "--global-batch-size", "1",
-         "--micro-batch-size", "1", "--eval-max-questions", "2"]
+         "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-max-frames", "4"]
 SHARED_RUNS = ("stage1",)  # from the shipped base: no VQ-VAE trained here
 
 

@@ -72,9 +72,14 @@ def test_the_card_states_the_numbers_of_check_slice_json(stated):
            f"{stated.distinct_meta_actions} distinct meta actions said" in section
 
 
-def test_the_base_vlm_text_loss_is_far_below_a_random_initialised_models(stated, prepared):
+# The random-initialised comparison needs no more than a few batches: the gap is an order of magnitude.
+COMPARED_ITEMS = 16
+
+
+def test_the_base_vlm_text_loss_is_far_below_a_random_initialised_models(prepared):
+    base_items, base_tokens, base_loss = text_loss(stage1_task(prepared, backbone_dir=BASE), COMPARED_ITEMS)
     torch.manual_seed(0)
-    items, tokens, random_loss = text_loss(stage1_task(prepared, backbone_dir=None))
-    assert (items, tokens) == (stated.text_items, stated.text_tokens)  # the same items, the same targets
+    items, tokens, random_loss = text_loss(stage1_task(prepared, backbone_dir=None), COMPARED_ITEMS)
+    assert (items, tokens) == (base_items, base_tokens) and items == COMPARED_ITEMS  # the same targets
     # A random model scores near a uniform guess (ln of the vocabulary); a trained one far below it.
-    assert stated.text_loss < random_loss / 4
+    assert base_loss < random_loss / 4

@@ -6,6 +6,9 @@ source and licence). Every compared run uses one CPU thread per process (see run
 """
 
 import functools
+import hashlib
+import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,6 +19,8 @@ import pytest
 import torch
 
 from occvla.models.checkpoint import CHECKPOINTS_DIR, list_checkpoints
+from occvla.models.config_io import config_to_json
+from occvla.models.presets import preset
 from occvla.models.stage import Stage
 from occvla.train import loop
 from occvla.train.loop import DataError, NonFiniteLossError, train
@@ -185,3 +190,31 @@ def test_a_frame_that_cannot_be_loaded_is_named(tmp_path):
     with pytest.raises(DataError, match=r"scene-0000/token0001 .*labels.npz.*not a readable npz"):
         train(config, functools.partial(build_task, data=root), tmp_path / "run", progress=False)
     np.testing.assert_equal(list_checkpoints(tmp_path / "run" / CHECKPOINTS_DIR), [])
+
+
+def test_init_from_a_vqvae_run_starts_from_its_weights_and_anything_else_is_refused(reference_run, occ3d_root,
+                                                                                     tmp_path):
+    """A VQ-VAE fine-tune (the base's on a new world): init_from a VQ-VAE run loads its last checkpoint's
+    architecture and weights; an OccVLA stage's starting points are refused, never silently ignored."""
+    ref_out, _ = reference_run
+    config = resolve_config("tiny", Stage.VQVAE, [*COMMON, f"init_from={ref_out}"])
+    task = build_vqvae_task(config, None, occ3d_root)
+    started = task.model.state_dict()
+    trained = final_weights(ref_out)
+    assert set(started) == set(trained)
+    assert all(torch.equal(started[k], trained[k]) for k in trained)
+    fresh = build_vqvae_task(resolve_config("tiny", Stage.VQVAE, COMMON), None, occ3d_root).model.state_dict()
+    assert not all(torch.equal(fresh[k], trained[k]) for k in trained)
+    for name in ("backbone_dir", "vqvae_from"):
+        with pytest.raises(ValueError, match=f"{name} is an OccVLA stage's start"):
+            build_vqvae_task(resolve_config("tiny", Stage.VQVAE, [*COMMON, f"{name}={ref_out}"]), None, occ3d_root)
+    # An OccVLA run's config.json is not a VQ-VAE's: named, with what init_from must be.
+    step_dir = list_checkpoints(ref_out / CHECKPOINTS_DIR)[-1][1]
+    occvla_like = shutil.copytree(step_dir, tmp_path / "checkpoints" / step_dir.name)
+    config_json = (config_to_json(preset("tiny")) + "\n").encode()
+    (occvla_like / "config.json").write_bytes(config_json)
+    manifest = json.loads((occvla_like / "manifest.json").read_text())
+    manifest["files"]["config.json"] = {"bytes": len(config_json), "sha256": hashlib.sha256(config_json).hexdigest()}
+    (occvla_like / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="a vqvae run's init_from must be a scene VQ-VAE run"):
+        build_vqvae_task(resolve_config("tiny", Stage.VQVAE, [*COMMON, f"init_from={occvla_like}"]), None, occ3d_root)

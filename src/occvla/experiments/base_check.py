@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 
 from occvla.atomic_write import write_text_atomic
 from occvla.data.cot import history_line
@@ -105,8 +105,11 @@ def _every_item(task: StageTask) -> Dataset:
     return ConcatDataset([d for d in (task.train_dataset, task.val_dataset) if d is not None])
 
 
-def _batches(task: StageTask):
-    return DataLoader(_every_item(task), batch_size=BATCH_SIZE, shuffle=False, collate_fn=task.collate)
+def _batches(task: StageTask, max_items: int | None = None):
+    items = _every_item(task)
+    if max_items is not None:
+        items = Subset(items, range(min(max_items, len(items))))
+    return DataLoader(items, batch_size=BATCH_SIZE, shuffle=False, collate_fn=task.collate)
 
 
 @torch.no_grad()
@@ -139,15 +142,17 @@ def stage1_task(prepared: Path, backbone_dir: Path | None) -> StageTask:
 
 
 @torch.no_grad()
-def text_loss(task: StageTask) -> tuple[int, int, float]:
-    """(items, target tokens, mean token cross-entropy) of stage 1's model and loss on every item."""
-    summed, tokens = 0.0, 0
-    for batch in _batches(task):
+def text_loss(task: StageTask, max_items: int | None = None) -> tuple[int, int, float]:
+    """(items, target tokens, mean token cross-entropy) of stage 1's model and loss on every item (the
+    first `max_items` in dataset order, when given)."""
+    summed, tokens, items = 0.0, 0, 0
+    for batch in _batches(task, max_items):
         # The loss is a mean over the batch's target tokens: weighted back to a sum over the slice.
         count = int((batch.targets.labels_BL != IGNORE_INDEX).sum())
         summed += float(task.loss_fn(task.model, batch).total) * count
         tokens += count
-    return len(_every_item(task)), tokens, summed / tokens
+        items += batch.targets.labels_BL.shape[0]
+    return items, tokens, summed / tokens
 
 
 @torch.no_grad()

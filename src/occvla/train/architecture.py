@@ -21,7 +21,7 @@ from transformers import PaliGemmaConfig
 
 from occvla.models.checkpoint import checkpoint_model_config, resolve_checkpoint
 from occvla.models.config import BackboneConfig, OccVLAConfig
-from occvla.models.config_io import read_model_config, read_occvla_config
+from occvla.models.config_io import MODEL_CONFIG_FILE, ModelConfigError, read_model_config, read_occvla_config
 from occvla.models.presets import preset
 from occvla.models.vqvae_config import VQVAEConfig
 from occvla.train.config import TrainConfig
@@ -57,8 +57,15 @@ def resolve_model_config(config: TrainConfig, tokenizer) -> OccVLAConfig:
 
 
 def resolve_vqvae_config(config: TrainConfig) -> VQVAEConfig:
-    """The scene VQ-VAE a `vqvae` stage trains: the model_config file's (an OccVLA config's VQ-VAE, or a
-    VQ-VAE config.json), else the preset's."""
+    """The scene VQ-VAE a `vqvae` stage trains: init_from's (a VQ-VAE run it fine-tunes), else the
+    model_config file's (an OccVLA config's VQ-VAE, or a VQ-VAE config.json), else the preset's."""
+    if config.init_from is not None:
+        path = resolve_checkpoint(Path(config.init_from)) / MODEL_CONFIG_FILE
+        found = read_model_config(path)
+        if not isinstance(found, VQVAEConfig):
+            raise ModelConfigError(f"{path}: a vqvae run's init_from must be a scene VQ-VAE run (the one it "
+                                   f"fine-tunes), this holds a {type(found).__name__}")
+        return found
     if config.model_config is None:
         return preset(config.model_preset).vqvae
     found = read_model_config(Path(config.model_config))

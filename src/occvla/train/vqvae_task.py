@@ -13,6 +13,7 @@ from torch import nn
 from occvla.data.occ3d import load_scene_split
 from occvla.metrics.occupancy import OccupancyMetric
 from occvla.metrics.scalars import to_scalars
+from occvla.models.checkpoint import load_model_weights, load_state_strict, resolve_checkpoint
 from occvla.models.outputs import LossOutput
 from occvla.models.vqvae import SceneVQVAE
 from occvla.models.vqvae_blocks import Level
@@ -51,9 +52,23 @@ def _all_parameters(model: nn.Module) -> list[ParamGroup]:
     return [ParamGroup(name="vqvae", params=list(model.parameters()))]
 
 
+def _start_weights(config: TrainConfig, model: SceneVQVAE) -> None:
+    """init_from: a VQ-VAE run this one fine-tunes (e.g. the base's on a new world), loaded strictly."""
+    for name in ("backbone_dir", "vqvae_from"):
+        if getattr(config, name) is not None:
+            raise ValueError(f"TrainConfig.{name} is an OccVLA stage's start; a vqvae run starts from "
+                             f"init_from (a VQ-VAE run) or random weights, got {name}={getattr(config, name)}")
+    if config.init_from is not None:
+        source = resolve_checkpoint(Path(config.init_from))
+        load_state_strict(model, load_model_weights(source), source=str(source))
+
+
 def build_vqvae_task(config: TrainConfig, info: DistInfo, data: Path) -> StageTask:
-    """`data`: an Occ3D root (gts/ + annotations.json) or a prepared data directory / split."""
+    """`data`: an Occ3D root (gts/ + annotations.json) or a prepared data directory / split.
+    Random-initialised, or `init_from` a VQ-VAE run (its architecture and weights)."""
     vq_config = resolve_vqvae_config(config)
+    model = SceneVQVAE(vq_config)
+    _start_weights(config, model)
     if is_prepared(data):
         train_dir, val_dir = locate_splits(data)
         train_frames = frames_in_prepared_split(train_dir)
@@ -66,7 +81,7 @@ def build_vqvae_task(config: TrainConfig, info: DistInfo, data: Path) -> StageTa
     val_set = OccupancyDataset(val_frames, vq_config.grid_xyz, config.occ_mask) if val_frames else None
     return StageTask(
         name="vqvae",
-        model=SceneVQVAE(vq_config),
+        model=model,
         model_config=vq_config,
         loss_fn=_vqvae_loss,
         train_dataset=train_set,
