@@ -73,7 +73,7 @@ def test_ablation_plan_configs_equal_the_old_set_overrides(tmp_path):
             history = not run.name.endswith("no_hist")
             stage2 = "stage2_occ" if run.name.startswith("stage3_occ") else "stage2_no_occ"
             strings = _old_budget(config.stage3_steps, batch, run.seed) + [
-                f"init_from={base / stage2}", f"use_ego_history={str(history).lower()}"]
+                f"init_from={base / stage2}", f"use_ego_history={str(history).lower()}", f"optim.lr={config.stage3_lr}"]
             assert run.switches == (f"use_ego_history={str(history).lower()}",)
         assert run.config == resolve_config(config.model_preset, run.stage, strings), (run.seed, run.name)
 

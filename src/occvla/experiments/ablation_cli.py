@@ -31,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage3-steps", type=int, default=d.stage3_steps)
     parser.add_argument("--stage1-lr", type=float, default=d.stage1_lr, help="0: the named stage config's")
     parser.add_argument("--stage2-lr", type=float, default=d.stage2_lr, help="0: the named stage config's")
+    parser.add_argument("--stage3-lr", type=float, default=d.stage3_lr, help="0: the named stage config's")
     parser.add_argument("--cot-repeats", type=int, default=d.cot_repeats,
                         help="stages 1-2 list each frame's CoT this many times beside its questions")
     parser.add_argument("--global-batch-size", type=int, default=d.global_batch_size)
@@ -56,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
             world_seed=args.world_seed, seeds=tuple(args.seeds), model_preset=args.model_preset,
             vqvae_steps=args.vqvae_steps, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
             stage3_steps=args.stage3_steps, stage1_lr=args.stage1_lr, stage2_lr=args.stage2_lr,
+            stage3_lr=args.stage3_lr,
             cot_repeats=args.cot_repeats, global_batch_size=args.global_batch_size,
             micro_batch_size=args.micro_batch_size, occ_loss_weight=args.occ_loss_weight,
             eval_max_frames=args.eval_max_frames, eval_max_questions=args.eval_max_questions, workers=args.workers,

@@ -29,7 +29,10 @@ class AblationConfig:
     # random-start budget of stage 1, and stage 2 a third of it, so 5 seeds fit about an hour of CPU.
     stage1_steps: int = 150
     stage2_steps: int = 50
-    stage3_steps: int = 100
+    # The planning head alone on the frozen VLM's cached outputs (~20 ms a step): the demo's budget. At
+    # 100 steps and 1e-3 (session 5's run) its val L2 was still above constant velocity.
+    stage3_steps: int = 1500
+    stage3_lr: float = 2e-3
     # Peak learning rates of the text stages (0: the named stage config's) and the CoT repeats of
     # stages 1-2: the demo's recipe for the random-initialised presets, spelled out so a run can vary it.
     stage1_lr: float = 1e-3
@@ -51,7 +54,7 @@ class AblationConfig:
         for name in ("scenes", "frames_per_scene", "image_size", "vqvae_steps", "stage1_steps", "stage2_steps",
                      "stage3_steps", "global_batch_size", "micro_batch_size", "workers", "cot_repeats"):
             positive_int(owner, name, getattr(self, name))
-        for name in ("stage1_lr", "stage2_lr"):
+        for name in ("stage1_lr", "stage2_lr", "stage3_lr"):
             fraction(owner, name, getattr(self, name), ZERO_LR_NOTE)
         for name in ("world_seed", "eval_max_frames", "eval_max_questions"):
             non_negative_int(owner, name, getattr(self, name))

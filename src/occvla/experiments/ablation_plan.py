@@ -81,7 +81,7 @@ def plan_runs(out: Path, config: AblationConfig) -> list[RunSpec]:
                                 f"stage 2, lambda {weight:g}"))
         for variant in VARIANTS:
             sibling = None if variant.ego_history else Variant(variant.occupancy, True).stage3_run
-            stage3 = run(Stage.PLANNING_HEAD, config.stage3_steps, **lineage(base / variant.stage2_run),
+            stage3 = run(Stage.PLANNING_HEAD, config.stage3_steps, config.stage3_lr, **lineage(base / variant.stage2_run),
                          use_ego_history=variant.ego_history)
             runs.append(RunSpec(seed, variant.stage3_run, prepared, stage3,
                                 f"stage 3, {'with' if variant.occupancy else 'without'} occupancy, "

@@ -171,7 +171,9 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
              "through its VQ-VAE; splits tokenized with its tokenizer)." if config.base is not None
              else "Every seed starts from random weights.")
     budget = (f"{vqvae}, stage 1 {config.stage1_steps}, stage 2 {config.stage2_steps}, "
-              f"stage 3 {config.stage3_steps} optimizer steps of global batch {config.global_batch_size}")
+              f"stage 3 {config.stage3_steps} optimizer steps of global batch {config.global_batch_size} "
+              f"(peak learning rates: stages 1 / 2 / 3 {config.stage1_lr:g} / {config.stage2_lr:g} / {config.stage3_lr:g}; "
+              "0: the stage config's)")
     lines = [comparison_report(compared, TITLE), "## Setup", "",
              f"One synthetic world ({config.scenes} scenes x {config.frames_per_scene} key frames, "
              f"{config.image_size}-px views, world seed {config.world_seed}); training seeds "
