@@ -110,12 +110,15 @@ def test_variants_differ_in_their_configs_and_share_the_common_prefix(ablation_r
 
 
 @pytest.mark.slow
-def test_rerun_reuses_every_run_and_a_different_config_is_refused(ablation_run):
+def test_rerun_reuses_every_run_and_a_different_config_is_refused(ablation_run, monkeypatch):
     out, _ = ablation_run
     first = json.loads((out / "ablation.json").read_text())["timings"]
-    printed = _run(out)
+    # Named relative this time (the first run had it absolute): the same runs and evaluations, reused.
+    monkeypatch.chdir(out.parent)
+    printed = _run(Path(out.name))
     done = [line for line in printed.splitlines() if " done in " in line]
     assert done and all("reused" in line for line in done[1:]), done
+    assert sum("eval" in line for line in done) == len(SEEDS) * len(VARIANTS)
     assert (out / "ablation.md").is_file()
     # The reused runs keep the timings measured when they were trained.
     content = json.loads((out / "ablation.json").read_text())

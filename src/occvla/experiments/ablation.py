@@ -118,12 +118,18 @@ def train_run(out: Path, spec: RunSpec, timings: list[dict],
     return text + (f"; meta-action cache from {spec.plan_cache_from}" if shared else "")
 
 
+def _same_path(recorded, checkpoint: Path) -> bool:
+    """An evaluation's recorded checkpoint is this one, however either was spelled (relative or absolute:
+    `--out runs/x` and `--out /abs/runs/x` name the same runs)."""
+    return isinstance(recorded, str) and Path(recorded).resolve() == Path(checkpoint).resolve()
+
+
 def evaluate_variant(out: Path, config: AblationConfig, seed: int, variant: Variant) -> str:
     val = Path(out) / pipeline.PREPARED_DIR / "val"
     target = eval_dir(out, seed, variant)
     trained = pipeline.load_for_eval(seed_dir(out, seed) / variant.stage3_run, val)
     metrics = target / METRICS_FILE
-    if metrics.is_file() and json.loads(metrics.read_text()).get("checkpoint") == str(trained.checkpoint):
+    if metrics.is_file() and _same_path(json.loads(metrics.read_text()).get("checkpoint"), trained.checkpoint):
         return "reused (evaluated this checkpoint)"
     settings = EvalSettings(max_frames=config.eval_max_frames, max_questions=config.eval_max_questions, pictures=0)
     results = pipeline.evaluate_trained(trained, val, target, settings,
