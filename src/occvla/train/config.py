@@ -241,6 +241,11 @@ class TrainConfig:
         positive_number(owner, "cot_action_loss_weight", self.cot_action_loss_weight)
         require_enum(owner, "meta_action_source", self.meta_action_source, MetaActionSource)
         ModelOverrides(self.occ_loss_weight, self.use_ego_history)  # validates both
+        if self.stage is Stage.VQVAE:
+            for name in ("backbone_dir", "vqvae_from"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{owner}.{name} is an OccVLA stage's start; a vqvae run starts from "
+                                     f"init_from (a VQ-VAE run) or random weights, got {name}={getattr(self, name)}")
         if self.model_config is not None and self.init_from is not None:
             raise ValueError(f"{owner}.model_config and init_from are exclusive: a run initialised from "
                              f"{self.init_from} has that checkpoint's architecture (its config.json)")

@@ -54,10 +54,6 @@ def _all_parameters(model: nn.Module) -> list[ParamGroup]:
 
 def _start_weights(config: TrainConfig, model: SceneVQVAE) -> None:
     """init_from: a VQ-VAE run this one fine-tunes (e.g. the base's on a new world), loaded strictly."""
-    for name in ("backbone_dir", "vqvae_from"):
-        if getattr(config, name) is not None:
-            raise ValueError(f"TrainConfig.{name} is an OccVLA stage's start; a vqvae run starts from "
-                             f"init_from (a VQ-VAE run) or random weights, got {name}={getattr(config, name)}")
     if config.init_from is not None:
         source = resolve_checkpoint(Path(config.init_from))
         load_state_strict(model, load_model_weights(source), source=str(source))
