@@ -1,7 +1,7 @@
 """Synthetic-world throughput: frames per second (6 views, masks, lidar, QA and every file
 included) and bytes per frame on disk. Not a test; prints its numbers.
 
-    .venv/bin/python benchmarks/bench_synth.py [--scenes 4] [--frames 40] [--workers 2] [--image-size 112]
+    .venv/bin/python benchmarks/bench_synth.py [--scenes 4] [--frames 40] [--workers 2] [--image-size 112] [--world-version 1|2]
 """
 
 from __future__ import annotations
@@ -14,25 +14,26 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from occvla.sim.drawn_boxes import frame_drawing
 from occvla.sim.occupancy import voxelise
 from occvla.sim.scenario import frame_boxes, simulate_scene
 from occvla.sim.sensors import SensorModel
 from occvla.sim.synth import SynthConfig, synthesize
 
 
-def per_stage(image_size: int, frames: int = 10) -> None:
+def per_stage(image_size: int, frames: int = 10, world_version: int = 1) -> None:
     """Single-process CPU time per frame of each stage (after the one-off precompute); CPU time,
     not wall time, because the machine is shared."""
     t0 = time.process_time()
     sensors = SensorModel(image_size)
     print(f"  precompute (ray paths + voxel projections, once per process): {time.process_time() - t0:.2f} s")
-    sim = simulate_scene(0, 0, frames)
+    sim = simulate_scene(0, 0, frames, world_version)
     vox = obs = 0.0
     for f in range(frames):
         t = time.process_time()
         sem, _ = voxelise(sim.layout, sim.ego_poses[f], frame_boxes(sim, f))
         t1 = time.process_time()
-        sensors.observe(sem, sim.layout, sim.ego_poses[f])
+        sensors.observe(sem, sim.layout, sim.ego_poses[f], drawing=frame_drawing(sim, f))
         t2 = time.process_time()
         vox, obs = vox + t1 - t, obs + t2 - t1
     t = time.process_time()
@@ -54,13 +55,14 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--image-size", type=int, default=112)
+    ap.add_argument("--world-version", type=int, default=1, choices=(1, 2))
     args = ap.parse_args()
-    print(f"per-stage, one process, {args.image_size} px:")
-    per_stage(args.image_size)
+    print(f"per-stage, one process, {args.image_size} px, world version {args.world_version}:")
+    per_stage(args.image_size, world_version=args.world_version)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "world"
         cfg = SynthConfig(out=out, scenes=args.scenes, frames_per_scene=args.frames, image_size=args.image_size,
-                          workers=args.workers)
+                          workers=args.workers, world_version=args.world_version)
         t = time.perf_counter()
         cpu0 = _cpu_seconds()
         meta = synthesize(cfg, progress=False)

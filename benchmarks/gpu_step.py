@@ -68,22 +68,28 @@ def estimate() -> int:
     return 0
 
 
-def gpu_step(steps: int, text_tokens: int) -> int:
+def measure_step(config, device, steps: int, text_tokens: int, log=print, autocast_dtype=None) -> dict:
+    """Build the model on `device` (random weights), run `steps` stage-2 steps and return
+    {"step_s": [...], "peak_allocated_gib", "peak_reserved_gib", "parameters", "trainable",
+    "sequence_tokens", "image_tokens", "queries", "losses"}. The first step includes CUDA/cuBLAS
+    warm-up. `autocast_dtype` defaults to bf16; float32 turns autocast off. `benchmarks/gpu_check.py`
+    calls it (on the CPU at the tiny preset and float32 in its dry run, where peak memory is None: only
+    CUDA's allocator reports it)."""
     import torch
     from support.random_batch import random_driving_batch
 
     from occvla.models.occvla import OccVLA
-    from occvla.models.presets import paligemma2_3b_224
     from occvla.models.stage import Stage
     from occvla.models.trainable import configure_stage
     from occvla.train.distributed import apply_activation_checkpoint
     from occvla.train.occvla_task import checkpoint_unit_types
 
-    device = torch.device("cuda")
-    config = paligemma2_3b_224()
+    on_cuda = device.type == "cuda"
+    dtype = torch.bfloat16 if autocast_dtype is None else autocast_dtype
+    sync = torch.cuda.synchronize if on_cuda else (lambda: None)
     t0 = time.perf_counter()
     torch.manual_seed(0)
-    with device:  # parameters are created (and randomly initialised) on the GPU directly
+    with device:  # parameters are created (and randomly initialised) on the device directly
         model = OccVLA(config)
     plan = configure_stage(model, Stage.JOINT_OCC_LANGUAGE)
     apply_activation_checkpoint(model, checkpoint_unit_types())
@@ -92,25 +98,50 @@ def gpu_step(steps: int, text_tokens: int) -> int:
     prompt = text_tokens // 2
     batch = random_driving_batch(config, batch_size=1, prompt_lengths=(prompt,),
                                  target_lengths=(text_tokens - prompt,)).to(device)
-    torch.cuda.synchronize()
-    print(f"built on {torch.cuda.get_device_name()} in {time.perf_counter() - t0:.1f} s; "
-          f"{_count(model.parameters()):,} parameters, {_count(p for g in plan.groups for p in g.params):,} trainable; "
-          f"sequence {batch.targets.input_ids_BL.shape[1]} tokens ({config.backbone.num_image_tokens} image), "
-          f"{config.num_queries} occupancy queries, grid {config.grid_xyz}")
-    torch.cuda.reset_peak_memory_stats()
+    sync()
+    parameters = _count(model.parameters())
+    trainable = _count(p for g in plan.groups for p in g.params)
+    name = torch.cuda.get_device_name() if on_cuda else "cpu"
+    log(f"built on {name} in {time.perf_counter() - t0:.1f} s; {parameters:,} parameters, {trainable:,} trainable; "
+        f"sequence {batch.targets.input_ids_BL.shape[1]} tokens ({config.backbone.num_image_tokens} image), "
+        f"{config.num_queries} occupancy queries, grid {config.grid_xyz}")
+    if on_cuda:
+        torch.cuda.reset_peak_memory_stats()
+    step_s, losses = [], []
     for step in range(steps):
-        torch.cuda.synchronize()
+        sync()
         start = time.perf_counter()
-        with torch.autocast("cuda", dtype=torch.bfloat16):
+        with torch.autocast(device.type, dtype=dtype, enabled=dtype is not torch.float32):
             out = model.compute_loss(batch.observation, batch.targets, Stage.JOINT_OCC_LANGUAGE)
         out.total.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-        torch.cuda.synchronize()
-        terms = ", ".join(f"{k}={float(v):.3f}" for k, v in out.terms.items())
-        print(f"step {step + 1}: {time.perf_counter() - start:.3f} s ({terms}); peak GPU memory "
-              f"{torch.cuda.max_memory_allocated() / 2**30:.2f} GiB allocated, "
-              f"{torch.cuda.max_memory_reserved() / 2**30:.2f} GiB reserved")
+        sync()
+        step_s.append(time.perf_counter() - start)
+        losses.append({k: float(v) for k, v in out.terms.items()})
+        terms = ", ".join(f"{k}={v:.3f}" for k, v in losses[-1].items())
+        memory = (f"; peak GPU memory {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB allocated, "
+                  f"{torch.cuda.max_memory_reserved() / 2**30:.2f} GiB reserved" if on_cuda else "")
+        log(f"step {step + 1}: {step_s[-1]:.3f} s ({terms}){memory}")
+    return {
+        "step_s": step_s,
+        "peak_allocated_gib": torch.cuda.max_memory_allocated() / 2**30 if on_cuda else None,
+        "peak_reserved_gib": torch.cuda.max_memory_reserved() / 2**30 if on_cuda else None,
+        "parameters": parameters,
+        "trainable": trainable,
+        "sequence_tokens": int(batch.targets.input_ids_BL.shape[1]),
+        "image_tokens": config.backbone.num_image_tokens,
+        "queries": config.num_queries,
+        "losses": losses,
+    }
+
+
+def gpu_step(steps: int, text_tokens: int) -> int:
+    import torch
+
+    from occvla.models.presets import paligemma2_3b_224
+
+    measure_step(paligemma2_3b_224(), torch.device("cuda"), steps, text_tokens)
     return 0
 
 

@@ -23,13 +23,15 @@ PY=${PY:-.venv/bin/python}
 SCENES=${SCENES:-160}
 FRAMES_PER_SCENE=${FRAMES_PER_SCENE:-40}
 SEED=${SEED:-2026}
+WORLD_VERSION=${WORLD_VERSION:-1}  # 2: the causal world (issue 24)
+STREAM=${STREAM:-0}  # 1: also pretrain the occupancy stream (configs/pretrain/tiny_stream.yaml), after both
 BASE_OUT=${BASE_OUT:-base/tiny-synthetic}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
 mkdir -p "$ROOT"
 if [ ! -f "$ROOT/world/synth_meta.json" ]; then
     "$OCCVLA" synth --out "$ROOT/world" --scenes "$SCENES" --frames-per-scene "$FRAMES_PER_SCENE" \
-        --seed "$SEED" --workers "${SYNTH_WORKERS:-2}" --no-progress --overwrite
+        --seed "$SEED" --workers "${SYNTH_WORKERS:-2}" --world-version "$WORLD_VERSION" --no-progress --overwrite
 fi
 if [ ! -f "$ROOT/prepared/train/summary.json" ]; then
     "$OCCVLA" prepare --synthetic "$ROOT/world" --split train --out "$ROOT/prepared/train" --workers 2 --overwrite
@@ -63,6 +65,16 @@ else
     { train_vlm && train_vlm_actions; } & vlm_pid=$!
     wait "$vq_pid"
     wait "$vlm_pid"
+fi
+
+# The occupancy stream: stage 2 from the final VLM's export, decoding through the VQ-VAE (both finished).
+if [ "$STREAM" = 1 ]; then
+    final="$ROOT/vlm_actions"; [ -d "$final/checkpoints" ] || final="$ROOT/vlm"
+    if [ ! -f "$ROOT/vlm_final/config.json" ]; then
+        "$PY" -m occvla.eval.export_backbone "$final" --out "$ROOT/vlm_final"
+    fi
+    "$OCCVLA" train --config configs/pretrain/tiny_stream.yaml --data "$ROOT/prepared" --out "$ROOT/stream" \
+        --set "backbone_dir=$ROOT/vlm_final" --set "vqvae_from=$ROOT/vqvae" --resume --no-progress >> "$ROOT/stream.log" 2>&1
 fi
 
 "$PY" -m occvla.experiments.base_card --root "$ROOT" --out "$BASE_OUT" \

@@ -27,29 +27,44 @@ from typing import Annotated, Any
 from pydantic import BeforeValidator, ConfigDict, PlainValidator, TypeAdapter, ValidationError
 
 _PATH = "a path (a non-empty string) or null"
+# Where a value is quoted in an error: a config's value can be a 400 KB list (an alias expansion, a
+# pasted array), and an error must stay one line a person can read.
+_SHOWN_CHARS = 80
+# A message this long (many fields wrong at once, a huge key) is cut, saying how long it was.
+_MESSAGE_CHARS = 2000
+
+
+def shown(value: Any, limit: int = _SHOWN_CHARS) -> str:
+    """`repr(value)` cut to `limit` characters (and saying so), for quoting a value in an error line."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _capped(message: str) -> str:
+    return message if len(message) <= _MESSAGE_CHARS else f"{message[:_MESSAGE_CHARS]}... ({len(message)} characters)"
 
 
 # --- value checks, called by the dataclasses' __post_init__ ---------------------------------------
 
 def positive_int(owner: str, name: str, value: Any) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-        raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a positive int, got {shown(value)}")
 
 
 def non_negative_int(owner: str, name: str, value: Any) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise ValueError(f"{owner}.{name} must be a non-negative int, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a non-negative int, got {shown(value)}")
 
 
 def int_in_range(owner: str, name: str, value: Any, low: int, high: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-        raise ValueError(f"{owner}.{name} must be an int in [{low}, {high}], got {value!r}")
+        raise ValueError(f"{owner}.{name} must be an int in [{low}, {high}], got {shown(value)}")
 
 
 def int_at_least(owner: str, name: str, value: Any, low: int) -> None:
     """An int >= `low` (for a lower bound other than 1 or 0: positive_int, non_negative_int)."""
     if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ValueError(f"{owner}.{name} must be an int >= {low}, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be an int >= {low}, got {shown(value)}")
 
 
 def _finite(value: Any) -> bool:
@@ -58,41 +73,41 @@ def _finite(value: Any) -> bool:
 
 def finite_number(owner: str, name: str, value: Any, low: float, high: float) -> None:
     if not _finite(value) or not low <= value <= high:
-        raise ValueError(f"{owner}.{name} must be a number in [{low}, {high}], got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a number in [{low}, {high}], got {shown(value)}")
 
 
 def fraction(owner: str, name: str, value: Any, meaning: str = "") -> None:
     """A number in [0, 1): a share that must leave something over (a validation split, a step offset).
     `meaning` follows the range in the message, e.g. " (0: the stage's default)"."""
     if not _finite(value) or not 0 <= value < 1:
-        raise ValueError(f"{owner}.{name} must be a number in [0, 1){meaning}, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a number in [0, 1){meaning}, got {shown(value)}")
 
 
 def positive_number(owner: str, name: str, value: Any) -> None:
     if not _finite(value) or value <= 0:
-        raise ValueError(f"{owner}.{name} must be a positive number, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a positive number, got {shown(value)}")
 
 
 def non_negative_number(owner: str, name: str, value: Any) -> None:
     if not _finite(value) or value < 0:
-        raise ValueError(f"{owner}.{name} must be a non-negative number, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a non-negative number, got {shown(value)}")
 
 
 def optional_path(owner: str, name: str, value: Any) -> None:
     if value is not None and not (isinstance(value, str) and value):
-        raise ValueError(f"{owner}.{name} must be {_PATH}, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be {_PATH}, got {shown(value)}")
 
 
 def require_bool(owner: str, name: str, value: Any) -> None:
     """True or False: YAML's `maybe` or `1` is refused by name, never taken for its truthiness."""
     if not isinstance(value, bool):
-        raise ValueError(f"{owner}.{name} must be true or false, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be true or false, got {shown(value)}")
 
 
 def optional_bool(owner: str, name: str, value: Any) -> None:
     """True, False or None (a switch where None keeps another config's value)."""
     if value is not None and not isinstance(value, bool):
-        raise ValueError(f"{owner}.{name} must be true, false or null, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be true, false or null, got {shown(value)}")
 
 
 def check_bool_fields(config: Any) -> None:
@@ -110,7 +125,7 @@ def _allowed(enum_cls: type[enum.Enum]) -> str:
 def require_enum(owner: str, name: str, value: Any, enum_cls: type[enum.Enum]) -> None:
     """`value` is a member of `enum_cls` (not its value: configs built in Python pass members)."""
     if not isinstance(value, enum_cls):
-        raise ValueError(f"{owner}.{name} must be a {enum_cls.__name__} ({_allowed(enum_cls)}), got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a {enum_cls.__name__} ({_allowed(enum_cls)}), got {shown(value)}")
 
 
 def enum_member(owner: str, name: str, value: Any, enum_cls: type[enum.Enum]) -> Any:
@@ -118,7 +133,7 @@ def enum_member(owner: str, name: str, value: Any, enum_cls: type[enum.Enum]) ->
     try:
         return enum_cls(value)
     except ValueError:
-        raise ValueError(f"{owner}.{name} must be one of {_allowed(enum_cls)}, got {value!r}") from None
+        raise ValueError(f"{owner}.{name} must be one of {_allowed(enum_cls)}, got {shown(value)}") from None
 
 
 # --- field types for parsing: how a file's value becomes the field's --------------------------------
@@ -133,12 +148,12 @@ def _number(value: Any) -> float:
             pass
     elif isinstance(value, (int, float)) and not isinstance(value, bool):
         return value
-    raise ValueError(f"must be a number, got {value!r}")
+    raise ValueError(f"must be a number, got {shown(value)}")
 
 
 def _path(value: Any) -> str | None:
     if value is not None and not (isinstance(value, str) and value):
-        raise ValueError(f"must be {_PATH}, got {value!r}")
+        raise ValueError(f"must be {_PATH}, got {shown(value)}")
     return value
 
 
@@ -146,7 +161,7 @@ def _named_pairs(value: Any) -> Any:
     """A `{name: value}` mapping or a list of [name, value] pairs (how a tuple of pairs is written back)."""
     items = list(value.items()) if isinstance(value, dict) else value
     if not isinstance(items, (list, tuple)) or not all(isinstance(i, (list, tuple)) and len(i) == 2 for i in items):
-        raise ValueError(f"must be a mapping {{name: value}} or a list of [name, value] pairs, got {value!r}")
+        raise ValueError(f"must be a mapping {{name: value}} or a list of [name, value] pairs, got {shown(value)}")
     return tuple((str(k), v) for k, v in items)
 
 
@@ -186,7 +201,7 @@ def parse_config(cls: type, data: Any, where: str, error: type[ValueError] = Val
     except ValidationError as exc:
         errors += exc.errors(include_url=False)
     if errors:
-        raise error("; ".join(_messages(cls, where, errors)))
+        raise error(_capped("; ".join(_messages(cls, where, errors))))
     return config
 
 
@@ -253,7 +268,8 @@ def _messages(cls: type, where: str, errors: list[dict[str, Any]]) -> list[str]:
         parts = []
         if "unknown" in kinds:
             allowed = sorted(f.name for f in dataclasses.fields(owner))
-            parts.append(f"unknown field(s) {sorted(kinds['unknown'])} (allowed: {allowed})")
+            unknown = [shown(name, 40) for name in sorted(kinds["unknown"])]
+            parts.append(f"unknown field(s) [{', '.join(unknown)}] (allowed: {allowed})")
         if "missing" in kinds:
             parts.append(f"missing field(s) {kinds['missing']}")
         out.append(f"{_path_text(where, parent)}: {owner.__name__} has " + "; ".join(parts))
@@ -268,17 +284,17 @@ def _message(cls: type, where: str, e: dict[str, Any], loc: tuple[Any, ...]) -> 
     hints = _types_along(cls, loc)
     if e["type"] == "value_error" and (not loc or dataclasses.is_dataclass(_strip(hints[-1]))):
         # The dataclass's own __post_init__ refused it; its message already names Owner.field.
-        return f"{_path_text(where, loc)}: {e['ctx']['error']}"
+        return f"{_path_text(where, loc)}: {_capped(str(e['ctx']['error']))}"
     if e["type"] == "value_error":
-        detail = str(e["ctx"]["error"])
+        detail = _capped(str(e["ctx"]["error"]))
     elif e["type"] == "missing":  # an item of a fixed-length tuple
-        detail = f"is missing, got {e['input']!r}"
+        detail = f"is missing, got {shown(e['input'])}"
     elif e["type"] == "enum" and isinstance(_strip(hints[-1]), type):
-        detail = f"must be one of {_allowed(_strip(hints[-1]))}, got {e['input']!r}"
+        detail = f"must be one of {_allowed(_strip(hints[-1]))}, got {shown(e['input'])}"
     elif e["type"].split("_")[0] in _KINDS:
-        detail = f"must be {_KINDS[e['type'].split('_')[0]]}, got {e['input']!r}"
+        detail = f"must be {_KINDS[e['type'].split('_')[0]]}, got {shown(e['input'])}"
     else:
-        detail = f"{e['msg'][0].lower()}{e['msg'][1:]}, got {e['input']!r}"
+        detail = f"{e['msg'][0].lower()}{e['msg'][1:]}, got {shown(e['input'])}"
     # The error is at a field of the nearest enclosing dataclass: name it as Owner.field[i]...
     owners = [i for i, hint in enumerate(hints[:-1]) if dataclasses.is_dataclass(_strip(hint))]
     if not owners:

@@ -102,6 +102,17 @@ def test_demo_report_holds_every_table_and_picture(demo_run):
     assert {"l2_mean_upto_avg_m", "l2_at_avg_m", "occ_miou_pct", "meta_overall_acc_pct"} <= set(metrics["scalars"])
 
 
+@pytest.mark.slow
+def test_demo_report_names_no_path_of_the_machine_it_was_made_on(demo_run):
+    """Paths relative to the run folder or to the checkout (occvla.experiments.report_paths)."""
+    out, _ = demo_run
+    report = (out / "report.md").read_text()
+    for machine in (str(out.resolve().parent), str(SHIPPED_BASE.parents[1])):
+        assert machine not in report, machine
+    assert "the base's (base/tiny-synthetic/vqvae)" in report and "from the base `base/tiny-synthetic`" in report
+    assert "- split: `prepared/val`" in report and "- checkpoint: `stage3/checkpoints/step_00000002`" in report
+
+
 def test_demo_refuses_a_non_empty_run_directory(tmp_path, capsys):
     (tmp_path / "keep.txt").write_text("x")
     assert occvla_main(["demo", "--out", str(tmp_path), *MICRO]) == 2

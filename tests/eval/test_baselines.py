@@ -32,5 +32,16 @@ def test_baselines_scored_by_the_planning_metric_and_rendered():
     assert results["still"].l2_at_horizon_m.at_3s == pytest.approx((6.0**2 + 0.25) ** 0.5)
     table = render_baselines_table("model", results["cv"], [BaselineL2("stand still", results["still"])])
     rows = table.splitlines()
-    assert rows[2] == "| model | 0.50 | 0.50 | 0.50 | 0.50 | 0.50 | 1 |"
+    assert rows[0].endswith("| L2 Avg. (m) | frames (UniAD) | ST-P3 Avg. (m) | frames (ST-P3) |")
+    assert rows[2] == "| model | 0.50 | 0.50 | 0.50 | 0.50 | 1 | 0.50 | 1 |"
     assert rows[3].startswith("| stand still | 2.06 | 4.03 | 6.02 |")
+
+
+def test_baselines_table_counts_each_frame_set_and_marks_an_empty_one():
+    # A frame with 4 of 6 waypoints: in UniAD's frame set (its at-T values), not in ST-P3's.
+    velocity_B2 = torch.tensor([[2.0, 0.0]])
+    truth_BT2 = constant_velocity_BT2(velocity_B2) + torch.tensor([0.0, 0.5])
+    metric = PlanningL2Metric(sync=False)
+    metric.update(constant_velocity_BT2(velocity_B2), truth_BT2, torch.tensor([[True] * 4 + [False] * 2]))
+    row = render_baselines_table("model", metric.compute(), []).splitlines()[2]
+    assert row == "| model | 0.50 | 0.50 | 0.00 | 0.33 | 1 | - | 0 |"

@@ -65,8 +65,9 @@ def test_eval_scores_every_frame_and_its_l2_matches_the_written_predictions(setu
     rows = [json.loads(line) for line in (evaluated / "predictions.jsonl").read_text().splitlines()]
     assert [r["sample_token"] for r in rows] == [e.sample_token for e in index.entries]
     assert all(r["gt_text"] == read_record(setup["val"], r["sample_token"]).cot.target for r in rows)
-    # Recompute planning L2 in both conventions from the written waypoints and the records: only the
-    # frames with all 6 future waypoints count (VAD / ST-P3), the scene's last 6 frames do not.
+    # Recompute planning L2 in both conventions from the written waypoints and the records: ST-P3 / VAD
+    # score only the frames with all 6 future waypoints, not the scene's last 6 frames; UniAD scores every
+    # frame, its official formula masking the missing waypoints and dividing the per-step sums by all frames.
     per_frame = []
     records = [read_record(setup["val"], row["sample_token"]) for row in rows]
     for row, record in zip(rows, records, strict=True):
@@ -74,6 +75,9 @@ def test_eval_scores_every_frame_and_its_l2_matches_the_written_predictions(setu
             per_frame.append(np.linalg.norm(np.asarray(row["waypoints"]) - np.asarray(record.ego_future), axis=1))
     l2_FT = np.stack(per_frame)
     assert 0 < len(per_frame) < len(rows)
+    mask_BT2 = np.repeat(np.stack([r.future_valid for r in records])[..., None], 2, axis=-1)
+    diff_BT2 = np.asarray([row["waypoints"] for row in rows]) - np.stack([r.ego_future for r in records])
+    uniad_T = np.sqrt((diff_BT2 ** 2 * mask_BT2).sum(axis=-1)).sum(axis=0) / len(rows)
     counts = metrics["frame_counts"]
     # QA and occupancy are on every key frame of the split, counted in the world's sample table.
     samples = json.loads((setup["root"] / "world" / "nuscenes" / "v1.0-synth" / "sample.json").read_text())
@@ -84,13 +88,23 @@ def test_eval_scores_every_frame_and_its_l2_matches_the_written_predictions(setu
     assert counts["occupancy"] == counts["driving"] == key_frames == len(rows)
     assert counts["planning"] == len(per_frame) == metrics["results"]["planning_l2"]["num_frames"]
     assert counts["planning"] == metrics["results"]["collision"]["num_frames"]
+    assert counts["planning_uniad"] == len(rows) == metrics["results"]["planning_l2"]["num_frames_uniad"]
+    assert counts["planning_uniad"] == metrics["results"]["collision"]["num_frames_uniad"]
+    frame_sets = metrics["planning_frame_sets"]
+    assert {name: (s["frame_set"], s["frames"]) for name, s in frame_sets.items()} == {
+        "st_p3": ("full_future", len(per_frame)), "uniad": ("every_frame", len(rows)),
+        "any_collision": ("full_future", len(per_frame))}
+    report = (evaluated / "report.md").read_text()
+    assert (f"planning L2 / collision, ST-P3 / VAD conventions {len(per_frame)} frames (all 6 future waypoints), "
+            f"UniAD convention {len(rows)} frames") in report
+    assert f"'UniAD: at waypoint T' {len(rows)} frames, every evaluated key frame" in report
     assert counts["meta_action"] == sum(r.meta_action is not None for r in records)
     assert counts["qa_questions"] == 3 and counts["qa_frames"] >= 1
     assert all((row["gt_meta_action"] is None) == (r.meta_action is None) for row, r in zip(rows, records, strict=True))
     assert f"Occ3D mIoU {key_frames} frames" in (evaluated / "report.md").read_text()
     scalars = metrics["scalars"]
     for name, waypoint in (("1s", 2), ("2s", 4), ("3s", 6)):
-        assert math.isclose(scalars[f"l2_at_{name}_m"], l2_FT[:, waypoint - 1].mean(), rel_tol=1e-5, abs_tol=1e-6)
+        assert math.isclose(scalars[f"l2_at_{name}_m"], uniad_T[waypoint - 1], rel_tol=1e-5, abs_tol=1e-6)
         assert math.isclose(scalars[f"l2_mean_upto_{name}_m"], l2_FT[:, :waypoint].mean(), rel_tol=1e-5, abs_tol=1e-6)
     assert 0.0 <= scalars["occ_miou_pct"] <= 100.0 and "model_grid_occ_miou_pct" in scalars
     assert "qa_acc_pct" in scalars and "meta_overall_acc_pct" in scalars
@@ -327,5 +341,17 @@ def test_comparison_report_reads_evaluations_back_and_shows_the_seed_spread(eval
     assert len(rows) == 2 and "± 0.00" in rows[0] and "±" not in rows[1]  # two identical seeds: sd 0
     assert "| ✓ |" in rows[0] and "| ✗ |" in rows[1]
     assert "## Occupancy" in report and "## NuScenes-QA" in report
+    assert loaded.planning.l2.num_frames_uniad == loaded.planning.collision.num_frames_uniad == \
+        json.loads((evaluated / "metrics.json").read_text())["frame_counts"]["planning_uniad"]
+    # An evaluation written before UniAD's frame set: it loads, and its table says what its UniAD row scored.
+    older = json.loads((evaluated / "metrics.json").read_text())
+    for family in ("planning_l2", "collision"):
+        for key in ("num_frames_uniad", "l2_per_waypoint_uniad_m", "rate_per_waypoint_uniad_pct"):
+            older["results"][family].pop(key, None)
+    (tmp_path / "older").mkdir()
+    (tmp_path / "older" / "metrics.json").write_text(json.dumps(older))
+    assert load_results(tmp_path / "older").planning.l2.num_frames_uniad is None
+    older_report = comparison_report([ComparedRun("OccVLA", (), (tmp_path / "older",))], "older")
+    assert "an evaluation written before UniAD's frame set was scored" in older_report
     with pytest.raises(DataFormatError, match="not a finished `occvla eval` folder"):
         load_results(tmp_path)

@@ -47,6 +47,10 @@ def test_two_process_reduction_equals_single_process(tmp_path):
     reference = _load_worker().compute_results(rank=0, world=1)
     # The data must exercise the metrics, or this test could not fail.
     assert reference["planning"]["num_frames"] == 6 and reference["planning"]["num_frames_skipped"] == 1
+    # UniAD's frame set holds the partial frame too (its valid steps summed, all 7 in the denominator).
+    assert reference["planning"]["num_frames_uniad"] == reference["collision"]["num_frames_uniad"] == 7
+    assert reference["planning"]["l2_per_waypoint_uniad_m"][:4] != reference["planning"]["l2_per_waypoint_m"][:4]
+    assert 0 < reference["collision"]["rate_at_horizon_pct"]["at_3s"] < 100
     assert 0 < reference["collision"]["rate_any_upto_horizon_pct"]["at_3s"] < 100
     assert reference["qa"]["num_questions"] == 21
     for rank, out in enumerate(outs):

@@ -3,6 +3,7 @@ the ego-state / visible-scene meta-action classifiers (issue 13, part 4)."""
 
 import dataclasses
 import json
+import types
 
 import numpy as np
 import pytest
@@ -95,3 +96,13 @@ def test_visible_scene_features_are_the_simulators_for_every_prepared_frame(micr
     score = score_classifier("visible scene", records["train"], records["val"], features)
     assert score.frames == sum(r.meta_action is not None for r in records["val"]) > 0
     assert 0 <= score.both_right_pct <= min(score.velocity_acc_pct, score.direction_acc_pct)
+
+
+def test_visible_scene_features_of_a_causal_world_come_from_its_own_simulator():
+    # a world written with --world-version 2 must be re-simulated as version 2: version 1 would give
+    # another scene under the same name, with other features
+    scene = types.SimpleNamespace(scene_name="scene-0001")
+    features = visible_scene_features(7, 10, [scene], world_version=2)
+    truth = simulate_scene(7, 1, 10, world_version=2).features
+    assert [features[("scene-0001", f)] for f in range(10)] == [[float(v) for v in t.values()] for t in truth]
+    assert features != visible_scene_features(7, 10, [scene])

@@ -29,21 +29,24 @@ def test_pure_functions_on_the_hand_case():
         l2_mean_upto_horizon(l2_T, 0)
 
 
-def test_metric_reports_both_conventions_and_skips_incomplete_futures():
+def test_metric_reports_both_conventions_each_over_its_frame_set():
     pred = torch.stack([GT_T2 + OFFSETS_T2, GT_T2 + 100.0])
     gt = torch.stack([GT_T2, GT_T2])
     valid = torch.ones(2, 6, dtype=torch.bool)
-    valid[1, 5] = False  # frame 1's scene ends before 3 s: it must not count, whatever its error
+    valid[1, 5] = False  # frame 1's scene ends before 3 s: outside ST-P3's frame set, inside UniAD's
     metric = PlanningL2Metric()
     metric.update(pred, gt, valid)
     r = metric.compute()
-    assert r.num_frames == 1 and r.num_frames_skipped == 1
-    assert r.l2_at_horizon_m.as_tuple() == pytest.approx((0.5, 1.0, 3.0, 4.5 / 3))  # avg = 1.5
-    # avg = (0.3 + 0.45 + 0.866667) / 3 = 0.538889
+    assert r.num_frames == 1 and r.num_frames_skipped == 1 and r.num_frames_uniad == 2
+    # ST-P3, frame 0 alone: avg = (0.3 + 0.45 + 0.866667) / 3 = 0.538889
     assert r.l2_mean_upto_horizon_m.as_tuple() == pytest.approx(
         (0.3, 0.45, 5.2 / 6, (0.3 + 0.45 + 5.2 / 6) / 3)
     )
     assert r.l2_per_waypoint_m == pytest.approx(ERRORS_T)
+    # UniAD, both frames: frame 1 is 100 * sqrt(2) off at its 5 waypoints and adds 0 at the missing 6th.
+    off = 100.0 * math.sqrt(2.0)
+    assert r.l2_per_waypoint_uniad_m == pytest.approx([(e + off) / 2 for e in ERRORS_T[:5]] + [3.0 / 2])
+    assert r.l2_at_horizon_m.as_tuple()[:3] == pytest.approx(((0.5 + off) / 2, (1.0 + off) / 2, 1.5))
 
 
 def test_dataset_mean_pools_frames_across_updates():
@@ -57,21 +60,26 @@ def test_dataset_mean_pools_frames_across_updates():
     assert metric.compute().l2_at_horizon_m is None
 
 
-def test_no_scored_frame_gives_none_not_zero():
+def test_an_empty_frame_set_gives_none_not_zero():
     metric = PlanningL2Metric()
+    r = metric.compute()
+    assert r.l2_mean_upto_horizon_m is None and r.l2_at_horizon_m is None and r.num_frames_uniad == 0
+    # A scene's last key frame (no future at all) is in UniAD's frame set only, adding 0 at every step.
     metric.update(GT_T2[None], GT_T2[None], torch.zeros(1, 6, dtype=torch.bool))
     r = metric.compute()
     assert r.l2_mean_upto_horizon_m is None and r.num_frames == 0 and r.num_frames_skipped == 1
+    assert r.l2_at_horizon_m.as_tuple() == (0.0, 0.0, 0.0, 0.0) and r.num_frames_uniad == 1
 
 
-def test_padding_in_skipped_frames_is_allowed_but_nan_in_scored_frames_is_an_error():
+def test_padding_at_missing_steps_is_allowed_but_nan_at_a_valid_step_is_an_error():
     metric = PlanningL2Metric()
-    pred = torch.stack([GT_T2, torch.full((6, 2), math.nan)])
+    pred = torch.stack([GT_T2, GT_T2.clone()])
+    pred[1, 5] = math.nan
     valid = torch.tensor([[True] * 6, [True] * 5 + [False]])
     metric.update(pred, torch.stack([GT_T2, GT_T2]), valid)
-    assert metric.compute().num_frames == 1
+    assert metric.compute().num_frames == 1 and metric.compute().l2_at_horizon_m.at_3s == 0.0
     valid[1, 5] = True
-    with pytest.raises(ValueError, match="pred_BT2 holds non-finite"):
+    with pytest.raises(ValueError, match="pred_BT2 holds non-finite values at valid future waypoints"):
         metric.update(pred, torch.stack([GT_T2, GT_T2]), valid)
 
 

@@ -70,6 +70,11 @@ def test_planning_table_table_1_shape_both_conventions():
         "| OccVLA | UniAD: at waypoint T | 0.50 | 1.00 | 3.00 | 1.50 | 0.00 | 0.00 | 0.00 | 0.00 |\n"
         "| OccVLA | any collision up to T | - | - | - | - | 0.00 | 100.00 | 100.00 | 66.67 |\n"
         "\n" + PLANNING_LEGEND + "\n"
+        "Frames scored: 'ST-P3: mean over waypoints up to T' 1 frames, the frames with all 6 future waypoints "
+        "(VAD's fut_valid_flag); 'UniAD: at waypoint T' 1 frames, every evaluated key frame (UniAD's "
+        "PlanningMetric: a missing waypoint adds 0 to the L2 and collision sums and the frame stays in the "
+        "denominator); 'any collision up to T' 1 frames, the frames with all 6 future waypoints (VAD's "
+        "fut_valid_flag).\n"
         "Collision check, exact: the oriented ego box on each waypoint (rear axle), exact overlap with every "
         "annotated agent's box at that time.\n"
     )
@@ -102,11 +107,32 @@ def test_planning_table_ablation_with_settings_and_seed_spread():
     assert lines[5] == (
         "| OccVLA | ✓ | UniAD: at waypoint T | 0.50 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 0.00 | 1.50 ± 0.00 | - | - | - | - |"
     )
-    assert len(lines) == 2 + 4 + 2  # header, 2 conventions x 2 rows (no collision row), blank, legend
+    assert len(lines) == 2 + 4 + 3  # header, 2 conventions x 2 rows (no collision row), blank, legend, frames
+    assert lines[-1].startswith("Frames scored: 'ST-P3: mean over waypoints up to T' 1 frames,")
     with pytest.raises(ValueError, match="setting columns"):
         planning_table([ReportRow("a", (entry,), (("x", "1"),)), ReportRow("b", (entry,))])
     with pytest.raises(ValueError, match="at least one result"):
         ReportRow("a", ())
+
+
+def test_frames_caption_per_row_when_counts_differ_and_for_an_evaluation_before_uniads_frame_set():
+    entry = _planning_entry(False)
+    partial = PlanningL2Metric()
+    valid = torch.ones(2, 6, dtype=torch.bool)
+    valid[1, 3:] = False
+    partial.update(torch.stack([GT_T2 + OFFSETS_T2] * 2), torch.stack([GT_T2] * 2), valid)
+    older = PlanningEntry(replace(entry.l2, l2_per_waypoint_uniad_m=None, num_frames_uniad=None))
+    table = planning_table([ReportRow("A", (PlanningEntry(partial.compute()),), (("set", "x"),)),
+                            ReportRow("B", (entry, older), (("set", "y"),))])
+    captions = [line for line in table.splitlines() if line.startswith("Frames scored")]
+    assert captions[0].startswith("Frames scored, A x: 'ST-P3: mean over waypoints up to T' 1 frames, the frames "
+                                  "with all 6 future waypoints (VAD's fut_valid_flag); 'UniAD: at waypoint T' 2 frames, "
+                                  "every evaluated key frame")
+    # The older evaluation's UniAD values were over the full-future frames: the caption says so.
+    assert captions[1] == ("Frames scored, B y: 'ST-P3: mean over waypoints up to T' 1 frames, the frames with all 6 "
+                           "future waypoints (VAD's fut_valid_flag); 'UniAD: at waypoint T' 1 frames, the frames with "
+                           "all 6 future waypoints (VAD's fut_valid_flag) (an evaluation written before UniAD's frame "
+                           "set was scored).")
 
 
 def test_qa_table_table_3_shape():

@@ -23,6 +23,7 @@ SEEDS = (0, 1)
 MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--seeds", *map(str, SEEDS), "--vqvae-steps", "1",
          "--stage1-steps", "1", "--stage2-steps", "1", "--stage3-steps", "1", "--global-batch-size", "1",
          "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-max-frames", "4"]
+CHECKOUT = Path(__file__).resolve().parents[2]
 SHARED_RUNS = ("stage1",)  # from the shipped base: no VQ-VAE trained here
 
 
@@ -107,6 +108,23 @@ def test_variants_differ_in_their_configs_and_share_the_common_prefix(ablation_r
     # The variants' evaluations are their own: the per-seed eval folders point at four checkpoints.
     checkpoints = {json.loads((seed_dir(out, 0) / "eval" / v.key / "metrics.json").read_text())["checkpoint"] for v in VARIANTS}
     assert len(checkpoints) == 4 and "## Runs" in report
+
+
+@pytest.mark.slow
+def test_the_reports_name_no_path_of_the_machine_they_were_made_on(ablation_run):
+    """ablation.md / .json / _config.json: paths relative to the ablation folder (runs, evaluations) or
+    to the checkout (the base), so a report read elsewhere says nothing of this tmp dir or checkout."""
+    out, _ = ablation_run
+    for name in ("ablation.md", "ablation.json", "ablation_config.json"):
+        text = (out / name).read_text()
+        for machine in (str(out.resolve().parent), str(CHECKOUT)):  # the tmp dir, the checkout
+            assert machine not in text, (name, machine)
+    content = json.loads((out / "ablation.json").read_text())
+    assert content["config"]["base"] == "base/tiny-synthetic"
+    assert content["variants"]["occ_hist"]["eval_dirs"]["0"] == "seed_0/eval/occ_hist"
+    stage2 = next(r["config"] for r in content["runs"] if (r["seed"], r["name"]) == (0, "stage2_occ"))
+    assert (stage2["init_from"], stage2["vqvae_from"]) == ("seed_0/stage1", "base/tiny-synthetic/vqvae")
+    assert "the base `base/tiny-synthetic`" in (out / "ablation.md").read_text()
 
 
 @pytest.mark.slow

@@ -9,16 +9,22 @@ from pathlib import Path
 import pytest
 import torch
 
+from occvla.data.tokenizer import load_tokenizer
 from occvla.experiments.base_check import (
     CARD_FILE,
     CHECK_FILE,
     SECTION_TITLE,
+    VQVAE_DIR,
     measure_prepared,
     prepare_slice,
     read_numbers,
     stage1_task,
     text_loss,
 )
+from occvla.models.checkpoint import VQVAE_DECODER_PREFIX, load_model_weights, resolve_checkpoint
+from occvla.models.stage import Stage
+from occvla.train.occvla_task import build_model
+from occvla.train.stages import resolve_config
 
 BASE = Path(__file__).resolve().parents[2] / "base" / "tiny-synthetic"
 # The stored numbers were measured on another run (possibly another thread count): float summation
@@ -27,6 +33,17 @@ IOU_POINTS = 0.5
 LOSS_RELATIVE = 0.01
 
 pytestmark = pytest.mark.skipif(not BASE.is_dir(), reason=f"the shipped base folder {BASE} is absent")
+
+
+def test_the_shipped_vqvae_is_a_released_model_not_a_run():
+    """Weights, config, what trained it and the manifest: the optimizer and RNG state are the run's."""
+    checkpoint = resolve_checkpoint(BASE / VQVAE_DIR)  # verifies every file against the manifest
+    assert sorted(p.name for p in checkpoint.iterdir()) == [
+        "config.json", "manifest.json", "model.safetensors", "trainer.json"]
+    config = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, [f"vqvae_from={BASE / VQVAE_DIR}"])
+    model, _ = build_model(config, load_tokenizer(BASE))
+    weights = load_model_weights(checkpoint)
+    assert all(torch.equal(v, weights[VQVAE_DECODER_PREFIX + k]) for k, v in model.occ_head.decoder.state_dict().items())
 
 
 @pytest.fixture(scope="module")

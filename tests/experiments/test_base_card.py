@@ -13,7 +13,15 @@ from torch.utils.tensorboard import SummaryWriter  # the card's wall times come 
 from occvla.data.tokenizer import TOKENIZER_DIRNAME, load_tokenizer
 from occvla.experiments.base_card import VQVAE_DIR, build_base, learning_curve
 from occvla.experiments.base_check import CHECK_FILE, SECTION_TITLE, CheckSlice, read_numbers
-from occvla.models.checkpoint import CHECKPOINTS_DIR, TrainerState, load_model_weights, resolve_checkpoint
+from occvla.experiments.base_stream import STREAM_DIR, STREAM_RUN
+from occvla.models.checkpoint import (
+    CHECKPOINTS_DIR,
+    VQVAE_DECODER_PREFIX,
+    CheckpointError,
+    TrainerState,
+    load_model_weights,
+    resolve_checkpoint,
+)
 from occvla.models.config import AdapterConfig, AdapterKind
 from occvla.models.config_io import config_to_json, read_model_config
 from occvla.models.occvla import OccVLA
@@ -24,7 +32,14 @@ from occvla.models.vqvae_config import VQVAEConfig
 from occvla.output_dir import OutputError
 from occvla.train import checkpoint as ckpt
 from occvla.train.config import TrainConfig, config_to_dict
+from occvla.train.distributed import DistInfo
+from occvla.train.occ_stream_init import is_stream_key
+from occvla.train.occvla_task import build_model
+from occvla.train.stages import resolve_config
+from occvla.train.vqvae_task import build_vqvae_task
 
+# A released model's VQ-VAE: weights, config, what trained it, the manifest (no optimizer or RNG state).
+WEIGHTS_ONLY = {"config.json", "manifest.json", "model.safetensors", "trainer.json"}
 # The card's check, on the smallest world synth writes (the shipped base's is tests/experiments/test_base.py's).
 SMALL_CHECK = CheckSlice(seed=8, scenes=2, frames_per_scene=2)
 
@@ -163,3 +178,52 @@ def test_without_phase_ones_run_the_card_quotes_the_base_folder_phase_two_starte
     (phase1 / "README.md").write_text("# no VLM line\n")
     with pytest.raises(FileNotFoundError, match="has no '- \\*\\*VLM\\*\\*:' line"):
         build_base(root, tmp_path / "base2", command="pretrain", check=SMALL_CHECK)
+
+
+def test_the_base_vqvae_holds_weights_only_and_loads_as_vqvae_from_and_as_init_from(root, tmp_path, micro_prepared):
+    out = build_base(root, tmp_path / "base", command="pretrain", check=SMALL_CHECK)
+    vq_ckpt = resolve_checkpoint(out / VQVAE_DIR)  # verifies the manifest
+    assert {p.name for p in vq_ckpt.iterdir()} == WEIGHTS_ONLY
+    assert set(json.loads((vq_ckpt / "manifest.json").read_text())["files"]) == WEIGHTS_ONLY - {"manifest.json"}
+    source = load_model_weights(resolve_checkpoint(root / "vqvae"))
+
+    # Stage 2's occupancy head decodes through the base's VQ-VAE decoder.
+    stage2 = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, [f"vqvae_from={out / VQVAE_DIR}"])
+    model, _ = build_model(stage2, load_tokenizer(micro_prepared / "train" / TOKENIZER_DIRNAME))
+    decoder = model.occ_head.decoder.state_dict()
+    assert decoder and all(torch.equal(v, source[VQVAE_DECODER_PREFIX + k]) for k, v in decoder.items())
+
+    # A VQ-VAE fine-tune starts from the base's weights.
+    finetune = resolve_config("tiny", Stage.VQVAE, [f"init_from={out / VQVAE_DIR}"])
+    task = build_vqvae_task(finetune, DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")),
+                            micro_prepared)
+    started = task.model.state_dict()
+    assert started.keys() == source.keys() and all(torch.equal(started[k], source[k]) for k in source)
+
+    # It is not a run: resuming it is refused, saying what to do instead.
+    optimizer = torch.optim.AdamW(task.model.parameters())
+    with pytest.raises(CheckpointError, match=rf"holds weights only .* --set init_from={vq_ckpt}$"):
+        ckpt.load_training_state(vq_ckpt, task.model, optimizer)
+
+
+def test_a_pretrained_occupancy_stream_is_shipped_as_its_keys_only_and_starts_stage_2(root, tmp_path, micro_prepared):
+    tokenizer = load_tokenizer(micro_prepared / "train" / TOKENIZER_DIRNAME)
+    stream_config = tiny().with_tokenizer(tokenizer)
+    torch.manual_seed(3)
+    trained = OccVLA(stream_config)
+    _save(root / STREAM_RUN, trained, config_to_json(stream_config),
+          TrainConfig(stage=Stage.JOINT_OCC_LANGUAGE, max_steps=5, global_batch_size=4, micro_batch_size=2), step=5)
+    _metrics(root / STREAM_RUN, [{"kind": "train", "step": 5, "loss": 4.0},
+                                 {"kind": "val", "step": 5, "loss": 3.5, "occ_iou_car_pct": 41.5}])
+    out = build_base(root, tmp_path / "base", command="pretrain", check=SMALL_CHECK)
+    shipped = load_model_weights(resolve_checkpoint(out / STREAM_DIR))
+    expected = {k for k, _ in trained.named_parameters() if is_stream_key(k)}
+    assert set(shipped) == expected and all(torch.equal(shipped[k], trained.state_dict()[k]) for k in expected)
+    assert {p.name for p in resolve_checkpoint(out / STREAM_DIR).iterdir()} == WEIGHTS_ONLY
+    card = (out / "README.md").read_text()
+    assert f"--set occ_stream_from={out.as_posix()}/{STREAM_DIR}" in card and "occ_iou_car_pct 41.5" in card
+    # stage 2 takes it over a stage-1 start, the stream from the base and nothing else
+    stage2 = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, [f"occ_stream_from={out / STREAM_DIR}"])
+    model, _ = build_model(stage2, tokenizer)
+    state = model.state_dict()
+    assert all(torch.equal(state[k], shipped[k]) for k in expected)

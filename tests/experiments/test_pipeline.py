@@ -137,3 +137,14 @@ def test_the_ablation_report_does_not_import_the_ablation_runner():
     tree = ast.parse((Path(experiments.__file__).parent / "ablation_report.py").read_text())
     imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
     assert "occvla.experiments.ablation" not in imported
+
+
+def test_stage_2_takes_the_bases_occupancy_stream_only_where_the_base_ships_one(tmp_path):
+    from occvla.experiments.base_stream import STREAM_DIR
+    from occvla.experiments.pipeline import base_stream, lineage
+
+    assert base_stream(None) is None and base_stream(tmp_path) is None
+    (tmp_path / STREAM_DIR).mkdir()
+    assert base_stream(tmp_path) == tmp_path / STREAM_DIR
+    fields = lineage(tmp_path / "s1", occ_stream_from=base_stream(tmp_path))
+    assert fields["occ_stream_from"] == str((tmp_path / STREAM_DIR).resolve()) and "vqvae_from" not in fields

@@ -131,6 +131,28 @@ def key_data(world: Path, sample_token: str, channel: str) -> dict:
                 and channel_of[d["calibrated_sensor_token"]] == channel)
 
 
+def prepare_train(world: Path, out: Path, *flags: str) -> int:
+    from occvla.cli import main
+
+    return main(["prepare", "--synthetic", str(world), "--split", "train", "--out", str(out), *flags])
+
+
+def strict_then_skip(world: Path, tmp_path: Path, capsys, message: str) -> dict:
+    """Strict: exit 2 naming the culprit, no split. --skip-bad: a split whose summary lists the frames
+    skipped, each with the same reason. Returns that summary."""
+    assert prepare_train(world, tmp_path / "strict") == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert not (tmp_path / "strict").exists()
+    assert prepare_train(world, tmp_path / "lenient", "--skip-bad") == 0
+    summary = json.loads((tmp_path / "lenient" / "summary.json").read_text())
+    assert summary["skipped"] and all(message in s["reason"] for s in summary["skipped"]), summary["skipped"]
+    written = {e["sample_token"] for e in json.loads((tmp_path / "lenient" / "index.json").read_text())["entries"]}
+    assert written.isdisjoint(s["key"] for s in summary["skipped"])
+    assert len(written) + summary["num_skipped"] == summary["num_key_frames"]
+    return summary
+
+
 def png_claiming(path: Path, width: int, height: int) -> Path:
     """A few-hundred-byte PNG whose header claims `width` x `height` pixels (a decompression bomb's
     header: decoding it would allocate width x height x 3 bytes)."""

@@ -13,7 +13,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from occvla.cli import main
 from occvla.data.errors import DataFormatError
 from occvla.data.occ3d import load_scene_split
 from occvla.data.prepare_config import PrepareConfig, PrepareSources
@@ -27,29 +26,11 @@ from .boundaries_world import (
     edit_record,
     key_data,
     one_scene_world,
+    prepare_train,
+    strict_then_skip,
     table,
     train_chain,
 )
-
-
-def _prepare(world: Path, out: Path, *flags: str) -> int:
-    return main(["prepare", "--synthetic", str(world), "--split", "train", "--out", str(out), *flags])
-
-
-def _strict_then_skip(world: Path, tmp_path: Path, capsys, message: str) -> dict:
-    """Strict: exit 2 naming the culprit, no split. --skip-bad: a split whose summary lists the frames
-    skipped, each with the same reason. Returns that summary."""
-    assert _prepare(world, tmp_path / "strict") == 2
-    err = capsys.readouterr().err
-    assert message in err, err
-    assert not (tmp_path / "strict").exists()
-    assert _prepare(world, tmp_path / "lenient", "--skip-bad") == 0
-    summary = json.loads((tmp_path / "lenient" / "summary.json").read_text())
-    assert summary["skipped"] and all(message in s["reason"] for s in summary["skipped"]), summary["skipped"]
-    written = {e["sample_token"] for e in json.loads((tmp_path / "lenient" / "index.json").read_text())["entries"]}
-    assert written.isdisjoint(s["key"] for s in summary["skipped"])
-    assert len(written) + summary["num_skipped"] == summary["num_key_frames"]
-    return summary
 
 
 def test_an_annotation_without_translation_is_named_and_skippable(tmp_path, capsys):
@@ -59,7 +40,7 @@ def test_an_annotation_without_translation_is_named_and_skippable(tmp_path, caps
     edit_record(world, "sample_annotation", ann["token"], translation=DELETE)
     message = (f"{world / TABLES}/sample_annotation.json record {ann['token']!r} field 'translation' must be a "
                "list of 3 numbers, got None")
-    summary = _strict_then_skip(world, tmp_path, capsys, message)
+    summary = strict_then_skip(world, tmp_path, capsys, message)
     # The last frame reads it as an object, the 6 before as a future agent.
     assert [s["key"] for s in summary["skipped"]] == chain[-7:]
 
@@ -71,7 +52,7 @@ def test_sample_data_pointing_at_a_missing_ego_pose_is_named_and_skippable(tmp_p
     edit_record(world, "sample_data", data["token"], ego_pose_token="no-such-pose")
     message = (f"{world / TABLES}/sample_data.json record {data['token']!r} field 'ego_pose_token' points at "
                f"ego_pose 'no-such-pose', which {world / TABLES}/ego_pose.json does not hold")
-    summary = _strict_then_skip(world, tmp_path, capsys, message)
+    summary = strict_then_skip(world, tmp_path, capsys, message)
     assert [s["key"] for s in summary["skipped"]] == chain[-7:]  # every frame whose window holds that pose
 
 
@@ -82,17 +63,17 @@ def test_an_ego_pose_translation_that_is_no_list_of_numbers_is_named(tmp_path, c
     edit_record(world, "ego_pose", pose_token, translation="abc")
     message = (f"{world / TABLES}/ego_pose.json record {pose_token!r} field 'translation' must be a list of 3 "
                "numbers, got 'abc'")
-    _strict_then_skip(world, tmp_path, capsys, message)
+    strict_then_skip(world, tmp_path, capsys, message)
 
 
 def test_a_scene_whose_sample_chain_loops_is_named_and_skippable(tmp_path, capsys):
     world = copy_world(tmp_path)
     scene, chain = train_chain(world)
     edit_record(world, "sample", chain[-1], next=chain[2])
-    assert _prepare(world, tmp_path / "strict") == 2
+    assert prepare_train(world, tmp_path / "strict") == 2
     assert f"leads back to sample {chain[2]!r}: the scene's sample.next chain is a loop" in capsys.readouterr().err
     # The train split has one scene: skipping it leaves no frame, which is refused too, naming the scene.
-    assert _prepare(world, tmp_path / "lenient", "--skip-bad") == 2
+    assert prepare_train(world, tmp_path / "lenient", "--skip-bad") == 2
     err = capsys.readouterr().err
     assert "produced no frames" in err and f"scene:{scene}" in err and "is a loop" in err
     assert not (tmp_path / "lenient").exists()

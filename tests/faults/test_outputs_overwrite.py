@@ -94,3 +94,35 @@ def test_overwrite_replaces_a_split_prepare_wrote_and_the_result_is_complete(fau
     assert not (out / "frames" / "left-from-before.json").exists()  # replaced whole, not merged
     assert (out / "summary.json").read_bytes() == (fault_world["train"] / "summary.json").read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["train"]  # no temporary, no lock left beside it
+
+
+# --- an input overlapping a folder the same command wrote: refused by the input rule alone ------------------
+# The cases above also fail the marker rule (the world is synth's, not prepare's), so they would still be
+# refused, with another message, if the input rule were gone. Here the marker is the command's own: only
+# the input rule stands between --overwrite and deleting the inputs.
+
+@pytest.mark.parametrize(("relation", "out_of_world"), [
+    ("contains", ""), ("is", "nuscenes"), ("lies inside", "nuscenes/v1.0-synth")])
+def test_prepare_overwrite_of_its_own_folder_overlapping_its_dataroot_is_refused(relation, out_of_world,
+                                                                                 fault_world, tmp_path, capsys):
+    outer = tmp_path / "outer"
+    world = copy_tree(fault_world["world"], outer / "world")
+    out = world / out_of_world if out_of_world else outer
+    (out / MARKER_FILE).write_text(json.dumps({"command": "prepare", "format": 1}) + "\n")
+    before = tree_state(tmp_path)
+    assert main(_prepare_args(world, out, "--overwrite")) == 2
+    err = capsys.readouterr().err
+    assert f"{out}: --overwrite refused: it {relation} the nuScenes dataroot ({world / 'nuscenes'})" in err
+    assert changes(before, tree_state(tmp_path)) == {}
+
+
+def test_eval_overwrite_of_its_own_folder_holding_its_split_is_refused_and_the_split_is_intact(
+        fault_world, fault_run, tmp_path, capsys):
+    out = tmp_path / "evaluation"
+    split = copy_tree(fault_world["val"], out / "val")
+    (out / MARKER_FILE).write_text(json.dumps({"command": "eval", "format": 1}) + "\n")
+    before = tree_state(tmp_path)
+    assert main(["eval", "--split", str(split), "--checkpoint", str(fault_run), "--out", str(out), "--overwrite",
+                 "--no-progress"]) == 2
+    assert f"{out}: --overwrite refused: it contains --split ({split})" in capsys.readouterr().err
+    assert changes(before, tree_state(tmp_path)) == {}

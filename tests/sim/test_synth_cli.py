@@ -81,4 +81,5 @@ def test_truth_lanes_and_meta_files(world, micro):
                 assert lane[key] is None or lane[key] in ids
     meta = json.loads((world / META_FILE).read_text())
     assert meta["seed"] == micro["seed"] and meta["counts"]["frames"] == len(rows)
-    assert meta["args"] == {k: micro[k] for k in ("scenes", "frames_per_scene", "image_size", "seed", "val_fraction")}
+    assert meta["args"] == {**{k: micro[k] for k in ("scenes", "frames_per_scene", "image_size", "seed", "val_fraction")},
+                            "world_version": 1}  # the default; a world written before it existed is version 1

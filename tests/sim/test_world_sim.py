@@ -3,6 +3,7 @@ scene is a pure function of (seed, scene index)."""
 
 import math
 
+import pytest
 from shapely.geometry import Polygon
 
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M, KEYFRAME_DT_S
@@ -19,10 +20,11 @@ def _box(x, y, yaw, length, width):
                                    (-length / 2, width / 2))])
 
 
-def test_ego_never_overlaps_another_agent_and_never_jumps():
+@pytest.mark.parametrize("world_version", [1, 2])
+def test_ego_never_overlaps_another_agent_and_never_jumps(world_version):
     directions = set()
     for scene in range(SCENES):
-        sim = simulate_scene(5, scene, FRAMES)
+        sim = simulate_scene(5, scene, FRAMES, world_version)
         directions |= {m.direction for m in sim.intents}
         for f, (ex, ey, eyaw) in enumerate(sim.ego_poses):
             ego = _box(ex, ey, eyaw, EGO_LENGTH_M, EGO_WIDTH_M)
@@ -39,8 +41,9 @@ def test_ego_never_overlaps_another_agent_and_never_jumps():
     assert directions & {DirectionAction.CHANGE_LANE_LEFT, DirectionAction.CHANGE_LANE_RIGHT}
 
 
-def test_scene_is_a_pure_function_of_seed_and_index():
-    a, b = simulate_scene(3, 4, 12), simulate_scene(3, 4, 12)
+@pytest.mark.parametrize("world_version", [1, 2])
+def test_scene_is_a_pure_function_of_seed_and_index(world_version):
+    a, b = simulate_scene(3, 4, 12, world_version), simulate_scene(3, 4, 12, world_version)
     assert a.ego_poses == b.ego_poses and a.intents == b.intents
     assert [ag.history for ag in a.agents] == [ag.history for ag in b.agents]
-    assert simulate_scene(3, 5, 12).ego_poses != a.ego_poses
+    assert simulate_scene(3, 5, 12, world_version).ego_poses != a.ego_poses

@@ -266,6 +266,39 @@ def test_build_model_refuses_a_vqvae_checkpoint_that_is_not_one(staged_runs, mic
         build_model(config, tokenizer)
 
 
+def test_occ_stream_from_starts_stage_2_from_a_trained_stream_over_init_froms_vlm(staged_runs, micro_data):
+    from occvla.data.tokenizer import load_tokenizer
+    from occvla.models.checkpoint import load_model_weights
+
+    root, _ = staged_runs
+    tokenizer = load_tokenizer(micro_data["prepared"] / "train" / "tokenizer")
+    config = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, [f"init_from={root / 's1'}", f"vqvae_from={root / 'vqvae'}",
+                                                              f"occ_stream_from={root / 's2'}"])
+    model, _ = build_model(config, tokenizer)
+    stage1, stage2 = load_model_weights(root / "s1"), load_model_weights(root / "s2")
+    state = model.state_dict()
+    stream = [k for k in state if k.startswith("stream.") or (k.startswith("occ_head.") and ".decoder." not in k
+                                                                  and not k.startswith("occ_head.decoder."))]
+    stream = [k for k in stream if k in dict(model.named_parameters())]
+    assert stream and all(torch.equal(state[k], stage2[k]) for k in stream)
+    assert not all(torch.equal(stage1[k], stage2[k]) for k in stream)  # stage 2 trained them: the load shows
+    vlm = [k for k in state if k.startswith("backbone.")][:20]
+    assert all(torch.equal(state[k], stage1[k]) for k in vlm)
+
+
+def test_occ_stream_from_refuses_a_checkpoint_without_a_fitting_stream_and_other_stages(staged_runs, micro_data):
+    from occvla.data.tokenizer import load_tokenizer
+
+    root, _ = staged_runs
+    tokenizer = load_tokenizer(micro_data["prepared"] / "train" / "tokenizer")
+    config = resolve_config("tiny", Stage.JOINT_OCC_LANGUAGE, [f"init_from={root / 's1'}",
+                                                              f"occ_stream_from={root / 'vqvae'}"])
+    with pytest.raises(ValueError, match="occ_stream_from holds no 'stream"):
+        build_model(config, tokenizer)
+    with pytest.raises(ValueError, match="occ_stream_from starts stage 2's occupancy stream"):
+        resolve_config("tiny", Stage.DRIVING_FINETUNE, [f"occ_stream_from={root / 's2'}"])
+
+
 # Exact resume, as test_vqvae_training.py pins it for the VQ-VAE, at the smallest size that shows it: 2
 # steps, a checkpoint after each, every process killed while rank 0 writes step 2's manifest. What the
 # killed run had reached (its logged steps 1-2 and step 2's complete weights, snapshotted just before the

@@ -15,6 +15,7 @@ import numpy as np
 from PIL import Image
 
 from occvla.data.errors import DataFormatError
+from occvla.data.file_kind import not_a_regular_file
 
 # 24 MP: a 6000 x 4000 frame, 16 times a nuScenes camera image (1600 x 900); decoding it as RGB takes
 # 72 MB. Anything larger is no driving camera image.
@@ -22,6 +23,9 @@ MAX_IMAGE_PIXELS = 6000 * 4000
 
 
 def _open_header(path: Path, what: str) -> Image.Image:
+    problem = not_a_regular_file(path)  # before opening: a FIFO would block, a device be read without end
+    if problem is not None:
+        raise DataFormatError(f"{what} {problem}")
     try:
         image = Image.open(path)
     except FileNotFoundError as exc:

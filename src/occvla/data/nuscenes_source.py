@@ -6,8 +6,14 @@ sensor in nuScenes). Boxes are returned in that ego frame (x forward, y left, z 
 
 Every field read here is checked where it is read: a missing or ill-typed field, or a token that points
 at no record, is a BadFrameError naming the table file, the record's token and the field (so
-`--skip-bad` can skip the frame). Non-finite numbers pass through: the callers decide (an ego pose's
-are refused for the frames whose window holds it, a box's drop the box).
+`--skip-bad` can skip the frame). A non-finite number in an annotation is such an error too (the box
+would otherwise have to be dropped, unseen); an ego pose's pass through to the callers, which refuse
+them for the frames whose window holds the pose. Tokens are unique in each table and scene names in
+the scene table: the devkit and `scene_by_name` would otherwise keep one record and drop the other.
+
+Time moves forward within a scene (`scene_time_order`): each key frame, and per channel each capture
+(key frame or sweep) and its ego pose, is later than the one before it; an interval that goes back is
+refused for the frames whose window spans it.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +30,7 @@ from occvla.constants import CAMERA_NAMES
 from occvla.core.geometry import global_to_ego, quaternion_to_matrix, wrap_angle, yaw_of_matrix
 from occvla.data.devkit import NuScenes, category_to_detection_name
 from occvla.data.errors import BadFrameError, DataFormatError
+from occvla.data.frame_types import CameraInfo, ObjectBox
 from occvla.data.trajectory import EgoPose
 
 # The 13 tables the devkit's NuScenes class loads (nuscenes-devkit 1.2.0, NuScenes.table_names).
@@ -32,32 +40,6 @@ NUSCENES_TABLES: tuple[str, ...] = (
 )
 REFERENCE_SENSOR = "LIDAR_TOP"
 _SHOWN_VALUE_CHARS = 80  # a bad value is quoted in the error up to this length
-
-
-@dataclass(frozen=True)
-class CameraInfo:
-    name: str
-    path: str  # relative to the dataroot (sample_data.filename)
-    width: int
-    height: int
-    intrinsic_33: tuple[tuple[float, ...], ...]
-    sensor_to_ego_44: tuple[tuple[float, ...], ...]  # camera frame -> ego frame of this camera's capture
-
-
-@dataclass(frozen=True)
-class ObjectBox:
-    """An annotated agent in the key frame's ego frame."""
-
-    instance_token: str
-    category: str  # nuScenes category name, e.g. "vehicle.car"
-    detection_name: str | None  # nuScenes detection class (car, pedestrian, ...) or None
-    attributes: tuple[str, ...]  # e.g. ("vehicle.moving",)
-    center_xyz: tuple[float, float, float]
-    size_lwh: tuple[float, float, float]  # length (x), width (y), height (z) in the box frame
-    yaw: float  # radians, ego frame
-    velocity_xy: tuple[float, float]  # m/s, ego frame; NaN where the devkit cannot estimate it
-    num_lidar_pts: int
-    visibility: int  # nuScenes visibility token: 1 (0-40 % visible in the images) .. 4 (80-100 %); 0 unknown
 
 
 def check_tables(dataroot: Path, version: str) -> Path:
@@ -89,7 +71,7 @@ def _find_bad_table(table_root: Path) -> str:
 def open_nuscenes(dataroot: Path, version: str) -> NuScenes:
     table_root = check_tables(dataroot, version)
     try:
-        return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+        nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
     except (json.JSONDecodeError, UnicodeDecodeError, TypeError, AttributeError) as exc:
         raise DataFormatError(f"{_find_bad_table(table_root)} ({type(exc).__name__}: {exc})") from exc
     except KeyError as exc:
@@ -98,6 +80,21 @@ def open_nuscenes(dataroot: Path, version: str) -> NuScenes:
     except Exception as exc:  # the devkit's own checks raise a bare Exception (e.g. a map without log_tokens)
         raise DataFormatError(f"{table_root}: the nuScenes devkit cannot load the tables "
                               f"({type(exc).__name__}: {exc})") from exc
+    _check_unique_tokens(nusc)
+    return nusc
+
+
+def _check_unique_tokens(nusc: NuScenes) -> None:
+    """The devkit indexes each table by token, the last record winning: a second record with a token
+    would shadow the first (an annotation read twice, the other never), so it is refused."""
+    for name in NUSCENES_TABLES:
+        first_at: dict = {}
+        for position, record in enumerate(getattr(nusc, name)):
+            token = record.get("token")
+            if token in first_at:
+                raise DataFormatError(f"{nusc.table_root}/{name}.json: records {first_at[token]} and {position} both "
+                                      f"have token {_shown(token)}: tokens must be unique")
+            first_at[token] = position
 
 
 # --- checked field access ----------------------------------------------------------------------
@@ -161,6 +158,10 @@ def scene_by_name(nusc: NuScenes) -> dict[str, dict]:
         if not isinstance(name, str) or not name:
             raise DataFormatError(f"{_where(nusc, 'scene', scene)} field 'name' must be a non-empty string, "
                                   f"got {_shown(name)}")
+        if name in scenes:  # a choice between the two would drop one silently
+            raise DataFormatError(f"{nusc.table_root}/scene.json records {_shown(scenes[name].get('token'))} and "
+                                  f"{_shown(scene.get('token'))} both have name {_shown(name)}: scene names must be "
+                                  "unique")
         scenes[name] = scene
     return scenes
 
@@ -176,10 +177,92 @@ def scene_samples(nusc: NuScenes, scene: dict) -> list[dict]:
             raise BadFrameError(key, f"{holder} leads back to sample {token!r}: the scene's sample.next chain is a loop")
         seen.add(token)
         sample = _get(nusc, "sample", token, holder, key)
+        if sample.get("scene_token") != scene["token"]:  # two scenes would write (and count) its frame
+            raise BadFrameError(key, f"{holder} leads to sample {token!r}, whose field 'scene_token' is "
+                                     f"{_shown(sample.get('scene_token'))}, not this scene's {scene['token']!r}")
         samples.append(sample)
         holder = f"{_where(nusc, 'sample', sample)} field 'next'"
         token = _string(nusc, "sample", sample, "next", key, allow_empty=True)
     return samples
+
+
+def sample_timestamp(nusc: NuScenes, sample: dict) -> int:
+    """The key frame's timestamp (µs), checked."""
+    return _integer(nusc, "sample", sample, "timestamp", sample["token"])
+
+
+# --- time order ---------------------------------------------------------------------------------
+# Everything timed between two key frames must move forward: a repeated or backward timestamp is a
+# corrupt table, and the devkit would divide by it unasked (box_velocity's centred difference doubles
+# where two key frames share a timestamp, and is infinite where its two neighbours do).
+
+
+def _later(nusc: NuScenes, table: str, record: dict, before: dict, key: str, what: str) -> str | None:
+    """Why `record` is not later than `before` (both of `table`), or None when it is."""
+    now, then = (_integer(nusc, table, r, "timestamp", key) for r in (record, before))
+    if now > then:
+        return None
+    return (f"{_where(nusc, table, record)} field 'timestamp' ({now}) is not later than that of record "
+            f"{_shown(before.get('token'))} ({then}), {what}: timestamps must increase")
+
+
+def _captures_between(nusc: NuScenes, start: dict, end_token, key: str) -> list[dict]:
+    """One channel's sample_data from key-frame capture `start` along `next` to the next key frame's
+    capture (`end_token`), both included; just the two where the chain does not lead there."""
+    chain, seen = [start], {start.get("token")}
+    token = start.get("next")
+    while isinstance(token, str) and token and token not in seen:
+        if token == end_token:
+            break
+        data = _get(nusc, "sample_data", token, f"{_where(nusc, 'sample_data', chain[-1])} field 'next'", key)
+        if data.get("is_key_frame") is True:
+            break  # another key frame's capture first: the chain does not lead to `end_token`
+        chain.append(data)
+        seen.add(token)
+        token = data.get("next")
+    end = _get(nusc, "sample_data", end_token, "the sample's data", key)
+    return [*chain, end]
+
+
+def _interval_out_of_order(nusc: NuScenes, before: dict, after: dict, scene_name: str) -> str | None:
+    """Why something timed from key frame `before` to key frame `after` goes back in time, or None:
+    the samples, then per channel the captures (key frames and the sweeps between) and their ego poses."""
+    key = after["token"]
+    reason = _later(nusc, "sample", after, before, key, f"the key frame before it in scene {scene_name!r}")
+    if reason is not None:
+        return reason
+    data_before, data_after = before.get("data"), after.get("data")
+    if not (isinstance(data_before, dict) and isinstance(data_after, dict)):
+        return None  # named where a frame reads its sensors
+    for channel in sorted(set(data_before) & set(data_after), key=str):
+        start = _get(nusc, "sample_data", data_before[channel], f"{_where(nusc, 'sample', before)} field 'data'", key)
+        chain = _captures_between(nusc, start, data_after[channel], key)
+        for earlier, later in pairwise(chain):
+            reason = _later(nusc, "sample_data", later, earlier, key, f"the {channel} capture before it")
+            if reason is not None:
+                return reason
+            poses = [_get(nusc, "ego_pose", d.get("ego_pose_token"),
+                          f"{_where(nusc, 'sample_data', d)} field 'ego_pose_token'", key) for d in (earlier, later)]
+            reason = _later(nusc, "ego_pose", poses[1], poses[0], key,
+                            f"the ego pose of the {channel} capture before it")
+            if reason is not None:
+                return reason
+    return None
+
+
+def scene_time_order(nusc: NuScenes, scene: dict, samples: list[dict]) -> dict[int, str]:
+    """Key-frame index i -> why the interval from key frame i - 1 to i goes back in time (a timestamp
+    of a sample, a sample_data or an ego pose not later than the one before it); empty when none does.
+    A record that cannot be read is the interval's reason too."""
+    errors = {}
+    for index in range(1, len(samples)):
+        try:
+            reason = _interval_out_of_order(nusc, samples[index - 1], samples[index], scene["name"])
+        except BadFrameError as error:
+            reason = error.reason
+        if reason is not None:
+            errors[index] = reason
+    return errors
 
 
 def _sample_data(nusc: NuScenes, sample: dict, channel: str) -> dict:
@@ -214,9 +297,19 @@ def sample_lidar_top_xyz(nusc: NuScenes, sample: dict) -> tuple[float, float, fl
     return xyz
 
 
-def _rotation(nusc: NuScenes, table: str, record: dict, key: str) -> np.ndarray:
-    """The record's rotation quaternion as a matrix; all NaN where it holds a non-finite number."""
-    wxyz = _numbers(nusc, table, record, "rotation", 4, key)
+def _finite(nusc: NuScenes, table: str, record: dict, name: str, count: int, key: str) -> tuple[float, ...]:
+    values = _numbers(nusc, table, record, name, count, key)
+    if not all(math.isfinite(v) for v in values):
+        raise BadFrameError(key, f"{_where(nusc, table, record)} field {name!r} holds a non-finite number "
+                                 f"{_shown(list(values))}")
+    return values
+
+
+def _rotation(nusc: NuScenes, table: str, record: dict, key: str, finite: bool = False) -> np.ndarray:
+    """The record's rotation quaternion as a matrix; all NaN where it holds a non-finite number, or
+    with `finite` a BadFrameError naming it."""
+    read = _finite if finite else _numbers
+    wxyz = read(nusc, table, record, "rotation", 4, key)
     if not all(math.isfinite(v) for v in wxyz):
         return np.full((3, 3), np.nan)
     try:
@@ -282,10 +375,27 @@ def _annotation(nusc: NuScenes, token: str, key: str) -> _Annotation:
     return _Annotation(
         instance_token=ann["instance_token"],
         category=_string(nusc, "category", category, "name", key),
-        translation=_numbers(nusc, table, ann, "translation", 3, key),
-        rotation_33=_rotation(nusc, table, ann, key),
-        width_length_height=_numbers(nusc, table, ann, "size", 3, key),
+        translation=_finite(nusc, table, ann, "translation", 3, key),
+        rotation_33=_rotation(nusc, table, ann, key, finite=True),
+        width_length_height=_finite(nusc, table, ann, "size", 3, key),
     )
+
+
+def _annotation_time(nusc: NuScenes, ann: dict, key: str) -> int:
+    holder = f"{_where(nusc, 'sample_annotation', ann)} field 'sample_token'"
+    return _integer(nusc, "sample", _get(nusc, "sample", ann.get("sample_token"), holder, key), "timestamp", key)
+
+
+def _check_neighbour_time(nusc: NuScenes, ann: dict, other: dict, link: str, key: str) -> None:
+    """An instance's annotations run forward in time: `prev` in an earlier sample, `next` in a later one
+    (the devkit's velocity is their difference over the time between: backward, it flips or divides by 0)."""
+    own, theirs = _annotation_time(nusc, ann, key), _annotation_time(nusc, other, key)
+    if (theirs < own) if link == "prev" else (theirs > own):
+        return
+    order = "earlier" if link == "prev" else "later"
+    raise BadFrameError(key, f"{_where(nusc, 'sample_annotation', ann)} field {link!r} points at annotation "
+                             f"{_shown(other.get('token'))} of a sample at {theirs}, not {order} than its own "
+                             f"({own}): an instance's annotations must be in time order")
 
 
 def _box_velocity(nusc: NuScenes, token: str, key: str) -> np.ndarray:
@@ -297,6 +407,7 @@ def _box_velocity(nusc: NuScenes, token: str, key: str) -> np.ndarray:
         if isinstance(neighbour, str) and neighbour:  # "": none
             other = _get(nusc, table, neighbour, f"{_where(nusc, table, ann)} field {link!r}", key)
             _numbers(nusc, table, other, "translation", 3, key)  # named here, not as the devkit's KeyError
+            _check_neighbour_time(nusc, ann, other, link, key)
     try:
         velocity = np.asarray(nusc.box_velocity(token), dtype=np.float64)[:2]
     except (KeyError, TypeError, ValueError, IndexError) as exc:
@@ -345,10 +456,6 @@ def sample_boxes(nusc: NuScenes, sample: dict, ego: EgoPose) -> list[ObjectBox]:
     return boxes
 
 
-def box_is_finite(box: ObjectBox) -> bool:
-    return all(math.isfinite(v) for v in (*box.center_xyz, *box.size_lwh, box.yaw))
-
-
 @dataclass(frozen=True)
 class GlobalAgent:
     """An annotated agent of the detection classes, in the global frame (no velocity: cheap)."""
@@ -361,8 +468,8 @@ class GlobalAgent:
 
 
 def sample_agents_global(nusc: NuScenes, sample: dict) -> list[GlobalAgent]:
-    """The key frame's agents of the detection classes; those with a non-finite box are left out, as
-    `box_is_finite` leaves them out of the frame's objects."""
+    """The key frame's agents of the detection classes (a non-finite box is a BadFrameError, as in
+    `sample_boxes`)."""
     agents = []
     for token in sample["anns"]:
         box = _annotation(nusc, token, sample["token"])
@@ -370,7 +477,6 @@ def sample_agents_global(nusc: NuScenes, sample: dict) -> list[GlobalAgent]:
         if name is None:
             continue
         width, length, _ = box.width_length_height
-        agent = GlobalAgent(box.instance_token, name, box.translation, yaw_of_matrix(box.rotation_33), (length, width))
-        if all(math.isfinite(v) for v in (*agent.translation, agent.yaw, *agent.length_width)):
-            agents.append(agent)
+        agents.append(GlobalAgent(box.instance_token, name, box.translation, yaw_of_matrix(box.rotation_33),
+                                  (length, width)))
     return agents

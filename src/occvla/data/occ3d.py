@@ -18,6 +18,7 @@ import numpy as np
 
 from occvla.constants import NUM_OCC_CLASSES, OCC_GRID_SHAPE
 from occvla.data.errors import DataFormatError
+from occvla.data.file_kind import not_a_regular_file
 from occvla.data.safe_names import check_name
 
 GTS_DIRNAME = "gts"
@@ -48,8 +49,9 @@ def load_occ3d_label(path: Path, keys: tuple[str, ...] = LABEL_KEYS) -> Occ3DLab
     path = Path(path)
     if "semantics" not in keys or not set(keys) <= set(LABEL_KEYS):
         raise ValueError(f"keys must include 'semantics' and be drawn from {LABEL_KEYS}, got {keys}")
-    if not path.is_file():
-        raise DataFormatError(f"{path}: Occ3D label file is missing")
+    problem = not_a_regular_file(path)  # before np.load: a FIFO would block it
+    if problem is not None:
+        raise DataFormatError(f"{path}: Occ3D label file {problem}")
     arrays: dict[str, np.ndarray] = {}
     try:
         with np.load(path, allow_pickle=False) as npz:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import errno
 import multiprocessing
+import re
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -25,7 +26,7 @@ from tqdm import tqdm
 from occvla.atomic_write import dir_swapped_in, hidden_temp
 from occvla.data.cot import UNKNOWN_PAST_TEXT
 from occvla.data.errors import DataFormatError, OutOfSpaceError
-from occvla.data.occ3d import load_scene_split
+from occvla.data.occ3d import ANNOTATIONS_FILENAME, SPLIT_KEYS, load_scene_split
 from occvla.data.prepare_config import SPLITS, PrepareConfig, PrepareSources
 from occvla.data.prepare_scene import ScenePreparer, SceneResult, Written
 from occvla.data.records import (
@@ -85,8 +86,24 @@ def _summary(split: str, sources: PrepareSources, config: PrepareConfig, records
         "qa_template_types": dist(kind for r in records for kind in r.qa_kinds),
         "omnidrive": _omnidrive_summary(sources, records, counts),
         "num_skipped": len(skipped),
+        "num_skipped_by_reason": dict(sorted(Counter(skip_reason(s) for s in skipped).items())),
         "skipped": skipped,
     }
+
+
+_RECORD_FIELD = re.compile(r"(\w+)\.json record '[^']*' field '([^']+)'")
+
+
+def skip_reason(entry: dict) -> str:
+    """What kind of record a skip was for, as summary.json counts them: a QA record, an OmniDrive file,
+    or (a frame) the nuScenes table and field its reason names; 'other' where it names none."""
+    key, reason = entry["key"], entry["reason"]
+    if key.startswith("qa:"):
+        return "qa record"
+    if key.startswith("omnidrive:"):
+        return "omnidrive file"
+    match = _RECORD_FIELD.search(reason)
+    return f"{match.group(1)}.{match.group(2)}" if match else "other"
 
 
 def _omnidrive_summary(sources: PrepareSources, records: list[Written], counts: Counter) -> dict | None:
@@ -117,6 +134,10 @@ def _prepare_scenes(sources: PrepareSources, split: str, config: PrepareConfig, 
                     progress: bool) -> tuple[list[Written], set[str], dict]:
     global _WORKER_PREPARER
     scene_names = load_scene_split(sources.occ3d_root, split)
+    repeated = sorted(name for name, n in Counter(scene_names).items() if n > 1)
+    if repeated:  # each would be prepared (and counted) twice, its records written over each other
+        raise DataFormatError(f"{Path(sources.occ3d_root) / ANNOTATIONS_FILENAME}: field {SPLIT_KEYS[split]!r} lists "
+                              f"scene(s) {', '.join(map(repr, repeated))} more than once")
     preparer = ScenePreparer(sources, split, config)
     tasks = [(name, out_tmp) for name in scene_names]
     bar = dict(desc=f"prepare {split}", disable=not progress, unit="scene", total=len(tasks))

@@ -40,8 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-future-steps", type=int, default=FUTURE_STEPS,
                         help=f"future key frames (1-{FUTURE_STEPS}) a frame needs for a meta-action label, i.e. to "
                              "train the CoT and the planner and to score meta-action accuracy (default: all "
-                             f"{FUTURE_STEPS}); every key frame is prepared for QA and occupancy whatever N, and "
-                             f"planning L2 / collision always score only frames with all {FUTURE_STEPS} waypoints")
+                             f"{FUTURE_STEPS}); every key frame is prepared whatever N and scored for QA, occupancy and "
+                             f"UniAD-convention planning; ST-P3 / VAD planning scores frames with all {FUTURE_STEPS} "
+                             "waypoints")
 
 
 def _sources(args: argparse.Namespace) -> PrepareSources:

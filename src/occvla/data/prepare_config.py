@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +25,8 @@ class PrepareSources:
     qa_root: Path | None = None  # None: no QA pairs
     lanes_path: Path | None = None  # synthetic lane "map" (synth_lanes.json), used by the labeller
     omnidrive_root: Path | None = None  # OmniDrive-nuScenes (desc/ vqa/ conv/); None: no OmniDrive texts
+    # a version-2 synthetic world's per-frame truth (lights, stop signs, limits for the CoT); None: none
+    control_truth_path: Path | None = None
 
     @classmethod
     def synthetic(cls, root: Path) -> PrepareSources:
@@ -35,8 +38,15 @@ class PrepareSources:
         if len(versions) != 1:
             raise DataFormatError(f"{root / 'nuscenes'}: expected one v1.0-* table folder, found {versions}")
         lanes = root / "synth_lanes.json"
+        try:
+            world_version = json.loads((root / "synth_meta.json").read_text())["args"].get("world_version", 1)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise DataFormatError(f"{root / 'synth_meta.json'}: unreadable ({exc})") from exc
+        truth = root / "synth_truth.jsonl"
+        if world_version >= 2 and not truth.is_file():
+            raise DataFormatError(f"{truth}: missing (a world of version {world_version} names its lights and signs there)")
         return cls(root / "nuscenes", versions[0], root / "occ3d", root / "nuscenes_qa",
-                   lanes if lanes.is_file() else None)
+                   lanes if lanes.is_file() else None, control_truth_path=truth if world_version >= 2 else None)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from occvla.core.geometry import global_to_ego, quaternion_to_matrix, wrap_angle
 from occvla.core.meta_action import MetaAction
 from occvla.core.nuscenes_qa_vocabulary import QAPair
 from occvla.data import nuscenes_source as nus
+from occvla.data.control_causes import read_control_causes
 from occvla.data.cot import (
     DESCRIPTION_PROMPT,
     build_cot,
@@ -27,6 +28,7 @@ from occvla.data.cot import (
     scene_mentions,
 )
 from occvla.data.errors import BadFrameError, DataFormatError
+from occvla.data.file_kind import not_a_regular_file
 from occvla.data.images import verify_image
 from occvla.data.labeller import label_future_meta_action, past_meta_action_or_unknown
 from occvla.data.lane_map import MAP_EXPANSION_DIR, LaneGraph, map_meta_action
@@ -41,8 +43,9 @@ from occvla.data.trajectory import ego_window, window_frames
 
 def _check_image(dataroot: Path, camera: nus.CameraInfo, sample_token: str, decode: bool) -> None:
     path = dataroot / camera.path
-    if not path.is_file():
-        raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) is missing")
+    problem = not_a_regular_file(path)
+    if problem is not None:
+        raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) {problem}")
     if not decode:
         if path.stat().st_size == 0:
             raise BadFrameError(sample_token, f"camera image {path} ({camera.name}) is empty")
@@ -127,6 +130,8 @@ class ScenePreparer:
         self.qa_file = self._read_qa()
         self.qa = self.qa_file.by_sample
         self.omnidrive = self._read_omnidrive()
+        self.control_causes = ({} if sources.control_truth_path is None
+                               else read_control_causes(sources.control_truth_path, config.cot))
 
     def _load_hd_maps(self) -> dict[str, LaneGraph]:
         """The map expansion of every log location that has one (`maps/expansion/<location>.json`)."""
@@ -175,14 +180,18 @@ class ScenePreparer:
         result.counts["scenes"] += 1
         result.counts["key_frames"] += len(samples)
         poses, pose_errors = _scene_poses(self.nusc, samples)
+        order_errors = nus.scene_time_order(self.nusc, scene, samples)  # by the later key frame of an interval
         agents_cache: dict = {}
         # Every key frame, as Occ3D / NuScenes-QA score them: the scene ends pad their windows.
         for index in range(len(samples)):
             token = samples[index]["token"]
             try:
-                for frame in window_frames(index, len(samples)):
+                window = window_frames(index, len(samples))
+                for frame in window:
                     if frame in pose_errors:  # as a non-finite pose: every frame whose window holds it
                         raise BadFrameError(token, pose_errors[frame])
+                    if frame in order_errors and frame - 1 in window:  # every frame whose window spans it
+                        raise BadFrameError(token, order_errors[frame])
                 frame_counts: Counter = Counter()  # counted only once the frame is written
                 record = self.frame_record(scene, samples, poses, index, self.qa.get(token, []), agents_cache,
                                            frame_counts)
@@ -233,8 +242,9 @@ class ScenePreparer:
                 counts[f"meta_direction_source:{source}"] += 1
         past = past_meta_action_or_unknown(window.history_T2, window.history_valid_T, window.velocity_2,
                                            self.config.labeller)
-        boxes = [b for b in nus.sample_boxes(self.nusc, sample, poses[index]) if nus.box_is_finite(b)]
-        cot_target = format_cot(build_cot(boxes, past, action, self.config.cot)) if action is not None else ""
+        boxes = nus.sample_boxes(self.nusc, sample, poses[index])
+        controls = self.control_causes.get(token, ())
+        cot_target = format_cot(build_cot(boxes, past, action, self.config.cot, controls)) if action is not None else ""
         future_agents = []
         for step in range(FUTURE_STEPS):
             frame = index + 1 + step
@@ -248,7 +258,7 @@ class ScenePreparer:
             sample_token=token,
             scene_name=scene["name"],
             frame_index=index,
-            timestamp_us=int(sample["timestamp"]),
+            timestamp_us=nus.sample_timestamp(self.nusc, sample),
             cameras=tuple(cameras),
             occ_path=str(occ_file.relative_to(self.sources.occ3d_root)),
             ego_history=tuple(tuple(float(v) for v in p) for p in window.history_T2),

@@ -27,7 +27,8 @@ from occvla.constants import CAMERA_NAMES, FUTURE_STEPS, HISTORY_STEPS
 from occvla.core.meta_action import DirectionAction, MetaAction, VelocityAction
 from occvla.core.nuscenes_qa_vocabulary import QAPair
 from occvla.data.errors import DataFormatError
-from occvla.data.nuscenes_source import CameraInfo, ObjectBox
+from occvla.data.file_kind import not_a_regular_file
+from occvla.data.frame_types import CameraInfo, ObjectBox
 from occvla.data.safe_names import check_name, check_relative_path
 
 SPLIT_FORMAT_VERSION = 3  # 2: compact future_agents; 3: every key frame, history_valid, optional labels
@@ -315,8 +316,9 @@ def record_from_json(content: dict, where: str) -> FrameRecord:
 
 
 def _read_json(path: Path):
-    if not path.is_file():
-        raise DataFormatError(f"{path}: file is missing")
+    problem = not_a_regular_file(path)  # before reading: a FIFO would block
+    if problem is not None:
+        raise DataFormatError(f"{path}: file {problem}")
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

@@ -15,7 +15,7 @@ import torch
 
 from occvla.constants import FUTURE_STEPS, KEYFRAME_DT_S
 from occvla.data.dataset import DrivingDataset, collate_driving
-from occvla.metrics.planning import PlanningL2Metric, PlanningL2Result
+from occvla.metrics.planning import PlanningFrameSet, PlanningL2Metric, PlanningL2Result
 
 # Frames per collated batch while scoring (the demo's val split is a few frames; no model runs).
 _BATCH_FRAMES = 16
@@ -42,7 +42,7 @@ class BaselineL2:
 def planning_baselines(dataset: DrivingDataset, max_frames: int = 0) -> list[BaselineL2]:
     """Planning L2 of each baseline over the dataset's first `max_frames` items (0: all), which must
     be the driving (CoT) items the evaluation predicts (`DatasetConfig.cot_on_every_frame`); the
-    metric then scores the same full-future frames as the model's."""
+    metric then scores the same frame sets as the model's (every frame for UniAD, full futures for ST-P3)."""
     frames = list(range(len(dataset)))[: max_frames or None]
     metrics = {name: PlanningL2Metric(sync=False) for name, _ in BASELINES}
     for start in range(0, len(frames), _BATCH_FRAMES):
@@ -54,14 +54,18 @@ def planning_baselines(dataset: DrivingDataset, max_frames: int = 0) -> list[Bas
 
 
 def render_baselines_table(model_name: str, model_l2: PlanningL2Result, baselines: list[BaselineL2]) -> str:
-    """Markdown: L2 (both conventions) of the model beside the baselines."""
-    lines = ["| planner | L2 1s (m) | L2 2s (m) | L2 3s (m) | L2 Avg. (m) | ST-P3 Avg. (m) | frames |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    """Markdown: L2 of the model beside the baselines, UniAD's at-T values over every frame and ST-P3's
+    average over the full-future frames, each with its frame count."""
+    lines = ["| planner | L2 1s (m) | L2 2s (m) | L2 3s (m) | L2 Avg. (m) | frames (UniAD) | ST-P3 Avg. (m) "
+             "| frames (ST-P3) |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, result in ((model_name, model_l2), *((b.name, b.result) for b in baselines)):
-        if result.l2_at_horizon_m is None:
-            lines.append(f"| {name} | - | - | - | - | - | 0 |")
-            continue
-        at = result.l2_at_horizon_m.as_tuple()
-        upto = result.l2_mean_upto_horizon_m.avg
-        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in at) + f" | {upto:.2f} | {result.num_frames} |")
+        at = _cells(None if result.l2_at_horizon_m is None else result.l2_at_horizon_m.as_tuple(), 4)
+        upto = _cells(None if result.l2_mean_upto_horizon_m is None else (result.l2_mean_upto_horizon_m.avg,), 1)
+        lines.append(f"| {name} | {at} | {result.frames_in(PlanningFrameSet.EVERY_FRAME)} | {upto} "
+                     f"| {result.frames_in(PlanningFrameSet.FULL_FUTURE)} |")
     return "\n".join(lines)
+
+
+def _cells(values: tuple[float, ...] | None, count: int) -> str:
+    return " | ".join(["-"] * count if values is None else (f"{v:.2f}" for v in values))

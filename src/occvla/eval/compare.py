@@ -80,13 +80,16 @@ def load_results(eval_dir: Path) -> LoadedResults:
         l2, col = results["planning_l2"], results["collision"]
         planning = PlanningEntry(
             l2=PlanningL2Result(_horizons(l2["l2_mean_upto_horizon_m"]), _horizons(l2["l2_at_horizon_m"]),
-                                _tuples(l2["l2_per_waypoint_m"]), l2["num_frames"], l2["num_frames_skipped"]),
+                                _tuples(l2["l2_per_waypoint_m"]), l2["num_frames"], l2["num_frames_skipped"],
+                                # Absent in evaluations from before UniAD's frame set: None says so.
+                                _tuples(l2.get("l2_per_waypoint_uniad_m")), l2.get("num_frames_uniad")),
             collision=CollisionResult(
                 _horizons(col["rate_mean_of_steps_upto_horizon_pct"]), _horizons(col["rate_at_horizon_pct"]),
                 _horizons(col["rate_any_upto_horizon_pct"]), _tuples(col["rate_per_waypoint_pct"]),
                 col["num_frames"], col["num_gt_colliding_steps"],
                 # Evaluations from before the conventions were named used the exact check.
-                CollisionConvention(col.get("convention", CollisionConvention.EXACT.value))),
+                CollisionConvention(col.get("convention", CollisionConvention.EXACT.value)),
+                _tuples(col.get("rate_per_waypoint_uniad_pct")), col.get("num_frames_uniad")),
         )
         meta = MetaActionResult(**{k: _tuples(v) for k, v in results["meta_action"].items()})
         occ = results["occupancy"]

@@ -8,7 +8,9 @@ NuScenes-QA questions are generated as answers and scored by exact match (Table 
 
 Which frames each number scores (the published protocol; `FrameCounts` reports each set's size):
   NuScenes-QA, Occ3D mIoU   every key frame of the split (scene starts included, their history padded)
-  planning L2, collision    frames with all 6 future waypoints (the VAD / ST-P3 rule)
+  planning L2, collision    ST-P3 / VAD conventions: frames with all 6 future waypoints (VAD's fut_valid_flag);
+                            UniAD convention: every driving frame, a missing waypoint adding 0 to the per-step
+                            sums, divided by the number of frames (UniAD's PlanningMetric)
   meta-action accuracy      frames with a meta-action label (>= `min_future_steps` future key frames at
                             prepare time; with the default 6, the same frames as planning)
 
@@ -50,12 +52,14 @@ from occvla.eval.results import (
 )
 from occvla.eval.trained_model import TrainedModel, dataset_config_for
 from occvla.metrics import (
+    CONVENTION_FRAME_SETS,
     CollisionConfig,
     CollisionConvention,
     CollisionMetric,
     MetaActionAccuracyMetric,
     OccupancyMetric,
     PlanningL2Metric,
+    PlanningL2Result,
     QAAccuracyMetric,
     QAResult,
     upsample_to_grid,
@@ -248,6 +252,12 @@ def _json_ready(value):
     return value
 
 
+def _planning_frame_sets(l2: PlanningL2Result) -> dict[str, dict]:
+    """Per planning convention, which frames it scored and how many (the report's caption says the same)."""
+    return {name: {"frame_set": s.value, "frames": l2.frames_in(s), "description": s.description}
+            for name, s in CONVENTION_FRAME_SETS.items()}
+
+
 def evaluate(trained: TrainedModel, split_dir: Path, out_dir: Path, config: EvalConfig = EvalConfig(),
              title: str = "OccVLA evaluation", overwrite: bool = False) -> EvalResults:
     """Score `trained` on the prepared split and write the output folder (see the module docstring), one
@@ -272,7 +282,9 @@ def _write_eval(trained: TrainedModel, split_dir: Path, out_dir: Path, config: E
             qa, num_questions, qa_frames = _evaluate_qa(trained, split_dir, config)
         counts = FrameCounts(driving=driving["num_frames"], occupancy=driving.pop("occupancy_frames"),
                              qa_frames=qa_frames, qa_questions=num_questions,
-                             planning=driving["planning_l2"].num_frames, meta_action=driving["meta_action"].num_frames)
+                             planning=driving["planning_l2"].num_frames,
+                             planning_uniad=driving["planning_l2"].num_frames_uniad,
+                             meta_action=driving["meta_action"].num_frames)
         results = EvalResults(qa=qa, num_questions=num_questions, frame_counts=counts,
                               seconds_total=time.perf_counter() - t0, **driving)
         metrics = {
@@ -283,6 +295,7 @@ def _write_eval(trained: TrainedModel, split_dir: Path, out_dir: Path, config: E
             "num_questions": results.num_questions,
             "frame_counts": asdict(results.frame_counts),
             "collision_convention": config.collision_convention.value,
+            "planning_frame_sets": _planning_frame_sets(driving["planning_l2"]),
             "seconds_per_frame": results.seconds_per_frame,
             "seconds_total": results.seconds_total,
             "scalars": results.scalars(),

@@ -49,16 +49,18 @@ def ego_state_features(record: FrameRecord) -> list[float]:
             _UNKNOWN_PAST if past is None else float(past.direction)]
 
 
-def visible_scene_features(world_seed: int, frames_per_scene: int,
-                           records: Sequence[FrameRecord]) -> dict[tuple[str, int], list[float]]:
-    """(scene name, key-frame index) -> the simulator's true visible scene features of that frame."""
+def visible_scene_features(world_seed: int, frames_per_scene: int, records: Sequence[FrameRecord],
+                           world_version: int = 1) -> dict[tuple[str, int], list[float]]:
+    """(scene name, key-frame index) -> the simulator's true visible scene features of that frame
+    (the world's version decides which simulator and which features: re-simulating a version 2
+    world as version 1 would give another scene)."""
     wanted = {r.scene_name for r in records}
     features: dict[tuple[str, int], list[float]] = {}
     index = 0
     while wanted:
         name = scene_name(index)
         if name in wanted:
-            sim = simulate_scene(world_seed, index, frames_per_scene)
+            sim = simulate_scene(world_seed, index, frames_per_scene, world_version)
             for frame, values in enumerate(sim.features):
                 features[(name, frame)] = [float(v) for v in values.values()]
             wanted.discard(name)

@@ -197,8 +197,9 @@ def predict_frame(trained: TrainedModel, query: FrameQuery, with_occupancy: bool
     predict_s = time.perf_counter() - t0
     action, waypoints = pred.meta_actions[0], pred.waypoints_BT2[0].cpu().tolist()
     if not np.all(np.isfinite(waypoints)):
-        raise PredictionError(f"{source}: the planning head's waypoints are not finite ({waypoints}); the "
-                              "inputs (ego state, images) lie outside what the model can take")
+        # Non-finite weights are refused when the checkpoint loads (checkpoint_weights): the inputs remain.
+        raise PredictionError(f"{source}: the planning head's waypoints are not finite ({waypoints}); its weights "
+                              "are finite, so the inputs (ego state, images) lie outside what the model can take")
     result = {
         "format": PREDICTION_FORMAT,
         "source": source,

@@ -27,7 +27,7 @@ from occvla.output_dir import inside
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, type=Path, help="a training run directory or checkpoint")
     parser.add_argument("--split", type=Path, help="a prepared split (with --frame)")
-    parser.add_argument("--frame", help="sample token, or an index into --split")
+    parser.add_argument("--frame", help="sample token, or an index in [0, frames in --split)")
     parser.add_argument("--images", nargs=len(CAMERA_NAMES), type=Path, metavar="IMAGE",
                         help=f"6 camera images in the order {' '.join(CAMERA_NAMES)}")
     parser.add_argument("--ego-state", type=Path, help="ego-state JSON (with --images)")

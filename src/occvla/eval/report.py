@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from occvla.constants import FUTURE_STEPS
 from occvla.eval.report_tables import (
     PlanningEntry,
     ReportRow,
@@ -111,8 +112,10 @@ def render_eval_report(results: EvalResults, trained: TrainedModel, split_dir: P
 def _frame_counts_line(counts: FrameCounts) -> str:
     """Each metric's frame set, stated beside the numbers (they differ: see evaluate.py)."""
     return (f"- frames scored: NuScenes-QA {counts.qa_questions} questions on {counts.qa_frames} frames; "
-            f"Occ3D mIoU {counts.occupancy} frames; planning L2 / collision {counts.planning} frames (all 6 "
-            f"future waypoints); meta action {counts.meta_action} frames (with a future label)")
+            f"Occ3D mIoU {counts.occupancy} frames; planning L2 / collision, ST-P3 / VAD conventions "
+            f"{counts.planning} frames (all {FUTURE_STEPS} future waypoints), UniAD convention {counts.planning_uniad} "
+            f"frames (every driving frame, missing waypoints masked); meta action {counts.meta_action} frames "
+            "(with a future label)")
 
 
 def _quoted(text: str) -> str:

@@ -23,12 +23,14 @@ from typing import Any
 from occvla.constants import OCC_CLASS_NAMES, OCC_MIOU_CLASSES
 from occvla.core.meta_action import DirectionAction, VelocityAction
 from occvla.metrics import (
+    CONVENTION_FRAME_SETS,
     HORIZON_NAMES,
     QA_TEMPLATE_TYPES,
     CollisionResult,
     HorizonValues,
     MetaActionResult,
     OccupancyResult,
+    PlanningFrameSet,
     PlanningL2Result,
     QAResult,
 )
@@ -48,9 +50,10 @@ PLANNING_LEGEND = (
     "L2 in metres, collision in percent; 1s/2s/3s = waypoints 2/4/6 at 2 Hz, Avg. = mean of the three. "
     f"'{STP3_CONVENTION}' averages per-waypoint values over waypoints 1..T (ST-P3/VAD); "
     f"'{UNIAD_CONVENTION}' takes the value at T (UniAD); "
-    f"'{ANY_COLLISION_CONVENTION}' counts a frame once if it collides at any step up to T. "
-    "Only frames with all 6 future waypoints are scored."
+    f"'{ANY_COLLISION_CONVENTION}' counts a frame once if it collides at any step up to T."
 )
+# Each row's name in metrics.json's `planning_frame_sets`, whose frame set it scores (metrics/planning.py).
+_CONVENTION_KEYS = {STP3_CONVENTION: "st_p3", UNIAD_CONVENTION: "uniad", ANY_COLLISION_CONVENTION: "any_collision"}
 
 
 @dataclass(frozen=True)
@@ -159,7 +162,30 @@ def planning_table(rows: Sequence[ReportRow]) -> str:
                 + [MISSING] * len(horizons)
                 + _cells(row, any_getters, COLLISION_DECIMALS)
             )
-    return _markdown(header, len(settings) + 2, body) + "\n" + PLANNING_LEGEND + "\n" + _collision_caption(rows)
+    return (_markdown(header, len(settings) + 2, body) + "\n" + PLANNING_LEGEND + "\n" + _frame_set_caption(rows)
+            + _collision_caption(rows))
+
+
+def _frame_set_caption(rows: Sequence[ReportRow]) -> str:
+    """One line per distinct frame count: each convention's frame set and its size (per seed, when
+    the seeds differ), prefixed by the row's name when the table's rows differ."""
+    lines: dict[str, list[str]] = {}
+    for row in rows:
+        parts = []
+        for convention, key in _CONVENTION_KEYS.items():
+            if convention == ANY_COLLISION_CONVENTION and not any(e.collision for e in row.results):
+                continue
+            frame_set = CONVENTION_FRAME_SETS[key]
+            counts = " / ".join(dict.fromkeys(str(e.l2.frames_in(frame_set)) for e in row.results))
+            old = frame_set is PlanningFrameSet.EVERY_FRAME and any(e.l2.num_frames_uniad is None for e in row.results)
+            where = (f"{PlanningFrameSet.FULL_FUTURE.description} (an evaluation written before UniAD's frame set "
+                     "was scored)") if old else frame_set.description
+            parts.append(f"'{convention}' {counts} frames, {where}")
+        label = " ".join([row.method, *(value for _, value in row.settings)])
+        lines.setdefault("; ".join(parts), []).append(label)
+    if len(lines) == 1:
+        return f"Frames scored: {next(iter(lines))}.\n"
+    return "".join(f"Frames scored, {', '.join(labels)}: {text}.\n" for text, labels in lines.items())
 
 
 def _collision_caption(rows: Sequence[ReportRow]) -> str:

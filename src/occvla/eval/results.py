@@ -29,7 +29,8 @@ class FrameCounts:
     occupancy: int  # Occ3D mIoU (0 when occupancy was not decoded)
     qa_frames: int  # frames with at least one scored question
     qa_questions: int
-    planning: int  # planning L2 and collision: frames with all future waypoints
+    planning: int  # planning L2 and collision, ST-P3 / VAD conventions: frames with all future waypoints
+    planning_uniad: int  # planning L2 and collision, UniAD convention: every driving frame (missing waypoints masked)
     meta_action: int  # frames with a meta-action label
 
 

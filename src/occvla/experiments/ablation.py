@@ -16,7 +16,8 @@ Then each stage-3 checkpoint is evaluated on the val split, and `ablation.md` pu
 side by side with `occvla.eval.compare` (mean ± sd over seeds), `ablation.json` holding the same
 numbers and every run's resolved config.
 
-    OUT/ablation_config.json     the resolved AblationConfig (written first)
+    OUT/ablation_config.json     the resolved AblationConfig (written first; the base's path relative to the
+                                 checkout where inside it, as in the reports: occvla.experiments.report_paths)
     OUT/world/ OUT/prepared/     the synthetic source and its train / val splits
     OUT/seed_S/<run>/            training runs (checkpoints, logs, config.json)
     OUT/seed_S/eval/<variant>/   `occvla eval` outputs
@@ -50,7 +51,6 @@ import json
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 
 from occvla.atomic_write import write_text_atomic
@@ -58,7 +58,7 @@ from occvla.eval.results import METRICS_FILE
 from occvla.experiments import pipeline
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
 from occvla.experiments.ablation_plan import RunSpec, eval_dir, plan_runs, seed_dir
-from occvla.experiments.ablation_report import render_ablation
+from occvla.experiments.ablation_report import render_ablation, written_config
 from occvla.experiments.pipeline_config import EvalSettings, WorldConfig
 from occvla.models.checkpoint import CHECKPOINTS_DIR, list_checkpoints, load_trainer_state
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
@@ -164,7 +164,7 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
     with output_lock(out, COMMAND):
         remove_stale_temps_within(out)
         config_path = out / CONFIG_FILE
-        wanted = json.dumps(asdict(config), indent=1)
+        wanted = json.dumps(written_config(out, config), indent=1)
         if out.exists() and any(out.iterdir()):
             same = config_path.is_file() and config_path.read_text() == wanted
             if overwrite:

@@ -28,6 +28,7 @@ from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
 from occvla.experiments.ablation_plan import RunSpec, eval_dir, seed_dir
 from occvla.experiments.demo_targets import distinct_meta_actions, history_copy, read_predictions, references
 from occvla.experiments.pipeline import PREPARED_DIR, eval_frame_baselines
+from occvla.experiments.report_paths import PATHS_NOTE, TRAIN_PATH_FIELDS, portable_fields, portable_path
 from occvla.models.presets import preset
 from occvla.train.loop import RESOLVED_CONFIG_FILE
 
@@ -153,22 +154,25 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
         per_variant[variant.key] = {
             "occupancy": variant.occupancy, "ego_history": variant.ego_history,
             "stage2_run": variant.stage2_run, "stage3_run": variant.stage3_run,
-            "eval_dirs": {str(s): str(d) for s, d in zip(config.seeds, dirs, strict=True)},
+            "eval_dirs": {str(s): portable_path(d, out) for s, d in zip(config.seeds, dirs, strict=True)},
             "scalars": scalars,
             "mean": {k: m for k, (m, _) in summary.items()},
             "sd": {k: sd for k, (_, sd) in summary.items()},
         }
     findings = [_finding(c, per_variant) for c in COMPARISONS]
     baselines = kinematic_baselines(out, config)
+    # Each run's resolved config as it trained, its paths written relative (report_paths): the run's own
+    # config.json keeps them absolute, for its lineage and for the re-run's reuse check.
     run_configs = [{"seed": r.seed, "name": r.name, "stage": r.stage.value,
-                    "config": json.loads((seed_dir(out, r.seed) / r.name / RESOLVED_CONFIG_FILE).read_text())}
+                    "config": portable_fields(json.loads((seed_dir(out, r.seed) / r.name / RESOLVED_CONFIG_FILE)
+                                                         .read_text()), TRAIN_PATH_FIELDS, out)}
                    for r in runs]
-    content = {"config": asdict(config), "variants": per_variant, "findings": findings, "baselines": baselines,
-               "runs": run_configs}
+    content = {"paths": PATHS_NOTE, "config": written_config(out, config), "variants": per_variant,
+               "findings": findings, "baselines": baselines, "runs": run_configs}
 
     vqvae = "the base's VQ-VAE (not trained here)" if config.base is not None else f"VQ-VAE {config.vqvae_steps}"
-    start = (f"Every seed starts from the base `{config.base}` (stage 1 from its backbone, stage 2 decoding "
-             "through its VQ-VAE; splits tokenized with its tokenizer)." if config.base is not None
+    start = (f"Every seed starts from the base `{portable_path(config.base, out)}` (stage 1 from its backbone, "
+             "stage 2 decoding through its VQ-VAE; splits tokenized with its tokenizer)." if config.base is not None
              else "Every seed starts from random weights.")
     budget = (f"{vqvae}, stage 1 {config.stage1_steps}, stage 2 {config.stage2_steps}, "
               f"stage 3 {config.stage3_steps} optimizer steps of global batch {config.global_batch_size} "
@@ -205,6 +209,11 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
     lines += [f"| {r.seed} | `seed_{r.seed}/{r.name}/` | {r.stage.value} | {' '.join(f'`{o}`' for o in r.switches)} |"
               for r in runs]
     return content, "\n".join(lines) + "\n"
+
+
+def written_config(out: Path, config: AblationConfig) -> dict:
+    """The AblationConfig as ablation_config.json and ablation.json write it: `base` by report_paths."""
+    return portable_fields(asdict(config), ("base",), out)
 
 
 def _mean_sd_text(values: list[float], unit: str) -> str:

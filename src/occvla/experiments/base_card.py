@@ -5,7 +5,7 @@
     OUT/config.json, model.safetensors   the VLM as a Hugging Face PaliGemma2 (`--set backbone_dir=OUT`)
     OUT/tokenizer.json, ...              its tokenizer (`occvla prepare --tokenizer-from OUT`)
     OUT/vqvae/checkpoints/step_N/        the scene VQ-VAE as a run `--set vqvae_from=OUT/vqvae` accepts
-                                         (weights + config.json, no optimizer state)
+                                         (weights, config.json, trainer.json, manifest; no optimizer or RNG state)
     OUT/vlm_metrics.jsonl, OUT/vqvae/metrics.jsonl   the runs' learning curves, as logged
     OUT/check_slice.json                 the check on a held-out slice (occvla.experiments.base_check)
     OUT/README.md                        the model card: command, world, steps, time, check, curves, validation
@@ -27,7 +27,6 @@ import shutil
 import sys
 from pathlib import Path
 
-import torch
 from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
 from occvla.atomic_write import dir_swapped_in, hidden_temp
@@ -42,18 +41,28 @@ from occvla.experiments.base_check import (
     measure,
     write_numbers,
 )
+from occvla.experiments.base_stream import STREAM_DIR, STREAM_RUN, copy_occupancy_stream
+from occvla.experiments.report_paths import portable_path
 from occvla.models.checkpoint import (
     CHECKPOINTS_DIR,
+    MANIFEST_FILE,
+    MODEL_FILE,
+    TRAINER_FILE,
     CheckpointError,
     TrainerState,
+    fsync_write_text,
     load_model_weights,
+    load_state_strict,
     load_trainer_state,
+    manifest_text,
     resolve_checkpoint,
+    save_weights_file,
+    step_dir_name,
+    trainer_json,
 )
-from occvla.models.config_io import config_to_json, read_model_config
+from occvla.models.config_io import MODEL_CONFIG_FILE, config_to_json, read_model_config
 from occvla.models.vqvae import SceneVQVAE
 from occvla.output_dir import check_replaceable, write_marker
-from occvla.train import checkpoint as ckpt
 
 COMMAND = "base-card"  # the name in the folder's marker (occvla/output_dir.py)
 METRICS_FILE = "metrics.jsonl"
@@ -114,18 +123,25 @@ def _fmt(value) -> str:
 
 
 def copy_vqvae(source: Path, out: Path) -> Path:
-    """The VQ-VAE checkpoint `source` as a run folder of its own holding only the weights and config.json
-    (the optimizer state stays behind: the base is a start, not a run to resume)."""
-    config = read_model_config(source / "config.json")
+    """The VQ-VAE checkpoint `source` as a run folder of its own holding the weights, config.json, its
+    trainer.json (what trained it) and the manifest: a released model, not a run. The optimizer and RNG
+    state stay behind: they belong to the run, and nothing that takes the base (vqvae_from, init_from)
+    reads them. Returns the written checkpoint directory."""
+    config = read_model_config(source / MODEL_CONFIG_FILE)
     model = SceneVQVAE(config)
-    weights = load_model_weights(source)
-    model.load_state_dict(weights, strict=True)
+    load_state_strict(model, load_model_weights(source), source=str(source))
     trainer = load_trainer_state(source)
+    note = (f"the weights of the VQ-VAE run's {source.name}, without its optimizer and RNG state: "
+            f"a start for vqvae_from / init_from, not a run to resume")
     state = TrainerState(step=trainer.step, samples_seen=trainer.samples_seen, world_size=1, schedule={},
-                              config={**trainer.config, "note": f"weights of {source}, optimizer state dropped"})
-    optimizer = torch.optim.SGD(model.parameters(), lr=0.0)  # no state: nothing to resume
-    return ckpt.save_checkpoint(out / CHECKPOINTS_DIR, model, optimizer, state, keep_last=1,
-                                model_config_json=config_to_json(config))
+                         config={**trainer.config, "note": note})
+    step_dir = out / CHECKPOINTS_DIR / step_dir_name(state.step)
+    step_dir.mkdir(parents=True)  # inside the base's temporary folder: the whole base is swapped in at once
+    save_weights_file(model, step_dir / MODEL_FILE)
+    fsync_write_text(step_dir / MODEL_CONFIG_FILE, config_to_json(config))
+    fsync_write_text(step_dir / TRAINER_FILE, trainer_json(state))
+    fsync_write_text(step_dir / MANIFEST_FILE, manifest_text(step_dir, state.step))
+    return step_dir
 
 
 def _demote_headings(markdown: str) -> str:
@@ -165,6 +181,10 @@ def _has_events(run: Path) -> bool:
     return any((run / "tensorboard").glob("events.out.tfevents.*"))
 
 
+def _shown(path: str | None) -> str | None:
+    return None if path is None else portable_path(path)
+
+
 def _folder_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
@@ -185,6 +205,7 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
     phase2 = root / PHASE2_RUN if _has_checkpoints(root / PHASE2_RUN) else None
     counts = meta["counts"]
     args = meta["args"]
+    shown_out, shown_root = portable_path(out), portable_path(root)  # a card read elsewhere names no machine
 
     def run_line(name: str, run: Path, state, records: list[dict], metrics: tuple[str, ...]) -> str:
         config = state.config
@@ -200,7 +221,7 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
         phase1_line = run_line("VLM" if phase2 is None else "VLM phase 1", root / PHASE1_RUN,
                                load_trainer_state(resolve_checkpoint(root / PHASE1_RUN)), vlm_records, vlm_metrics)
     else:
-        phase1_line = (f"- **VLM phase 1**: its run is not in `{root.as_posix()}`; phase 2 started from "
+        phase1_line = (f"- **VLM phase 1**: its run is not in `{shown_root}`; phase 2 started from "
                        f"`{PHASE1_EXPORT}/`, an earlier base folder, whose card says: "
                        f"{_carried_line(root, 'VLM', f'phase 1 run is not in {root}')}\n")
     phase2_line = phase2_curve = ""
@@ -209,7 +230,7 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
         phase2_records = read_metrics(phase2)
         weight = phase2_state.config.get("cot_action_loss_weight", 1.0)
         phase2_line = run_line("VLM phase 2", phase2, phase2_state, phase2_records, vlm_metrics).rstrip("\n") + (
-            f"; from phase 1 (`backbone_dir={phase2_state.config.get('backbone_dir')}`), text tasks "
+            f"; from phase 1 (`backbone_dir={_shown(phase2_state.config.get('backbone_dir'))}`), text tasks "
             f"{', '.join(phase2_state.config.get('text_tasks') or ['the stage default'])}, the CoT's History and Meta "
             f"action lines weighted {_fmt(float(weight))} in the text loss (`configs/pretrain/tiny_vlm_actions.yaml`)\n")
         phase2_curve = (f"VLM phase 2 (`{VLM_ACTIONS_METRICS_FILE}`; validation unweighted):\n\n"
@@ -222,8 +243,16 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
     if _has_events(root / "vqvae"):
         vq_line = run_line("VQ-VAE", root / "vqvae", vq_state, vq_records, vq_metrics)
     else:  # the weights of an earlier base's VQ-VAE (its vqvae/ folder: no logs of the run that trained it)
-        vq_line = (f"- **VQ-VAE**: `{(root / 'vqvae').as_posix()}` holds an earlier base's VQ-VAE, not its run; that "
+        vq_line = (f"- **VQ-VAE**: `{shown_root}/vqvae` holds an earlier base's VQ-VAE, not its run; that "
                    f"base's card says: {_carried_line(root, 'VQ-VAE', 'the VQ-VAE run has no logs in ROOT')}\n")
+    stream_line = stream_load = ""
+    if _has_checkpoints(root / STREAM_RUN):
+        stream_records = read_metrics(root / STREAM_RUN)
+        stream_line = run_line("Occupancy stream", root / STREAM_RUN, load_trainer_state(resolve_checkpoint(root / STREAM_RUN)),
+                               stream_records, ("loss", "occ_miou_pct", "occ_iou_car_pct")).rstrip("\n") + (
+            f"; a stage-2 run (`configs/pretrain/tiny_stream.yaml`) of which `{STREAM_DIR}/` keeps the queries, "
+            f"BEV encoding and projector only\n")
+        stream_load = f" --set occ_stream_from={shown_out}/{STREAM_DIR}"
     size = _folder_bytes(folder)
     return f"""# tiny-synthetic: the synthetic world's "PaliGemma2" and "OccWorld"
 
@@ -235,10 +264,10 @@ scene VQ-VAE trained on the same world's occupancy. It plays, for the synthetic 
 same paths:
 
 ```bash
-occvla prepare --synthetic WORLD --split train --out PREP/train --tokenizer-from {out.as_posix()}
-occvla prepare --synthetic WORLD --split val --out PREP/val --tokenizer-from {out.as_posix()}
-occvla train --config tiny --stage 1 --data PREP --out RUN1 --set backbone_dir={out.as_posix()}
-occvla train --config tiny --stage 2 --data PREP --out RUN2 --set init_from=RUN1 --set vqvae_from={out.as_posix()}/{VQVAE_DIR}
+occvla prepare --synthetic WORLD --split train --out PREP/train --tokenizer-from {shown_out}
+occvla prepare --synthetic WORLD --split val --out PREP/val --tokenizer-from {shown_out}
+occvla train --config tiny --stage 1 --data PREP --out RUN1 --set backbone_dir={shown_out}
+occvla train --config tiny --stage 2 --data PREP --out RUN2 --set init_from=RUN1 --set vqvae_from={shown_out}/{VQVAE_DIR}{stream_load}
 ```
 
 The vocabulary is the base's (its config.json), so data must be prepared with its tokenizer.
@@ -252,7 +281,7 @@ The vocabulary is the base's (its config.json), so data must be prepared with it
   {summaries['val']['num_frames']} val frames.
 - Configs: `configs/pretrain/tiny_vlm.yaml`{phase2_config} (model `configs/pretrain/tiny_vlm_model.json`),
   `configs/pretrain/tiny_vqvae.yaml`; one thread each (OMP_NUM_THREADS=1), on a shared 2-core CPU.
-{phase1_line}{phase2_line}{vq_line}
+{phase1_line}{phase2_line}{vq_line}{stream_line}
 - Stored: weights {dtype}; {size / MIB:.1f} MiB in all.
 
 {check + chr(10) if check else ""}## Learning curves (validation on the first val batches; the full logs are `{VLM_METRICS_FILE}` and `{VQVAE_DIR}/{METRICS_FILE}`)
@@ -295,10 +324,13 @@ def build_base(root: Path, out: Path, command: str, dtype: str = "float32", seed
         (tmp / VLM_METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in phase1_records(root)))
         if _has_checkpoints(phase2):
             shutil.copyfile(phase2 / METRICS_FILE, tmp / VLM_ACTIONS_METRICS_FILE)
+        if _has_checkpoints(root / STREAM_RUN):  # the pretrained occupancy stream, where ROOT trained one
+            copy_occupancy_stream(resolve_checkpoint(root / STREAM_RUN), tmp / STREAM_DIR)
+            shutil.copyfile(root / STREAM_RUN / METRICS_FILE, tmp / STREAM_DIR / METRICS_FILE)
         write_marker(tmp, COMMAND)
         numbers = measure(tmp, check)
         write_numbers(tmp / CHECK_FILE, numbers)
-        check_text = card_section(numbers, out)
+        check_text = card_section(numbers, Path(portable_path(out)))
         for _ in range(2):  # the second time with the card's own bytes in the size it states
             text = write_card(root, tmp, out, command, vlm_ckpt, vq_ckpt, dtype, notes_text, check_text)
             (tmp / CARD_FILE).write_text(text)

@@ -35,6 +35,7 @@ from occvla.experiments.demo_report import (
     render_demo_report,
 )
 from occvla.experiments.demo_targets import read_predictions, references, render_targets, targets
+from occvla.experiments.report_paths import portable_path
 from occvla.models.stage import Stage
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
 from occvla.train.run_stage import train_stage
@@ -85,8 +86,8 @@ def phase_vqvae(state: DemoState) -> str:
     if state.config.base_vqvae is not None:
         state.vqvae_reconstruction = vqvae_reconstruction(state.config.base_vqvae, state.out / pipeline.PREPARED_DIR)
         frames, scalars = state.vqvae_reconstruction
-        return (f"the base's ({state.config.base_vqvae}), not trained here; its reconstruction on this world's "
-                f"{frames} frames: mIoU {scalars['occ_miou_pct']:.1f} %, car IoU {scalars['occ_iou_car_pct']:.1f} %")
+        return (f"the base's ({portable_path(state.config.base_vqvae, state.out)}), not trained here; its "
+                f"reconstruction on this world's {frames} frames: mIoU {scalars['occ_miou_pct']:.1f} %, car IoU {scalars['occ_iou_car_pct']:.1f} %")
     return _train_stage(state, "vqvae", state.out / pipeline.WORLD_DIR / "occ3d")
 
 
@@ -100,7 +101,8 @@ def phase_stage1(state: DemoState) -> str:
 def phase_stage2(state: DemoState) -> str:
     return _train_stage(state, "2", state.out / pipeline.PREPARED_DIR,
                         **pipeline.cot_mixture(state.config.cot_repeats),
-                        **pipeline.lineage(_run(state, "1"), vqvae_from=_vqvae(state)))
+                        **pipeline.lineage(_run(state, "1"), vqvae_from=_vqvae(state),
+                                           occ_stream_from=pipeline.base_stream(state.config.base)))
 
 
 def phase_stage3(state: DemoState) -> str:
@@ -117,7 +119,8 @@ def phase_eval(state: DemoState) -> str:
                                                     c.eval.max_frames)
     predictions = read_predictions(state.out / pipeline.EVAL_DIR / PREDICTIONS_FILE)
     state.references = references(state.out / pipeline.PREPARED_DIR, predictions, c.world.seed,
-                                  c.world.frames_per_scene, state.baselines, state.vqvae_reconstruction)
+                                  c.world.frames_per_scene, state.baselines, state.vqvae_reconstruction,
+                                  c.world.world_version)
     state.targets = targets(state.eval_results, predictions, state.references)
     return pipeline.scalar_line(state.eval_results, _EVAL_SHOWN)
 

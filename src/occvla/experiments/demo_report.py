@@ -1,9 +1,10 @@
 """The demo's `report.md`: phase timings, the training summary, planning beside the kinematic
-baselines, then the evaluation's own report (`occvla.eval.report`)."""
+baselines, then the evaluation's own report (`occvla.eval.report`). Paths are written relative to the
+run folder or the checkout (occvla.experiments.report_paths)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from occvla.eval.baselines import BaselineL2, render_baselines_table
@@ -13,6 +14,7 @@ from occvla.eval.trained_model import TrainedModel
 from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
 from occvla.experiments.demo_targets import References, Target, render_targets
 from occvla.experiments.pipeline import EVAL_DIR, PREPARED_DIR, in_step_seconds, validation_summary
+from occvla.experiments.report_paths import portable_path
 from occvla.train.loop import TrainResult
 
 DEMO_CONFIG_FILE = "demo_config.json"
@@ -77,7 +79,7 @@ def render_demo_report(state: DemoState) -> str:
         per_step, rest = step_split(result, phase_seconds[PHASE_OF_STAGE[key]])
         lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {per_step:.2f} | "
                      f"{rest:.1f} | {val} |")
-    start = (f"from the base `{c.base}` (stage 1's backbone_dir; its VQ-VAE decodes stage 2's occupancy)"
+    start = (f"from the base `{portable_path(c.base, state.out)}` (stage 1's backbone_dir; its VQ-VAE decodes stage 2's occupancy)"
              if c.base is not None else "from random weights")
     lines += ["", f"A few steps per stage on the tiny model, {start}.", ""]
     if state.targets:
@@ -88,7 +90,13 @@ def render_demo_report(state: DemoState) -> str:
                   "L2 at waypoint T (UniAD convention) and the ST-P3 average, on the frames the evaluation scores: "
                   "the model against keeping the current velocity and against standing still.", "",
                   render_baselines_table("OccVLA", state.eval_results.planning_l2, state.baselines), ""]
-    lines.append(render_eval_report(state.eval_results, state.trained, state.out / PREPARED_DIR / "val",
+    # The evaluation's section names its checkpoint and split as report_paths writes them (the report is
+    # read elsewhere); its facts are taken first, so the display copy needs no path to crawl lineage from.
+    trained = state.trained
+    shown = replace(trained, checkpoint=Path(portable_path(trained.checkpoint, state.out)),
+                    recorded_facts=trained.facts)
+    lines.append(render_eval_report(state.eval_results, shown, Path(portable_path(state.out / PREPARED_DIR / "val",
+                                                                                  state.out)),
                                     "Evaluation on the val split", picture_prefix=f"{EVAL_DIR}/",
                                     heading_level_offset=1))
     return "\n".join(lines) + "\n"

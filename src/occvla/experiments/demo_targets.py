@@ -85,12 +85,14 @@ def ego_status_l2(train: Sequence[FrameRecord], scored: Sequence[FrameRecord]) -
 
 
 def references(prepared: Path, predictions: Sequence[dict], world_seed: int, frames_per_scene: int,
-               baselines: Sequence[BaselineL2], vqvae: tuple[int, dict[str, float]] | None) -> References:
-    """The no-model references on the frames the evaluation predicted (`predictions`)."""
+               baselines: Sequence[BaselineL2], vqvae: tuple[int, dict[str, float]] | None,
+               world_version: int = 1) -> References:
+    """The no-model references on the frames the evaluation predicted (`predictions`); the world is
+    re-simulated from (world_seed, frames_per_scene, world_version) for its visible scene features."""
     train = _records(Path(prepared) / "train")
     predicted = {p["sample_token"] for p in predictions}
     val = [r for r in _records(Path(prepared) / "val") if r.sample_token in predicted]
-    features = visible_scene_features(world_seed, frames_per_scene, train + val)
+    features = visible_scene_features(world_seed, frames_per_scene, train + val, world_version)
     classifiers = (score_classifier("ego state only", train, val),
                    score_classifier("visible scene + ego state", train, val, features),
                    majority_score(train, val))

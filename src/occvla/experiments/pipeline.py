@@ -24,6 +24,7 @@ from occvla.eval.baselines import BaselineL2, planning_baselines
 from occvla.eval.evaluate import EvalConfig, evaluate
 from occvla.eval.results import EvalResults
 from occvla.eval.trained_model import TrainedModel, dataset_config_for, load_trained_model
+from occvla.experiments.base_stream import STREAM_DIR
 from occvla.experiments.pipeline_config import BatchConfig, EvalSettings, StageBudget, WorldConfig
 from occvla.models.config import OccVLAConfig
 from occvla.models.stage import Stage
@@ -51,7 +52,8 @@ def synth_world(world_dir: Path, world: WorldConfig) -> dict | None:
         return None
     shutil.rmtree(world_dir, ignore_errors=True)
     return synthesize(SynthConfig(out=world_dir, scenes=world.scenes, frames_per_scene=world.frames_per_scene,
-                                  image_size=world.image_size, seed=world.seed, workers=world.workers),
+                                  image_size=world.image_size, seed=world.seed, workers=world.workers,
+                                  world_version=world.world_version),
                       progress=False)
 
 
@@ -99,13 +101,20 @@ def cot_mixture(cot_repeats: int) -> dict:
     return {"text_task_repeats": (("cot", cot_repeats),)}
 
 
-def lineage(init_from: Path, vqvae_from: Path | None = None) -> dict:
-    """init_from / vqvae_from written absolute: a stage's lineage (the report's occupancy column) must
-    not depend on the directory the run is later read from."""
+def lineage(init_from: Path, vqvae_from: Path | None = None, occ_stream_from: Path | None = None) -> dict:
+    """init_from / vqvae_from / occ_stream_from written absolute: a stage's lineage (the report's
+    occupancy column) must not depend on the directory the run is later read from."""
     fields = {"init_from": str(Path(init_from).resolve())}
     if vqvae_from is not None:
         fields["vqvae_from"] = str(Path(vqvae_from).resolve())
+    if occ_stream_from is not None:
+        fields["occ_stream_from"] = str(Path(occ_stream_from).resolve())
     return fields
+
+
+def base_stream(base: Path | None) -> Path | None:
+    """The base's pretrained occupancy stream (experiments/base_stream.py), where it ships one."""
+    return None if base is None or not (Path(base) / STREAM_DIR).is_dir() else Path(base) / STREAM_DIR
 
 
 # ---- training summaries -------------------------------------------------------------------------------

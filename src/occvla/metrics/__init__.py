@@ -17,6 +17,8 @@ from occvla.metrics.horizons import HORIZON_NAMES, HORIZON_WAYPOINTS, HorizonVal
 from occvla.metrics.meta_action import MetaActionAccuracyMetric, MetaActionResult
 from occvla.metrics.occupancy import OccupancyMetric, OccupancyResult, upsample_to_grid
 from occvla.metrics.planning import (
+    CONVENTION_FRAME_SETS,
+    PlanningFrameSet,
     PlanningL2Metric,
     PlanningL2Result,
     l2_at_horizon,
@@ -27,6 +29,7 @@ from occvla.metrics.qa import QA_HOPS, QA_TEMPLATE_TYPES, QAAccuracyMetric, QARe
 from occvla.metrics.scalars import to_scalars
 
 __all__ = [
+    "CONVENTION_FRAME_SETS",
     "AGENT_BOX_FIELDS",
     "HORIZON_NAMES",
     "HORIZON_WAYPOINTS",
@@ -41,6 +44,7 @@ __all__ = [
     "MetaActionResult",
     "OccupancyMetric",
     "OccupancyResult",
+    "PlanningFrameSet",
     "PlanningL2Metric",
     "PlanningL2Result",
     "QAAccuracyMetric",

@@ -21,16 +21,19 @@ What is computed, per frame b and waypoint t, depends on the `CollisionConventio
   0 where the recorded (ground-truth) ego trajectory itself collides at t under the same check —
   annotation noise — while frame b still counts in the denominator, like the reference code.
 
-Horizon conventions, over the N_f frames with a full valid future (the frames L2 scores):
-  * **UniAD style** `rate_at_horizon`: (1/N_f) sum_b c[b, T] — the per-step rate at waypoint T.
-    (UniAD `planning_metrics.py`: `obj_box_col / total` per step, reported at 1.0/2.0/3.0 s.)
-  * **ST-P3 style** `rate_mean_of_steps_upto_horizon`: (1/T) sum_{t<=T} (1/N_f) sum_b c[b, t] — the
-    mean of the per-step rates up to T. (ST-P3 `metrics.py` / VAD `metric_stp3.py` evaluate the
-    slice `[:cur_time]` and take the mean of the per-step collision indicators.) This is *not*
-    "any collision up to T": one frame colliding at one step contributes 1/T, not 1.
-  * **Any-collision** `rate_any_upto_horizon`: (1/N_f) sum_b max_{t<=T} c[b, t] — BEV-Planner's
-    corrected definition (one collision anywhere on the horizon is one collided frame); reported
-    beside the two legacy conventions because it is the one that reads as a probability.
+Horizon conventions, each over its own frame set (`PlanningFrameSet`, as for L2):
+  * **UniAD style** `rate_at_horizon`: (1/N) sum_b c[b, T] over all N frames given, c[b, t] = 0 where
+    waypoint t is missing. (UniAD `planning_metrics.py`: `obj_box_col / total` per step, reported at
+    1.0/2.0/3.0 s; `total` counts every frame, and a missing step adds nothing because its occupancy
+    is filled with the ignore index 255, so the ground truth "collides" there and the step is excluded.)
+  * **ST-P3 style** `rate_mean_of_steps_upto_horizon`: (1/T) sum_{t<=T} (1/N_f) sum_b c[b, t] over the
+    N_f frames with a full valid future — the mean of the per-step rates up to T. (ST-P3 `metrics.py` /
+    VAD `metric_stp3.py` evaluate the slice `[:cur_time]` of `fut_valid_flag` frames and take the mean
+    of the per-step collision indicators.) This is *not* "any collision up to T": one frame colliding
+    at one step contributes 1/T, not 1.
+  * **Any-collision** `rate_any_upto_horizon`: (1/N_f) sum_b max_{t<=T} c[b, t] over the full-future
+    frames — BEV-Planner's corrected definition (one collision anywhere on the horizon is one collided
+    frame); reported beside the two legacy conventions because it is the one that reads as a probability.
 
 Why EXACT exists beside the field's check: the raster's never-rotated ego box and half-cell
 rounding make even the recorded human trajectory "collide" (PARA-Drive measured 0.36-0.96 %);
@@ -180,13 +183,17 @@ def _check_agents(agent_boxes_BTN5: torch.Tensor, agent_valid_BTN: torch.Tensor,
 class CollisionResult:
     """Collision rates in percent; None when no frame was scored. See the module docstring."""
 
-    rate_mean_of_steps_upto_horizon_pct: HorizonValues | None  # ST-P3 style
-    rate_at_horizon_pct: HorizonValues | None  # UniAD style
-    rate_any_upto_horizon_pct: HorizonValues | None  # BEV-Planner style
-    rate_per_waypoint_pct: tuple[float, ...] | None
-    num_frames: int
-    num_gt_colliding_steps: int  # steps excluded because the recorded trajectory collides there
+    rate_mean_of_steps_upto_horizon_pct: HorizonValues | None  # ST-P3 style, full-future frames
+    rate_at_horizon_pct: HorizonValues | None  # UniAD style, every frame (num_frames_uniad)
+    rate_any_upto_horizon_pct: HorizonValues | None  # BEV-Planner style, full-future frames
+    rate_per_waypoint_pct: tuple[float, ...] | None  # per-step rate over the full-future frames
+    num_frames: int  # full-future frames
+    num_gt_colliding_steps: int  # valid steps (any frame) excluded because the recorded trajectory collides there
     convention: CollisionConvention  # which check produced these rates (tables print its caption)
+    rate_per_waypoint_uniad_pct: tuple[float, ...] | None = None  # per-step collisions / num_frames_uniad
+    # Every frame given to `update`; None only when read back from an evaluation written before UniAD's
+    # frame set was scored (its rate_at_horizon_pct is then over the num_frames full-future frames).
+    num_frames_uniad: int | None = None
 
 
 def _check_lidar(lidar_xy_B2: torch.Tensor | None, batch: int, convention: CollisionConvention) -> None:
@@ -207,6 +214,8 @@ class CollisionMetric(SumAccumulator):
         # any_upto_T[t]: frames with a collision at some step <= t (index t = waypoint t + 1).
         self._add_state("any_upto_T", torch.zeros(FUTURE_STEPS, dtype=torch.int64))
         self._add_state("num_frames", torch.zeros((), dtype=torch.int64))
+        self._add_state("collided_uniad_T", torch.zeros(FUTURE_STEPS, dtype=torch.int64))  # every frame
+        self._add_state("num_frames_uniad", torch.zeros((), dtype=torch.int64))
         self._add_state("gt_colliding_steps", torch.zeros((), dtype=torch.int64))
 
     def update(
@@ -224,39 +233,43 @@ class CollisionMetric(SumAccumulator):
         if self.config.convention.rasterised:
             _check_lidar(lidar_xy_B2, gt_BT2.shape[0], self.config.convention)
         self._follow(gt_BT2.device)
-        scored_B = full_future_frames(future_valid_BT)
-        boxes, valid = agent_boxes_BTN5[scored_B].double(), agent_valid_BTN[scored_B]
-        lidar = None if lidar_xy_B2 is None else lidar_xy_B2[scored_B].double()
-        collided_BT = ego_collisions(pred_BT2[scored_B].double(), boxes, valid, self.config, lidar)
+        # Padding at missing steps may be non-finite; those steps are masked below whatever they hold.
+        pred, gt = (torch.nan_to_num(t.double(), nan=0.0, posinf=0.0, neginf=0.0) for t in (pred_BT2, gt_BT2))
+        boxes = agent_boxes_BTN5.double()
+        lidar = None if lidar_xy_B2 is None else lidar_xy_B2.double()
+        # A missing step never counts (UniAD: its 255-filled occupancy makes the ground truth "collide").
+        collided_BT = ego_collisions(pred, boxes, agent_valid_BTN, self.config, lidar) & future_valid_BT
         if self.config.exclude_steps_where_gt_collides:
-            gt_collided_BT = ego_collisions(gt_BT2[scored_B].double(), boxes, valid, self.config, lidar)
+            gt_collided_BT = ego_collisions(gt, boxes, agent_valid_BTN, self.config, lidar) & future_valid_BT
             collided_BT = collided_BT & ~gt_collided_BT
             self._states["gt_colliding_steps"] += gt_collided_BT.sum()
-        self._states["collided_T"] += collided_BT.sum(dim=0)
-        self._states["any_upto_T"] += torch.cummax(collided_BT.long(), dim=1).values.sum(dim=0)
+        scored_B = full_future_frames(future_valid_BT)
+        full_BT = collided_BT[scored_B]
+        self._states["collided_T"] += full_BT.sum(dim=0)
+        self._states["any_upto_T"] += torch.cummax(full_BT.long(), dim=1).values.sum(dim=0)
         self._states["num_frames"] += scored_B.sum()
+        self._states["collided_uniad_T"] += collided_BT.sum(dim=0)
+        self._states["num_frames_uniad"] += collided_BT.shape[0]
 
     def compute(self) -> CollisionResult:
         s = self._reduced_states()
-        n = int(s["num_frames"])
-        gt_steps = int(s["gt_colliding_steps"])
-        if n == 0:
-            return CollisionResult(None, None, None, None, num_frames=0, num_gt_colliding_steps=gt_steps,
-                                   convention=self.config.convention)
-        rate_T = s["collided_T"].double() / n * PERCENT
-        any_T = s["any_upto_T"].double() / n * PERCENT
+        n, n_uniad = int(s["num_frames"]), int(s["num_frames_uniad"])
+        rate_T = s["collided_T"].double() / n * PERCENT if n else None
+        any_T = s["any_upto_T"].double() / n * PERCENT if n else None
+        uniad_T = s["collided_uniad_T"].double() / n_uniad * PERCENT if n_uniad else None
+
+        def horizons(values_T, pick) -> HorizonValues | None:
+            return None if values_T is None else HorizonValues.from_three(
+                tuple(float(pick(values_T, k)) for k in HORIZON_WAYPOINTS))
+
         return CollisionResult(
-            rate_mean_of_steps_upto_horizon_pct=HorizonValues.from_three(
-                tuple(float(rate_T[:k].mean()) for k in HORIZON_WAYPOINTS)
-            ),
-            rate_at_horizon_pct=HorizonValues.from_three(
-                tuple(float(rate_T[k - 1]) for k in HORIZON_WAYPOINTS)
-            ),
-            rate_any_upto_horizon_pct=HorizonValues.from_three(
-                tuple(float(any_T[k - 1]) for k in HORIZON_WAYPOINTS)
-            ),
-            rate_per_waypoint_pct=tuple(float(v) for v in rate_T),
+            rate_mean_of_steps_upto_horizon_pct=horizons(rate_T, lambda v, k: v[:k].mean()),
+            rate_at_horizon_pct=horizons(uniad_T, lambda v, k: v[k - 1]),
+            rate_any_upto_horizon_pct=horizons(any_T, lambda v, k: v[k - 1]),
+            rate_per_waypoint_pct=None if rate_T is None else tuple(float(v) for v in rate_T),
             num_frames=n,
-            num_gt_colliding_steps=gt_steps,
+            num_gt_colliding_steps=int(s["gt_colliding_steps"]),
             convention=self.config.convention,
+            rate_per_waypoint_uniad_pct=None if uniad_T is None else tuple(float(v) for v in uniad_T),
+            num_frames_uniad=n_uniad,
         )

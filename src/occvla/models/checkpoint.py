@@ -49,6 +49,9 @@ CHECKPOINTS_DIR = "checkpoints"
 TMP_PREFIX = ".tmp-"
 STEP_DIR = re.compile(r"^step_(\d{8})$")
 _HASH_CHUNK = 1 << 22
+# Elements per finiteness test: bounds the temporary bool mask (the 3B token embedding is 593M elements).
+_FINITE_CHUNK = 1 << 24
+_NAMES_SHOWN = 5
 _TIED_KEY = "tied_aliases"
 # PaliGemma ties lm_head to the token embedding: a module's key accounting leaves the alias out.
 TIED_ALIASES = ("backbone.lm_head.weight",)
@@ -264,12 +267,34 @@ def read_weights(path: Path) -> dict[str, torch.Tensor]:
     return tensors
 
 
+def non_finite_tensors(tensors: Mapping[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors holding a NaN or an infinity, sorted."""
+    bad = []
+    for name, value in tensors.items():
+        if value.is_floating_point() and not all(
+            bool(torch.isfinite(chunk).all()) for chunk in value.reshape(-1).split(_FINITE_CHUNK)
+        ):
+            bad.append(name)
+    return sorted(bad)
+
+
 def checkpoint_weights(checkpoint: Path) -> dict[str, torch.Tensor]:
-    """The model state dict of a checkpoint directory already resolved and verified."""
+    """The model state dict of a checkpoint directory already resolved and verified, every tensor finite.
+
+    A NaN weight (its SHA-256 matches: it was saved so) would otherwise surface only as a non-finite
+    output, blamed on the inputs; it is refused here, naming the tensors, for every reader (eval,
+    predict, init_from, vqvae_from)."""
+    path = Path(checkpoint) / MODEL_FILE
     try:
-        return read_weights(Path(checkpoint) / MODEL_FILE)
+        tensors = read_weights(path)
     except SafetensorError as exc:
         raise CheckpointError(f"checkpoint {checkpoint}: {MODEL_FILE} unreadable ({exc})") from exc
+    bad = non_finite_tensors({k: v for k, v in tensors.items() if k not in TIED_ALIASES})
+    if bad:
+        more = f" (and {len(bad) - _NAMES_SHOWN} more)" if len(bad) > _NAMES_SHOWN else ""
+        raise CheckpointError(f"{path}: non-finite values (NaN or inf) in tensor(s) {', '.join(bad[:_NAMES_SHOWN])}"
+                              f"{more}: the weights are unusable (a diverged or corrupted run)")
+    return tensors
 
 
 def load_model_weights(path: Path) -> dict[str, torch.Tensor]:

@@ -47,6 +47,14 @@ def position_ids_from_mask(attention_mask_BL: torch.Tensor) -> torch.Tensor:
     return positions + PALIGEMMA_POSITION_OFFSET
 
 
+def cache_of(output) -> Cache:
+    """The K/V cache of a Hugging Face forward or `generate` output. Transformers renamed the field
+    `past_key_values` -> `cache` within 5.x (5.17, on the GPU machine, has only `past_key_values`; 5.27
+    has `cache` and warns on the old name); pyproject allows both (transformers>=5.0,<6)."""
+    fields = getattr(output, "__dataclass_fields__", {})
+    return output.cache if "cache" in fields else output.past_key_values
+
+
 class _FirstOutput:
     """Forward hook keeping a module's first output: generate's prefill is the final norm's first call."""
 
@@ -171,9 +179,9 @@ class OccVLA(nn.Module):
             # The weighted mean over labelled tokens (ignored ones give 0 loss and weigh 0).
             weights = label_weights_BL[:, n_img + 1 :].flatten().to(token_loss.dtype) * (targets != IGNORE_INDEX)
             text_loss = (token_loss * weights).sum() / weights.sum().clamp(min=1e-6)
-        result = JointOutput(out.logits, text_loss, capture.value, out.cache)
+        result = JointOutput(out.logits, text_loss, capture.value, cache_of(out))
         if with_occupancy:
-            result.query_hidden_BQD = self.occupancy_from_cache(out.cache, input_ids_BL, attention_mask_BL)
+            result.query_hidden_BQD = self.occupancy_from_cache(result.cache, input_ids_BL, attention_mask_BL)
             result.occ_logits_BCXYZ = self.occ_head(result.query_hidden_BQD)
         return result
 
@@ -338,7 +346,7 @@ class OccVLA(nn.Module):
                 row = row[: row.index(bb.eos_token_id)]
             texts.append(self.tokenizer.decode(row, skip_special_tokens=True))
         pooled_BD = self.pooled_visual(capture.value, observation.prompt_ids_BP)
-        return _Generated(texts=texts, pooled_BD=pooled_BD, cache=out.cache)
+        return _Generated(texts=texts, pooled_BD=pooled_BD, cache=cache_of(out))
 
     def _sharded_across_processes(self) -> bool:
         """Under FSDP2 every forward gathers each layer's parameters with every process, so a process

@@ -140,7 +140,7 @@ def find_tokenizer_dir(checkpoint: Path, split_dir: Path | None) -> Path:
 def check_tokenizer_fits(config: OccVLAConfig, checkpoint: Path, tokenizer) -> OccVLAConfig:
     """`config`, the architecture `checkpoint` holds, once checked against the tokenizer it is used with."""
     try:
-        config.backbone.check_tokenizer(tokenizer, f"checkpoint {checkpoint}")
+        config.backbone.check_tokenizer(tokenizer, f"checkpoint {Path(checkpoint) / MODEL_CONFIG_FILE}")
     except ValueError as exc:
         raise DataFormatError(str(exc)) from None
     return config

@@ -77,6 +77,7 @@ class Agent:
     cross_to_y: float = 0.0
     started: bool = False
     walk_block: tuple[float, float] | None = None  # SIDEWALK: x range a walker never enters
+    limit_factor: float | None = None  # world version 2: v_des = this x the posted limit where it drives
     history: list[tuple[float, float, float, float]] = field(default_factory=list)  # (x, y, yaw, v) per frame
 
     @property
@@ -124,12 +125,14 @@ def advance(v: float, a: float, dt: float) -> tuple[float, float]:
     return v * v / (2 * -a), 0.0
 
 
-def lane_leader(agent: Agent, agents: list[Agent], extra: list[tuple[float, float, float, float]]) -> tuple[float | None, float]:
+def lane_leader(agent: Agent, agents: list[Agent], extra: list[tuple[float, float, float, float]],
+                arrays: AgentArrays | None = None) -> tuple[float | None, float]:
     """(gap, leader speed) of the nearest obstacle ahead in the agent's lane.
 
-    `extra` holds obstacles that are not agents (the ego) as (axis-0 x, y, length, speed).
+    `extra` holds obstacles that are not agents (the ego) as (axis-0 x, y, length, speed); `arrays`,
+    when given, is the agents' current state as arrays (the same search, vectorised).
     """
-    best_gap, best_v = None, 0.0
+    best_gap, best_v = (None, 0.0) if arrays is None else arrays.leader(agent)
     s0, lat0 = agent.along(), agent.lateral()
     half = agent.length / 2
 
@@ -144,7 +147,7 @@ def lane_leader(agent: Agent, agents: list[Agent], extra: list[tuple[float, floa
         if best_gap is None or gap < best_gap:
             best_gap, best_v = gap, speed
 
-    for other in agents:
+    for other in agents if arrays is None else ():
         if other is agent or other.motion == Motion.SIDEWALK:
             continue
         if other.motion == Motion.LANE and (other.axis != agent.axis or other.direction != agent.direction):
@@ -167,11 +170,64 @@ def lane_leader(agent: Agent, agents: list[Agent], extra: list[tuple[float, floa
 LANE_HALF_CORRIDOR_M = 1.6  # obstacles within this lateral distance of a lane centre block it
 
 
-def step_agent(agent: Agent, agents: list[Agent], extra, dt: float, ego_to_crosswalk_m: float) -> None:
+_MOTION_CODES = {m: k for k, m in enumerate(Motion)}
+
+
+class AgentArrays:
+    """The agents' positions as arrays, kept current while a step updates them one by one, so that
+    `lane_leader`'s search over all agents is one vectorised pass (the loop is O(agents^2) per step
+    and dominated a long scene's simulation). Same arithmetic, same order of ties: same results."""
+
+    def __init__(self, agents: list[Agent]) -> None:
+        self.agents = agents
+        self.index = {id(a): k for k, a in enumerate(agents)}
+        self.motion = np.array([_MOTION_CODES[a.motion] for a in agents], dtype=np.int64)
+        self.axis = np.array([a.axis for a in agents], dtype=np.int64)
+        self.direction = np.array([a.direction for a in agents], dtype=np.float64)
+        self.length = np.array([a.length for a in agents], dtype=np.float64)
+        self.x = np.array([a.x for a in agents], dtype=np.float64)
+        self.y = np.array([a.y for a in agents], dtype=np.float64)
+        self.v = np.array([a.v for a in agents], dtype=np.float64)
+        self._candidates: dict[tuple[int, float], np.ndarray] = {}
+
+    def update(self, agent: Agent) -> None:
+        k = self.index[id(agent)]
+        self.x[k], self.y[k], self.v[k] = agent.x, agent.y, agent.v
+
+    def leader(self, agent: Agent) -> tuple[float | None, float]:
+        """(gap, speed) of the nearest other agent ahead in `agent`'s lane (lane_leader's agent loop)."""
+        key = (agent.axis, agent.direction)
+        if key not in self._candidates:  # who can lead an agent of this axis and direction
+            lane_code = _MOTION_CODES[Motion.LANE]
+            ok = self.motion != _MOTION_CODES[Motion.SIDEWALK]
+            ok &= ~((self.motion == lane_code) & ((self.axis != agent.axis) | (self.direction != agent.direction)))
+            self._candidates[key] = ok
+        s, lat = (self.x, self.y) if agent.axis == 0 else (self.y, self.x)
+        ahead = (s - agent.along()) * agent.direction
+        ok = self._candidates[key] & (np.abs(lat - agent.lateral()) <= LANE_HALF_CORRIDOR_M) & (ahead > 0)
+        ok[self.index[id(agent)]] = False
+        gap = np.where(ok, ahead - agent.length / 2 - self.length / 2, np.inf)
+        best = int(np.argmin(gap))
+        if not ok[best]:
+            return None, 0.0
+        return float(gap[best]), float(self.v[best])
+
+
+def step_agent(agent: Agent, agents: list[Agent], extra, dt: float, ego_to_crosswalk_m: float,
+               arrays: AgentArrays | None = None) -> None:
+    if arrays is None:
+        _step_agent(agent, agents, extra, dt, ego_to_crosswalk_m, None)
+    else:
+        _step_agent(agent, agents, extra, dt, ego_to_crosswalk_m, arrays)
+        arrays.update(agent)
+
+
+def _step_agent(agent: Agent, agents: list[Agent], extra, dt: float, ego_to_crosswalk_m: float,
+                arrays: AgentArrays | None) -> None:
     if agent.motion == Motion.PARKED:
         return
     if agent.motion == Motion.LANE:
-        gap, v_lead = lane_leader(agent, agents, extra)
+        gap, v_lead = lane_leader(agent, agents, extra, arrays)
         a = idm_acceleration(agent.v, agent.v_des, gap, v_lead)
         dist, agent.v = advance(agent.v, a, dt)
         if agent.axis == 0:

@@ -37,8 +37,9 @@ from occvla.constants import (
     OCC_RANGE_MIN_M,
     OCC_VOXEL_SIZE_M,
 )
+from occvla.sim.drawn_boxes import FACE_DEPTH_TOLERANCE_M, FrameDrawing, first_hits
 from occvla.sim.occupancy import XC, YC, ZC, ego_to_global_xy
-from occvla.sim.raycast import NUM_VOXELS, RayPaths, flat_with_sentinel
+from occvla.sim.raycast import NUM_VOXELS, Hits, RayPaths, flat_with_sentinel
 from occvla.sim.rig import (
     LIDAR_AZIMUTH_BINS,
     LIDAR_BEAMS,
@@ -51,9 +52,11 @@ from occvla.sim.rig import (
     make_rig,
     yaw_matrix,
 )
+from occvla.sim.visibility import object_visibility
 from occvla.sim.world import (
     DRIVEABLE,
     GROUND_TOP_Z,
+    MANMADE,
     MARK_WHITE,
     MARK_YELLOW,
     OTHER_FLAT,
@@ -157,6 +160,9 @@ class FrameObservation:
     camera_visible: np.ndarray  # bool (X, Y, Z): seen by a camera, lidar-observed or not
     lidar_points_N5: np.ndarray  # float32 x, y, z (lidar frame), intensity, ring
     lidar_hit_voxels: np.ndarray  # int64 voxel of every full-resolution lidar return
+    # float64 (max instance id + 1,): each object's visible fraction in the cameras, occlusion by
+    # other things only (visibility.py), indexed by instance id; None unless observe got instance_XYZ
+    object_visibility: np.ndarray | None = None
 
 
 @numba.njit(cache=True)
@@ -217,13 +223,20 @@ class SensorModel:
         self.lidar_carves = ld[:, 2] <= math.sin(math.radians(CARVE_MAX_ELEVATION_DEG))
 
     def observe(self, semantics_XYZ: np.ndarray, layout: Layout, ego_pose: tuple[float, float, float],
-                objects_XYZ: np.ndarray | None = None) -> FrameObservation:
+                objects_XYZ: np.ndarray | None = None, instance_XYZ: np.ndarray | None = None,
+                drawing: FrameDrawing | None = None) -> FrameObservation:
         """Images, masks and lidar of the geometry semantics_XYZ (voxelise's); objects_XYZ is the
-        frame's occupancy.object_voxels (None: no annotated objects in it)."""
+        frame's occupancy.object_voxels (None: no annotated objects in it); with instance_XYZ (voxelise's
+        instance grid) also each object's visibility; `drawing` adds what the images show beyond the
+        voxels (world version 2's far field and sign / light faces; masks and lidar never see it)."""
         occ_flat = flat_with_sentinel(semantics_XYZ)
         hits = self.cam_paths.cast(occ_flat)
-        images = self._shade(hits, occ_flat, layout, ego_pose)
-        visible = self._camera_visible(hits, occ_flat)
+        images = self._shade(hits, occ_flat, layout, ego_pose, drawing)
+        visible, mhits = self._camera_visible(hits, occ_flat)
+        object_vis = None
+        if instance_XYZ is not None:
+            object_vis = object_visibility(instance_XYZ.ravel(), self.cam_proj, mhits.voxel_R, mhits.depth_R,
+                                           MASK_IMAGE_SIZE, SURFACE_TOLERANCE_M)
         lid = self.lidar_paths.cast(occ_flat)
         observed, returns = self._lidar_observed(lid, occ_flat)
         seen = visible.copy()
@@ -239,9 +252,11 @@ class SensorModel:
             visible.reshape(OCC_GRID_SHAPE),
             points,
             lid.voxel_R[lid.voxel_R >= 0],
+            object_vis,
         )
 
-    def _camera_visible(self, hits, occ_flat: np.ndarray) -> np.ndarray:
+    def _camera_visible(self, hits, occ_flat: np.ndarray) -> tuple[np.ndarray, Hits]:
+        """(camera-visible voxels, flat bools; the mask rig's ray hits)."""
         mhits = hits if self.mask_paths is self.cam_paths else self.mask_paths.cast(occ_flat)
         visible = np.zeros(NUM_VOXELS, dtype=bool)
         for c, proj in enumerate(self.cam_proj):
@@ -251,7 +266,7 @@ class SensorModel:
         visible[mhits.voxel_R[mhits.voxel_R >= 0]] = True
         visible[self.cam_origin_voxels] = True
         visible[hits.voxel_R[hits.voxel_R >= 0]] = True
-        return visible
+        return visible, mhits
 
     def _lidar_observed(self, lid, occ_flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(observed, the voxels holding a return), flat bools; objects are added by the caller."""
@@ -275,8 +290,14 @@ class SensorModel:
         ring = self.lidar_beam[keep].astype(np.float32)
         return np.column_stack([xyz.astype(np.float32), inten, ring]).astype(np.float32)
 
-    def _shade(self, hits, occ_flat: np.ndarray, layout: Layout, ego_pose) -> list[np.ndarray]:
+    def _shade(self, hits, occ_flat: np.ndarray, layout: Layout, ego_pose,
+               drawing: FrameDrawing | None = None) -> list[np.ndarray]:
         cls = np.where(hits.voxel_R >= 0, occ_flat[np.maximum(hits.voxel_R, 0)], -1).astype(np.int64)
+        face, depth, colours = hits.face_R, hits.depth_R, _COLOURS
+        drawn_idx = drawn_row = np.zeros(0, dtype=np.int64)
+        if drawing is not None:
+            cls, face, depth, drawn_idx, drawn_row = self._draw_boxes(cls, face, depth, drawing)
+            colours = np.vstack([_COLOURS, drawing.face_rgb_K3.astype(np.float32)]).astype(np.float32)
         # road paint and the ground beyond the grid, from the analytic layout at the ray's ground point
         ground_ray = np.isfinite(self.ground_t) & ((cls < 0) | (cls == DRIVEABLE))
         idx = np.nonzero(ground_ray)[0]
@@ -288,7 +309,8 @@ class SensorModel:
         mark = layout.marking(gx, gy)
         for m, row in _MARK_ROWS.items():
             override[mark == m] = row
-        rgb = _compose(cls, hits.face_R, hits.depth_R, self.ground_t, self.sky, idx, override, _COLOURS, FACE_SHADE,
+        idx, override = np.concatenate([idx, drawn_idx]), np.concatenate([override, drawn_row])
+        rgb = _compose(cls, face, depth, self.ground_t, self.sky, idx, override, colours, FACE_SHADE,
                        HAZE, HAZE_DISTANCE_M)
         w, h = self.render_wh
         views = [rgb[c * self.pixels_per_cam : (c + 1) * self.pixels_per_cam].reshape(h, w, 3) for c in range(len(self.rig))]
@@ -296,6 +318,25 @@ class SensorModel:
         if full == self.render_wh:
             return views
         return [np.asarray(Image.fromarray(v).resize(full, Image.BILINEAR)) for v in views]
+
+
+    def _draw_boxes(self, cls, face, depth, drawing: FrameDrawing):
+        """The far field and the faces over the voxel render (drawn_boxes): (cls, face, depth, the rays
+        showing a face, their colour rows) with the drawn boxes in."""
+        origins, dirs = self.cam_paths.origins_R3, self.cam_paths.dirs_R3
+        floor = np.where(np.isfinite(self.ground_t), self.ground_t, np.inf)
+        cls, face, depth = cls.copy(), face.copy(), depth.copy()
+        # the far field can only show where the ray left the grid without a hit (a far box reaching
+        # into the grid is voxelised there, and nearer voxels hide what lies beyond them)
+        out = np.nonzero(cls < 0)[0]
+        t, box, axis = first_hits(origins[out], dirs[out], drawing.far, floor[out])
+        hit = out[box >= 0]
+        cls[hit], face[hit], depth[hit] = drawing.far.row_N[box[box >= 0]], axis[box >= 0], t[box >= 0]
+        limit = np.where(cls >= 0, depth + FACE_DEPTH_TOLERANCE_M, floor)
+        t, box, _ = first_hits(origins, dirs, drawing.faces, limit)
+        shown = np.nonzero(box >= 0)[0]
+        cls[shown], depth[shown] = MANMADE, t[shown]
+        return cls, face, depth, shown.astype(np.int64), len(_COLOURS) + drawing.faces.row_N[box[shown]]
 
 
 @dataclass

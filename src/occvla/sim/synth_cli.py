@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes; the output does not depend on it")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="fraction of scenes in the val split")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    parser.add_argument("--world-version", type=int, default=1, choices=(1, 2),
+                        help="1: the rule ego the shipped base was trained on; 2: the causal world whose ego "
+                             "reacts only to what the cameras show (lights, signs, leads, pedestrians)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -38,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
             out=args.out, scenes=args.scenes, frames_per_scene=args.frames_per_scene,
             image_size=parse_image_size(args.image_size),
             seed=args.seed, workers=args.workers, val_fraction=args.val_fraction, overwrite=args.overwrite,
+            world_version=args.world_version,
         )
         meta = synthesize(cfg, progress=not args.no_progress)
     except (ValueError, FileExistsError) as err:

@@ -8,6 +8,8 @@ from pathlib import Path
 from occvla.config_validation import fraction, int_at_least, int_in_range, non_negative_int, positive_int
 from occvla.sim.rig import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 
+WORLD_VERSIONS = (1, 2)
+
 MIN_FRAMES_PER_SCENE = 2
 
 
@@ -21,6 +23,10 @@ class SynthConfig:
     workers: int = 2
     val_fraction: float = 0.2
     overwrite: bool = False
+    # 1: the rule ego of sessions 1-7 (what the shipped base was trained on); 2: the causal world,
+    # whose ego reacts only to what the cameras draw (sim/scenario_causal.py). synth_meta.json's
+    # args record it; a world written before it existed is version 1.
+    world_version: int = 1
 
     def __post_init__(self) -> None:
         owner = "SynthConfig"
@@ -36,6 +42,8 @@ class SynthConfig:
         non_negative_int(owner, "seed", self.seed)
         positive_int(owner, "workers", self.workers)
         fraction(owner, "val_fraction", self.val_fraction)
+        if self.world_version not in WORLD_VERSIONS:
+            raise ValueError(f"{owner}.world_version must be one of {WORLD_VERSIONS}, got {self.world_version!r}")
 
     @property
     def image_wh(self) -> tuple[int, int]:

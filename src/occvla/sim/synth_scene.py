@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from occvla.constants import CAMERA_NAMES, OCC_GRID_SHAPE
+from occvla.constants import CAMERA_NAMES
 from occvla.sim import capture_timeline as ct
 from occvla.sim import hd_map
 from occvla.sim import nuscenes_tables as nt
+from occvla.sim.drawn_boxes import frame_drawing
 from occvla.sim.occupancy import global_to_ego_xy, object_voxels, occ3d_labels, voxelise
 from occvla.sim.omnidrive import frame_files as omnidrive_files
 from occvla.sim.qa import STATUS_BY_ATTRIBUTE, QAObject, generate_questions, question_text
@@ -86,7 +87,7 @@ def build_scene(cfg: SynthConfig, index: int, root: Path, split: str) -> dict:
     """Simulate, render and write one scene; returns its table records and side outputs."""
     seed = cfg.seed
     sensors = sensors_for(cfg.image_wh)
-    sim = simulate_scene(seed, index, cfg.frames_per_scene)
+    sim = simulate_scene(seed, index, cfg.frames_per_scene, cfg.world_version)
     name = scene_name(index)
     tok = lambda *p: nt.make_token(seed, name, *p)  # noqa: E731
     scene_token, log_token = tok("scene"), tok("log")
@@ -109,7 +110,7 @@ def build_scene(cfg: SynthConfig, index: int, root: Path, split: str) -> dict:
                               "next": sample_tokens[f + 1] if f + 1 < sim.num_frames else "", "scene_token": scene_token})
         semantics, instance = voxelise(sim.layout, sim.ego_poses[f], frame_boxes(sim, f))
         objects = object_voxels(instance)
-        obs = sensors.observe(semantics, sim.layout, sim.ego_poses[f], objects)
+        obs = sensors.observe(semantics, sim.layout, sim.ego_poses[f], objects, instance, frame_drawing(sim, f))
         label = occ3d_labels(semantics, objects)
         for c, cam in enumerate(sensors.rig):
             data = _jpeg_bytes(obs.images[c])
@@ -174,15 +175,14 @@ def _occ3d_frame_info(sensors: SensorModel, key: dict, f: int, name: str, sample
 
 
 def _annotate(seed, tok, sim: SceneSim, f, sample_token, instance, obs, rec, ann_chain, origin) -> list[QAObject]:
-    """sample_annotation records of the agents near the ego; returns the frame's QA scene graph."""
+    """sample_annotation records of the agents near the ego; returns the frame's QA scene graph.
+    An agent's visibility token bins its visible fraction in the cameras with only other things
+    occluding (visibility.py: nuScenes' definition; a car seen end-on is fully visible)."""
     pose = sim.ego_poses[f]
-    lidar_counts = np.bincount(instance.ravel()[obs.lidar_hit_voxels], minlength=len(sim.agents) + 1)
-    inst_flat = instance.reshape(-1, OCC_GRID_SHAPE[2])
-    seen_cols = obs.camera_visible.reshape(-1, OCC_GRID_SHAPE[2])
-    owner = inst_flat.max(axis=1)
-    owned = owner > 0
-    col_total = np.bincount(owner[owned], minlength=len(sim.agents) + 1)
-    col_seen = np.bincount(owner[owned & (seen_cols & (inst_flat > 0)).any(axis=1)], minlength=len(sim.agents) + 1)
+    num_ids = len(sim.agents) + 1  # agent i owns instance id i + 1
+    lidar_counts = np.bincount(instance.ravel()[obs.lidar_hit_voxels], minlength=num_ids)
+    visibility = np.zeros(num_ids)
+    visibility[: len(obs.object_visibility)] = obs.object_visibility
     objects = []
     for i, a in enumerate(sim.agents):
         x, y, yaw, _ = a.history[f]
@@ -193,10 +193,9 @@ def _annotate(seed, tok, sim: SceneSim, f, sample_token, instance, obs, rec, ann
         w, length, h = a.cls.size_wlh
         token = tok("sample_annotation", i, f)
         n_pts = int(lidar_counts[i + 1])
-        vis = col_seen[i + 1] / col_total[i + 1] if col_total[i + 1] else 0.0
         rec["sample_annotation"].append({
             "token": token, "sample_token": sample_token, "instance_token": tok("instance", i),
-            "visibility_token": nt.visibility_token(float(vis)),
+            "visibility_token": nt.visibility_token(float(visibility[i + 1])),
             "attribute_tokens": [nt.attribute_token(seed, attr)] if attr else [],
             "translation": [_r(x + origin[0]), _r(y + origin[1]), _r(GROUND_TOP_Z + h / 2)], "size": [w, length, h],
             "rotation": [_r(v) for v in yaw_quaternion(yaw)], "prev": "", "next": "",

@@ -8,7 +8,9 @@
   overrides      the run's occ_loss_weight / use_ego_history (the paper's ablation switches)
 
 A tokenizer is accepted by fixed-vocabulary weights when it is no longer than the embedding and its
-pad / bos / eos / <image> ids are the model's; otherwise the error names both sides. The architecture a
+pad / bos / eos / <image> ids are the model's; otherwise the error names the config.json that fixes the
+vocabulary and both sides. Every such file a run reads is checked: with init_from and backbone_dir both
+set the backbone's weights are loaded (then replaced by init_from's), so both. The architecture a
 checkpoint holds is read by the checkpoint format's `checkpoint_model_config` (occvla.models.checkpoint).
 """
 
@@ -17,8 +19,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from transformers import PaliGemmaConfig
-
+from occvla.models.backbone import HF_CONFIG_FILE, read_backbone_config
 from occvla.models.checkpoint import checkpoint_model_config, resolve_checkpoint
 from occvla.models.config import BackboneConfig, OccVLAConfig
 from occvla.models.config_io import MODEL_CONFIG_FILE, ModelConfigError, read_model_config, read_occvla_config
@@ -27,10 +28,11 @@ from occvla.models.vqvae_config import VQVAEConfig
 from occvla.train.config import TrainConfig
 
 
-def architecture_of(config: TrainConfig) -> OccVLAConfig:
-    """The run's architecture before the vocabulary is settled and the run's overrides applied."""
+def architecture_of(config: TrainConfig, source: Path | None = None) -> OccVLAConfig:
+    """The run's architecture before the vocabulary is settled and the run's overrides applied
+    (`source`: init_from already resolved, so its weights are hashed once)."""
     if config.init_from is not None:
-        return checkpoint_model_config(resolve_checkpoint(Path(config.init_from)))
+        return checkpoint_model_config(source or resolve_checkpoint(Path(config.init_from)))
     if config.model_config is not None:
         return read_occvla_config(Path(config.model_config))
     return preset(config.model_preset)
@@ -38,20 +40,22 @@ def architecture_of(config: TrainConfig) -> OccVLAConfig:
 
 def backbone_checkpoint_config(directory: Path, like: BackboneConfig) -> BackboneConfig:
     """The BackboneConfig a local Hugging Face PaliGemma2 directory's config.json describes."""
-    return BackboneConfig.from_hf_config(PaliGemmaConfig.from_pretrained(str(directory)),
-                                         attn_implementation=like.attn_implementation)
+    return read_backbone_config(Path(directory), like.attn_implementation)
 
 
 def resolve_model_config(config: TrainConfig, tokenizer) -> OccVLAConfig:
     """The OccVLA config a run trains (see the module docstring), checked against its tokenizer."""
-    model = architecture_of(config)
-    if config.init_from is not None:
-        model.backbone.check_tokenizer(tokenizer, f"init_from {config.init_from}")
-    elif config.backbone_dir is not None:
-        found = backbone_checkpoint_config(Path(config.backbone_dir), model.backbone)
-        model = replace(model, backbone=model.backbone.with_vocabulary_of(found))
-        model.backbone.check_tokenizer(tokenizer, f"backbone_dir {Path(config.backbone_dir) / 'config.json'}")
-    else:
+    source = None if config.init_from is None else resolve_checkpoint(Path(config.init_from))
+    model = architecture_of(config, source)
+    if config.backbone_dir is not None:
+        directory = Path(config.backbone_dir)
+        backbone = model.backbone.with_vocabulary_of(backbone_checkpoint_config(directory, model.backbone))
+        backbone.check_tokenizer(tokenizer, f"backbone_dir {directory / HF_CONFIG_FILE}")
+        if source is None:
+            model = replace(model, backbone=backbone)
+    if source is not None:
+        model.backbone.check_tokenizer(tokenizer, f"init_from {source / MODEL_CONFIG_FILE}")
+    elif config.backbone_dir is None:
         model = model.with_tokenizer(tokenizer)
     return config.model_overrides.apply(model)
 

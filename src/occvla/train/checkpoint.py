@@ -218,7 +218,11 @@ def load_training_state(path: Path, model: torch.nn.Module, optimizer: torch.opt
     Rank 0 reads the tensors and broadcasts them (FSDP2 ranks keep only their shard), so host
     memory holds one full copy per node rather than one per process."""
     path = Path(path)
-    verify_checkpoint(path)
+    manifest = verify_checkpoint(path)
+    if OPTIM_TENSORS_FILE not in manifest["files"]:
+        # A released model's checkpoint (a base's VQ-VAE) holds weights only: a start, not a run.
+        raise CheckpointError(f"checkpoint {path} holds weights only (no optimizer or RNG state), so it cannot "
+                              f"be resumed; start a new run from it with --set init_from={path}")
     rank = _rank()
     world = dist.get_world_size() if dist.is_initialized() else 1
     distributed = dist.is_initialized()

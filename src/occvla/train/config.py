@@ -9,7 +9,8 @@ input). `ModelOverrides.apply(model_config)` is the one place they reach a model
 training side via `TrainConfig.model_overrides`, on the evaluation side via
 `ModelOverrides.from_train_dict` on a checkpoint's trainer.json.
 
-A YAML file and its `--set` overrides become a TrainConfig through `occvla.config_validation.parse_config`
+A YAML file and its `--set` overrides are read by `occvla.train.yaml_reader` (a key given twice, an alias
+expansion past its bound refused) and become a TrainConfig through `occvla.config_validation.parse_config`
 (pydantic, strict: an unknown or ill-typed field is refused by its dotted path); the values are checked by
 each dataclass's `__post_init__`, so a config built in Python meets the same rules.
 """
@@ -21,7 +22,6 @@ from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any
 
-import yaml
 from pydantic import PlainValidator
 
 from occvla.config_validation import (
@@ -39,11 +39,13 @@ from occvla.config_validation import (
     positive_int,
     positive_number,
     require_enum,
+    shown,
 )
 from occvla.data.dataset_options import OccMaskMode, TextTask
 from occvla.models.config import OccVLAConfig
 from occvla.models.presets import ModelPreset
 from occvla.models.stage import Stage
+from occvla.train.yaml_reader import load_yaml_file, load_yaml_text
 
 
 class ParallelStrategy(enum.Enum):
@@ -65,7 +67,7 @@ def _stage(value: Any) -> Stage:
     try:
         return Stage.parse(str(value))
     except ValueError:
-        raise ValueError(f"must be one of {', '.join(repr(s.value) for s in Stage)}, got {value!r}") from None
+        raise ValueError(f"must be one of {', '.join(repr(s.value) for s in Stage)}, got {shown(value)}") from None
 
 
 StageField = Annotated[Stage, PlainValidator(_stage)]
@@ -98,7 +100,7 @@ class OptimConfig:
         finite_number(owner, "lr", self.lr, 0.0, 1.0)
         finite_number(owner, "weight_decay", self.weight_decay, 0.0, 10.0)
         if len(self.betas) != 2:
-            raise ValueError(f"{owner}.betas must be two numbers, got {self.betas!r}")
+            raise ValueError(f"{owner}.betas must be two numbers, got {shown(self.betas)}")
         for b in self.betas:
             finite_number(owner, "betas", b, 0.0, 1.0 - 1e-12)
         finite_number(owner, "eps", self.eps, 1e-20, 1.0)
@@ -107,7 +109,7 @@ class OptimConfig:
         finite_number(owner, "min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         for entry in self.group_lr_scale:
             if len(entry) != 2 or not isinstance(entry[0], str):
-                raise ValueError(f"{owner}.group_lr_scale entries must be (group name, scale), got {entry!r}")
+                raise ValueError(f"{owner}.group_lr_scale entries must be (group name, scale), got {shown(entry)}")
             finite_number(owner, f"group_lr_scale[{entry[0]}]", entry[1], 0.0, 1e3)
 
     def lr_scale_for(self, group: str, default: float) -> float:
@@ -192,6 +194,10 @@ class TrainConfig:
     backbone_dir: OptionalPath = None  # a local Hugging Face PaliGemma2 directory (stage 1's start)
     init_from: OptionalPath = None  # the previous OccVLA stage (stages 2 and 3)
     vqvae_from: OptionalPath = None  # the trained scene VQ-VAE, whose decoder the occupancy head uses
+    # Stage 2 only: an OccVLA checkpoint whose occupancy stream (queries, BEV encoding) and occupancy
+    # projector start this run's, over init_from's VLM: a pretrained stream, as a base ships it (the
+    # rest of that checkpoint is not read).
+    occ_stream_from: OptionalPath = None
     meta_action_source: MetaActionSource = MetaActionSource.PREDICTED  # stage 3 only
     plan_cache_batch_size: int = 4  # frames per predict() call when filling the stage-3 cache
     # Text items per frame (TextTask members, or their values); empty = the stage's default (occvla_task.py).
@@ -212,7 +218,7 @@ class TrainConfig:
         owner = "TrainConfig"
         check_bool_fields(self)
         require_enum(owner, "stage", self.stage, Stage)
-        for name in ("model_config", "backbone_dir", "init_from", "vqvae_from"):
+        for name in ("model_config", "backbone_dir", "init_from", "vqvae_from", "occ_stream_from"):
             optional_path(owner, name, getattr(self, name))
         _set(self, "model_preset", enum_member(owner, "model_preset", self.model_preset, ModelPreset))
         for name in ("global_batch_size", "micro_batch_size", "max_steps", "log_every",
@@ -231,7 +237,7 @@ class TrainConfig:
         repeats = []
         for i, entry in enumerate(self.text_task_repeats):
             if len(entry) != 2:
-                raise ValueError(f"{owner}.text_task_repeats[{i}] must be (task, times), got {entry!r}")
+                raise ValueError(f"{owner}.text_task_repeats[{i}] must be (task, times), got {shown(entry)}")
             task = enum_member(owner, f"text_task_repeats[{i}][0]", entry[0], TextTask)
             positive_int(owner, f"text_task_repeats[{task.value}]", entry[1])
             repeats.append((task, entry[1]))
@@ -246,6 +252,9 @@ class TrainConfig:
                 if getattr(self, name) is not None:
                     raise ValueError(f"{owner}.{name} is an OccVLA stage's start; a vqvae run starts from "
                                      f"init_from (a VQ-VAE run) or random weights, got {name}={getattr(self, name)}")
+        if self.occ_stream_from is not None and self.stage is not Stage.JOINT_OCC_LANGUAGE:
+            raise ValueError(f"{owner}.occ_stream_from starts stage 2's occupancy stream; stage {self.stage.value} "
+                             f"does not train it, got occ_stream_from={self.occ_stream_from}")
         if self.model_config is not None and self.init_from is not None:
             raise ValueError(f"{owner}.model_config and init_from are exclusive: a run initialised from "
                              f"{self.init_from} has that checkpoint's architecture (its config.json)")
@@ -289,13 +298,9 @@ def config_from_dict(data: dict[str, Any], where: str = "config") -> TrainConfig
 
 
 def read_yaml_mapping(path: Path) -> dict[str, Any]:
+    """A config file's mapping (`yaml_reader`: a duplicate key, an alias bomb, a huge file refused)."""
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"config file {path} does not exist")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML: {exc}") from exc
+    data = load_yaml_file(path)
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of TrainConfig fields, got {type(data).__name__}")
     return data
@@ -308,12 +313,12 @@ def load_yaml_config(path: Path) -> TrainConfig:
 def set_dotted(data: dict[str, Any], assignment: str) -> None:
     """Apply one `key.sub=value` override to a config dict; the value is parsed as YAML."""
     if "=" not in assignment:
-        raise ValueError(f"override {assignment!r} must look like key=value (e.g. optim.lr=3e-4)")
+        raise ValueError(f"override {shown(assignment)} must look like key=value (e.g. optim.lr=3e-4)")
     key, raw = assignment.split("=", 1)
     parts = key.strip().split(".")
     target = data
     for part in parts[:-1]:
         target = target.setdefault(part, {})
         if not isinstance(target, dict):
-            raise ValueError(f"override {assignment!r}: {part!r} is not a nested config")
-    target[parts[-1]] = yaml.safe_load(raw)
+            raise ValueError(f"override {shown(assignment)}: {part!r} is not a nested config")
+    target[parts[-1]] = load_yaml_text(raw, f"override {shown(key.strip())}")

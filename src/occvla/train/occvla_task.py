@@ -52,6 +52,7 @@ from occvla.train import plan_cache
 from occvla.train.architecture import resolve_model_config
 from occvla.train.config import MetaActionSource, TrainConfig
 from occvla.train.distributed import DistInfo
+from occvla.train.occ_stream_init import load_occupancy_stream
 from occvla.train.splits import locate_splits
 from occvla.train.task import ParamGroup, StageTask
 
@@ -95,7 +96,10 @@ def build_model(config: TrainConfig, tokenizer) -> tuple[OccVLA, OccVLAConfig]:
         source = resolve_checkpoint(Path(config.vqvae_from))
         _check_vqvae_matches(source, model_config.vqvae)
         load_vqvae_decoder(model.occ_head.decoder, load_model_weights(source), source=str(source))
+    if config.occ_stream_from is not None:
+        load_occupancy_stream(model, Path(config.occ_stream_from))
     return model, saved_config
+
 
 
 # The VQ-VAE fields that shape its decoder (loss weights and the codebook do not).

@@ -31,7 +31,7 @@ DPI = 120
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", required=True, type=Path, help="a prepared split directory")
-    parser.add_argument("--frame", required=True, help="sample token, or an index into the split")
+    parser.add_argument("--frame", required=True, help="sample token, or an index in [0, frames in the split)")
     parser.add_argument("--out", required=True, type=Path, help="folder for the PNGs")
 
 
@@ -39,7 +39,8 @@ def resolve_frame(index: SplitIndex, frame: str) -> str:
     tokens = [e.sample_token for e in index.entries]
     if frame in tokens:
         return frame
-    if frame.lstrip("-").isdigit() and -len(tokens) <= int(frame) < len(tokens):
+    # Digits only: "-1" would be Python's last frame, outside the range the message gives.
+    if frame.isascii() and frame.isdecimal() and int(frame) < len(tokens):
         return tokens[int(frame)]
     raise ValueError(f"--frame {frame!r} is neither a sample token of the split nor an index in [0, {len(tokens)})")
 
