@@ -15,7 +15,9 @@ Definitions follow NAVSIM's `pdm_scorer.py` (read for the facts; this is our own
   that best is under 5 m (nothing to compare);
 - C {0, 1}: NAVSIM's comfort bounds (`plan_comfort`);
 - PDMS (v1) = NC x DAC x (5 TTC + 5 EP + 2 C) / 12.
-Not here yet (issue 25): DDC, TLC, LK and the v2 (EPDMS) weights and human filter.
+NAVSIM v2's sub-scores (DDC, TLC, LK, HC, EC) and the EPDMS with its human filter are in `epdms`
+(reading `pdm_lanes`, `pdm_traffic_light`, `plan_extended_comfort`); the scene carries their inputs as
+optional fields, so a scene built without lanes or lights still scores v1 as before.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ from shapely import LineString, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M
+from occvla.metrics.ego_footprint import box, ego_box
+from occvla.metrics.pdm_lanes import ScoredLane
+from occvla.metrics.pdm_traffic_light import RedLightStopLine
 from occvla.metrics.plan_comfort import is_comfortable
 from occvla.metrics.plan_tracking import TRACK_DT_S, TrackedStates
 
@@ -52,9 +57,16 @@ class ScoredAgent:
 
 @dataclass(frozen=True)
 class ScoringScene:
+    """What a plan is scored against, in the plan's frame. The fields after `route_xy` feed NAVSIM v2's
+    sub-scores only; left empty, those sub-scores have nothing to check and score 1."""
+
     agents: tuple[ScoredAgent, ...]
     drivable: BaseGeometry  # the drivable area, in the plan's frame
     route_xy: np.ndarray  # the route's centreline (N, 2), in driving order
+    lanes: tuple[ScoredLane, ...] = ()  # every lane with its driving direction (DDC, LK)
+    intersection: BaseGeometry | None = None  # where DDC and LK do not apply (turns cross lanes there)
+    red_lights: tuple[RedLightStopLine, ...] = ()  # stop lines with the light's state (TLC); none on nuScenes
+    speed_limit_mps: float | None = None  # the posted limit where the source has one (the expert's speeds)
 
 
 @dataclass(frozen=True)
@@ -71,16 +83,8 @@ class PDMSubScores:
         return self.nc * self.dac * weighted
 
 
-def box(x: float, y: float, yaw: float, length: float, width: float) -> Polygon:
-    c, s = math.cos(yaw), math.sin(yaw)
-    corners = [(length / 2, width / 2), (length / 2, -width / 2), (-length / 2, -width / 2), (-length / 2, width / 2)]
-    return Polygon([(x + c * dx - s * dy, y + s * dx + c * dy) for dx, dy in corners])
-
-
 def _ego_box(states: TrackedStates, k: int, shift_m: float = 0.0) -> Polygon:
-    yaw = float(states.yaw_T[k])
-    x, y = states.xy_T2[k] + shift_m * np.array([math.cos(yaw), math.sin(yaw)])
-    return box(float(x), float(y), yaw, EGO_LENGTH_M, EGO_WIDTH_M)
+    return ego_box(states, k, shift_m)
 
 
 def _agent_box(agent: ScoredAgent, k: int) -> Polygon:
