@@ -15,6 +15,11 @@
 #
 # The world: 160 scenes x 40 frames (6,400 frames; 128 train / 32 val scenes) at the tiny preset's
 # 112 px, seed 2026. Choices and their measurements: configs/pretrain/README.md (quoted in the card).
+#
+# FROM_BASE=DIR fine-tunes an earlier base on this world instead of starting from random weights: DIR is
+# copied to ROOT/vlm_phase1 (phase 1 is not re-run: its tokenizer prepares both splits and phase 2 starts
+# from it), and the VQ-VAE starts from DIR/vqvae for VQVAE_STEPS steps (default 300). Issue 24 re-trained
+# the base on world version 2 this way: WORLD_VERSION=2 STREAM=1 FROM_BASE=base/tiny-synthetic.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=${1:-runs/pretrain}
@@ -26,26 +31,39 @@ SEED=${SEED:-2026}
 WORLD_VERSION=${WORLD_VERSION:-1}  # 2: the causal world (issue 24)
 STREAM=${STREAM:-0}  # 1: also pretrain the occupancy stream (configs/pretrain/tiny_stream.yaml), after both
 BASE_OUT=${BASE_OUT:-base/tiny-synthetic}
+FROM_BASE=${FROM_BASE:-}  # an earlier base folder to fine-tune (see above); empty: from random weights
+VQVAE_STEPS=${VQVAE_STEPS:-300}  # the VQ-VAE fine-tune's budget, with FROM_BASE only
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
 mkdir -p "$ROOT"
+tokenizer_args=()
+if [ -n "$FROM_BASE" ]; then
+    if [ ! -f "$ROOT/vlm_phase1/config.json" ]; then
+        rm -rf "$ROOT/vlm_phase1.tmp" && cp -r "$FROM_BASE" "$ROOT/vlm_phase1.tmp" && mv "$ROOT/vlm_phase1.tmp" "$ROOT/vlm_phase1"
+    fi
+    tokenizer_args=(--tokenizer-from "$ROOT/vlm_phase1")
+fi
 if [ ! -f "$ROOT/world/synth_meta.json" ]; then
     "$OCCVLA" synth --out "$ROOT/world" --scenes "$SCENES" --frames-per-scene "$FRAMES_PER_SCENE" \
         --seed "$SEED" --workers "${SYNTH_WORKERS:-2}" --world-version "$WORLD_VERSION" --no-progress --overwrite
 fi
 if [ ! -f "$ROOT/prepared/train/summary.json" ]; then
-    "$OCCVLA" prepare --synthetic "$ROOT/world" --split train --out "$ROOT/prepared/train" --workers 2 --overwrite
+    "$OCCVLA" prepare --synthetic "$ROOT/world" --split train --out "$ROOT/prepared/train" --workers 2 --overwrite \
+        "${tokenizer_args[@]}"
 fi
 if [ ! -f "$ROOT/prepared/val/summary.json" ]; then
     "$OCCVLA" prepare --synthetic "$ROOT/world" --split val --out "$ROOT/prepared/val" \
         --tokenizer-from "$ROOT/prepared/train/tokenizer" --workers 2 --overwrite
 fi
 
+vqvae_args=()
+[ -n "$FROM_BASE" ] && vqvae_args=(--set "init_from=$ROOT/vlm_phase1/vqvae" --set "max_steps=$VQVAE_STEPS")
 train_vqvae() {
     "$OCCVLA" train --config configs/pretrain/tiny_vqvae.yaml --data "$ROOT/prepared" --out "$ROOT/vqvae" \
-        --resume --no-progress >> "$ROOT/vqvae.log" 2>&1
+        "${vqvae_args[@]}" --resume --no-progress >> "$ROOT/vqvae.log" 2>&1
 }
 train_vlm() {
+    [ -n "$FROM_BASE" ] && return 0  # phase 1 is the earlier base's, copied to ROOT/vlm_phase1
     "$OCCVLA" train --config configs/pretrain/tiny_vlm.yaml --data "$ROOT/prepared" --out "$ROOT/vlm" \
         --resume --no-progress >> "$ROOT/vlm.log" 2>&1
 }

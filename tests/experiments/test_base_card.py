@@ -175,7 +175,14 @@ def test_without_phase_ones_run_the_card_quotes_the_base_folder_phase_two_starte
     assert "an earlier base folder, whose card says: step 750 of 750 (finished), 3000 samples" in card
     assert "holds an earlier base's VQ-VAE, not its run; that base's card says: step 1500 of 1500 (finished), 61.5 min" in card
     assert json.loads((out / "vlm_metrics.jsonl").read_text())["step"] == 750
-    (phase1 / "README.md").write_text("# no VLM line\n")
+    # a base that was itself made in two phases (what a fine-tune of the shipped base starts from)
+    (phase1 / "README.md").write_text("# two-phase base\n\n- **VLM phase 1**: step 750 of 750 (finished)\n"
+                                      "- **VLM phase 2**: step 400 of 400 (finished)\n"
+                                      "- **VQ-VAE**: step 1500 of 1500 (finished), 61.5 min\n")
+    card = (build_base(root, tmp_path / "base3", command="pretrain", check=SMALL_CHECK) / "README.md").read_text()
+    assert ("whose card says: phase 1: step 750 of 750 (finished) Then its phase 2: step 400 of 400 (finished)"
+            in card)
+    (phase1 / "README.md").write_text("# no VLM line\n- **VLM phase 1**: step 750 of 750 (finished)\n")
     with pytest.raises(FileNotFoundError, match="has no '- \\*\\*VLM\\*\\*:' line"):
         build_base(root, tmp_path / "base2", command="pretrain", check=SMALL_CHECK)
 

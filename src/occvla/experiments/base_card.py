@@ -177,6 +177,20 @@ def _carried_line(root: Path, name: str, why: str) -> str:
     return line[len(prefix):]
 
 
+def _carried_vlm(root: Path) -> str:
+    """What the card of the base folder phase 2 started from says of its VLM: its one `VLM` line, or, where
+    that base was itself made in two phases (a fine-tune of a base starts from one), both phases' lines."""
+    why = f"phase 1 run is not in {root}"
+    try:
+        return _carried_line(root, "VLM", why)
+    except FileNotFoundError as single:
+        try:
+            phases = [_carried_line(root, f"VLM phase {k}", why) for k in (1, 2)]
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{single} (nor both '- **VLM phase 1**:' and '- **VLM phase 2**:' lines)") from None
+        return f"phase 1: {phases[0]} Then its phase 2: {phases[1]}"
+
+
 def _has_events(run: Path) -> bool:
     return any((run / "tensorboard").glob("events.out.tfevents.*"))
 
@@ -223,7 +237,7 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
     else:
         phase1_line = (f"- **VLM phase 1**: its run is not in `{shown_root}`; phase 2 started from "
                        f"`{PHASE1_EXPORT}/`, an earlier base folder, whose card says: "
-                       f"{_carried_line(root, 'VLM', f'phase 1 run is not in {root}')}\n")
+                       f"{_carried_vlm(root)}\n")
     phase2_line = phase2_curve = ""
     if phase2 is not None:
         phase2_state = load_trainer_state(vlm_ckpt)
@@ -242,6 +256,8 @@ def write_card(root: Path, folder: Path, out: Path, command: str, vlm_ckpt: Path
         phase2_config = " then `configs/pretrain/tiny_vlm_actions.yaml`"
     if _has_events(root / "vqvae"):
         vq_line = run_line("VQ-VAE", root / "vqvae", vq_state, vq_records, vq_metrics)
+        if vq_state.config.get("init_from"):  # a fine-tune: the run started from an earlier base's VQ-VAE
+            vq_line = vq_line.rstrip("\n") + f"; fine-tuned from `init_from={_shown(vq_state.config['init_from'])}`\n"
     else:  # the weights of an earlier base's VQ-VAE (its vqvae/ folder: no logs of the run that trained it)
         vq_line = (f"- **VQ-VAE**: `{shown_root}/vqvae` holds an earlier base's VQ-VAE, not its run; that "
                    f"base's card says: {_carried_line(root, 'VQ-VAE', 'the VQ-VAE run has no logs in ROOT')}\n")
@@ -275,7 +291,7 @@ The vocabulary is the base's (its config.json), so data must be prepared with it
 ## How it was made
 
 - Command: `{command}` (re-running it continues the runs where they stopped and rebuilds this folder).
-- World: `occvla synth`, seed {meta['seed']}, {counts['scenes']} scenes x {args['frames_per_scene']} frames
+- World: `occvla synth --world-version {args.get('world_version', 1)}`, seed {meta['seed']}, {counts['scenes']} scenes x {args['frames_per_scene']} frames
   ({counts['frames']} frames; {counts['train_scenes']} train / {counts['val_scenes']} val scenes), {args['image_size']} px
   views, {counts['questions']} questions; prepared: {summaries['train']['num_frames']} train /
   {summaries['val']['num_frames']} val frames.
