@@ -121,7 +121,7 @@ def phase_eval(state: DemoState) -> str:
     state.references = references(state.out / pipeline.PREPARED_DIR, predictions, c.world.seed,
                                   c.world.frames_per_scene, state.baselines, state.vqvae_reconstruction,
                                   c.world.world_version)
-    state.targets = targets(state.eval_results, predictions, state.references)
+    state.targets = targets(state.eval_results.scalars(), predictions, state.references)
     return pipeline.scalar_line(state.eval_results, _EVAL_SHOWN)
 
 

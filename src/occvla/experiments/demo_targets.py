@@ -1,5 +1,5 @@
-"""What "the model learns" means for the demo (issue 13): each target measured on the val frames the
-evaluation scored, against what needs no model, and printed as met / not met.
+"""What "the model learns" means for the demo (issues 13 and 24): each target measured on the val frames
+the evaluation scored, against what needs no model, and printed as met / not met.
 
 References (no VLM): the ego-state-only and visible-scene meta-action classifiers
 (eval/meta_action_classifiers.py), constant velocity (eval/baselines.py) and the ego-status MLP planner
@@ -10,7 +10,7 @@ mIoU (the ceiling of any occupancy decoded through it).
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,14 +24,15 @@ from occvla.eval.meta_action_classifiers import (
     score_classifier,
     visible_scene_features,
 )
-from occvla.eval.results import EvalResults
 from occvla.metrics import PlanningL2Metric
 
 HISTORY_COPY_TARGET_PCT = 95.0
 DISTINCT_ACTIONS_TARGET = 3
+MAJORITY_MARGIN_PTS = 15.0  # meta both-right at least this many points above the majority action's share
 PLANNING_MARGIN = 0.10  # ST-P3 average L2 at least 10 % below constant velocity
 VQVAE_MIOU_TARGET_PCT = 60.0
-CAR_IOU_TARGET_PCT = 10.0
+CAR_IOU_TARGET_PCT = 25.0
+SCORED_FRAMES_TARGET = 100  # fewer cannot tell 3 actions from 1, or a 15-point margin from noise
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,28 @@ def history_copy(predictions: Sequence[dict]) -> tuple[float | None, int]:
 def distinct_meta_actions(predictions: Sequence[dict]) -> int:
     return len({(p["meta_action"]["velocity"], p["meta_action"]["direction"])
                 for p in predictions if p.get("meta_action_parsed")})
+
+
+@dataclass(frozen=True)
+class ClassPrecision:
+    velocity: str
+    precision_pct: float | None  # None: never predicted
+    share_pct: float  # of the scored frames' labels
+    predicted: int
+
+
+def velocity_precisions(predictions: Sequence[dict]) -> list[ClassPrecision]:
+    """Per velocity class of the labels: the share of frames it labels, and the precision of the model's
+    predictions of it (parsed predictions on labelled frames only)."""
+    pairs = [(p["meta_action"]["velocity"], p["gt_meta_action"]["velocity"]) for p in predictions
+             if p.get("meta_action_parsed") and p.get("gt_meta_action")]
+    rows = []
+    for velocity in sorted({gt for _, gt in pairs}):
+        said = [gt for pred, gt in pairs if pred == velocity]
+        share = 100.0 * sum(gt == velocity for _, gt in pairs) / len(pairs)
+        rows.append(ClassPrecision(velocity, 100.0 * sum(gt == velocity for gt in said) / len(said) if said else None,
+                                   share, len(said)))
+    return rows
 
 
 def _records(split_dir: Path) -> list[FrameRecord]:
@@ -112,12 +135,13 @@ def _m(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f} m"
 
 
-def targets(results: EvalResults, predictions: Sequence[dict], refs: References) -> list[Target]:
-    scalars = results.scalars()
+def targets(scalars: Mapping[str, float], predictions: Sequence[dict], refs: References) -> list[Target]:
+    """`scalars`: the evaluation's (EvalResults.scalars()) on the frames of `predictions`."""
     copy_pct, copy_frames = history_copy(predictions)
-    ego_only = refs.classifiers[0]
+    ego_only, majority = refs.classifiers[0], refs.classifiers[-1]
     both = scalars.get("meta_overall_acc_pct")
     distinct = distinct_meta_actions(predictions)
+    precisions = velocity_precisions(predictions)
     l2 = scalars.get("l2_mean_upto_avg_m")
     const, mlp = refs.constant_velocity_l2_m, refs.ego_status_mlp_l2_m
     car = scalars.get("occ_iou_car_pct")
@@ -125,14 +149,25 @@ def targets(results: EvalResults, predictions: Sequence[dict], refs: References)
     def known(*values) -> bool:
         return all(v is not None for v in values)
 
+    above_share = [c for c in precisions if c.precision_pct is not None and c.precision_pct > c.share_pct]
     return [
+        Target("val frames scored", str(len(predictions)), f">= {SCORED_FRAMES_TARGET}",
+               len(predictions) >= SCORED_FRAMES_TARGET),
         Target("generated History line = the prompt's past action", f"{_pct(copy_pct)} of {copy_frames} frames",
                f">= {HISTORY_COPY_TARGET_PCT:.0f} %", copy_pct >= HISTORY_COPY_TARGET_PCT if known(copy_pct) else None),
+        Target("meta action both right, above the majority action's share",
+               f"{_pct(both)} vs {_pct(majority.both_right_pct)} ({majority.name})",
+               f">= share + {MAJORITY_MARGIN_PTS:.0f} points",
+               both >= majority.both_right_pct + MAJORITY_MARGIN_PTS if known(both) else None),
         Target("meta action both right, above the ego-state-only classifier",
                f"{_pct(both)} vs {_pct(ego_only.both_right_pct)} ({ego_only.frames} frames)", "model > classifier",
                both > ego_only.both_right_pct if known(both) else None),
         Target("distinct meta actions predicted on val", str(distinct), f">= {DISTINCT_ACTIONS_TARGET}",
                distinct >= DISTINCT_ACTIONS_TARGET),
+        Target("each velocity class's precision above its share",
+               "; ".join(f"{c.velocity} {_pct(c.precision_pct)} vs {c.share_pct:.1f} % ({c.predicted} said)"
+                         for c in precisions) or "-",
+               "every class", len(above_share) == len(precisions) if precisions else None),
         Target("planning L2 (ST-P3 avg) vs constant velocity", f"{_m(l2)} vs {_m(const)}",
                f"<= {1 - PLANNING_MARGIN:.2f} x constant velocity",
                l2 <= (1 - PLANNING_MARGIN) * const if known(l2, const) else None),
@@ -141,8 +176,8 @@ def targets(results: EvalResults, predictions: Sequence[dict], refs: References)
         Target("VQ-VAE reconstruction mIoU (tiny grid)", f"{_pct(refs.vqvae_miou_pct)} on {refs.vqvae_frames} frames",
                f">= {VQVAE_MIOU_TARGET_PCT:.0f} %",
                refs.vqvae_miou_pct >= VQVAE_MIOU_TARGET_PCT if known(refs.vqvae_miou_pct) else None),
-        Target("predicted-occupancy car IoU", _pct(car), f"> {CAR_IOU_TARGET_PCT:.0f} %",
-               car > CAR_IOU_TARGET_PCT if known(car) else None),
+        Target("predicted-occupancy car IoU", _pct(car), f">= {CAR_IOU_TARGET_PCT:.0f} %",
+               car >= CAR_IOU_TARGET_PCT if known(car) else None),
     ]
 
 
