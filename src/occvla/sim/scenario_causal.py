@@ -84,7 +84,20 @@ def _controls(rng: np.random.Generator, layout: Layout, length: float) -> Contro
     return Controls(tuple(signs), light, stop)
 
 
-def simulate_causal_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
+@dataclasses.dataclass
+class CausalStart:
+    """A causal scene at t = 0, before any step: what `simulate_causal_scene` runs, and what the
+    closed loop (occvla.drive) drives in. `burn_in` is the number of steps before the first written frame."""
+
+    layout: Layout
+    controls: Controls
+    ego: CausalEgo
+    agents: list[Agent]
+    burn_in: int
+    steps: int  # steps simulate_causal_scene runs for `frames` written frames
+
+
+def start_causal_scene(seed: int, scene_index: int, frames: int) -> CausalStart:
     rng = scene_rng(seed, scene_index)
     burn_in = int(rng.integers(BURN_IN_STEPS_RANGE[0], BURN_IN_STEPS_RANGE[1] + 1))
     v_max = max(SPEED_LIMITS_KMH) / 3.6
@@ -105,6 +118,13 @@ def simulate_causal_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
     reach = v_typ * KEYFRAME_DT_S * burn_in
     style = dataclasses.replace(CAUSAL_TRAFFIC, blocker_x_range=(reach + 30.0, reach + 30.0 + v_typ * KEYFRAME_DT_S * frames))
     agents = spawn_agents(rng, layout, ego, length, style)
+    return CausalStart(layout, controls, ego, agents, burn_in, steps)
+
+
+def simulate_causal_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
+    start = start_causal_scene(seed, scene_index, frames)
+    layout, controls, ego, agents, burn_in, steps = (start.layout, start.controls, start.ego, start.agents,
+                                                     start.burn_in, start.steps)
     stood: dict[int, float] = {}
     for a in agents:
         a.record()
@@ -120,7 +140,7 @@ def simulate_causal_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
     for _ in range(steps):
         extra = [ego.as_obstacle()]
         to_cw = layout.crosswalk_x - ego.x if ego.phase == "main" else -1.0
-        _regulate_agents(agents, controls, layout, ego.t_s, stood)
+        regulate_agents(agents, controls, layout, ego.t_s, stood)
         ego.step(agents)
         if layout.intersection_x is not None and ego.phase == "main":
             ego.route = layout.lane_turns[ego.lane]  # the route is the arrow of the lane it drives in
@@ -137,7 +157,7 @@ def simulate_causal_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
                     world_version=2, controls=controls, light_states=lights[keep], causes=causes[keep])
 
 
-def _regulate_agents(agents: list[Agent], controls: Controls, layout: Layout, t_s: float,
+def regulate_agents(agents: list[Agent], controls: Controls, layout: Layout, t_s: float,
                      stood: dict[int, float]) -> None:
     """Traffic in the ego's direction keeps to the posted limit and stops at the light / stop sign."""
     entry = None if layout.intersection_x is None else layout.intersection_entry_x() - STOP_POINT_GAP_M
