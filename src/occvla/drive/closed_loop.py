@@ -44,6 +44,7 @@ from occvla.drive.routes import SCENE_FRAMES, Route
 from occvla.metrics.pdm_score import box
 from occvla.metrics.plan_tracking import TRACK_DT_S, TrackedStates, track_plan
 from occvla.sim.agents import PEDESTRIAN, Motion
+from occvla.sim.world import GROUND_TOP_Z
 
 SUBSTEPS = round(KEYFRAME_DT_S / TRACK_DT_S)  # tracked states per closed-loop step
 ROUTE_DEVIATION_M = 30.0  # farther than this from the route's path: the ego has left the route
@@ -52,6 +53,7 @@ STOP_SPEED_MPS = 0.1  # a stop at a stop sign: slower than this (CARLA's stop te
 STOP_ZONE_M = 5.0  # ... with the front bumper within this distance before the line
 TRAFFIC_RADIUS_M = 50.0  # the moving traffic the ego's efficiency is compared with
 NEAR_M = 20.0  # boxes farther than this from the ego are not tested for contact
+EGO_HEIGHT_M = 1.8  # roughly nuScenes' Renault Zoe (1.56 m) with its roof sensors
 
 
 @dataclass
@@ -117,7 +119,9 @@ class _Contacts:
     """The boxes an ego can hit: static structures (indexed once per route) and the agents."""
 
     def __init__(self, world: LiveWorld):
-        self.structures = [box(s.cx, s.cy, 0.0, s.length_x, s.width_y) for s in world.layout.structures]
+        # a light's mast spans the lane overhead: only what reaches below the car's roof can be hit
+        self.structures = [box(s.cx, s.cy, 0.0, s.length_x, s.width_y) for s in world.layout.structures
+                           if s.z0 < GROUND_TOP_Z + EGO_HEIGHT_M]
         self.tree = STRtree(self.structures)
 
     def static_hit(self, ego_box) -> bool:
@@ -155,6 +159,15 @@ def check_plan(plan: PolicyPlan) -> str | None:
     return None
 
 
+def never_reversing(plan_T2: np.ndarray) -> np.ndarray:
+    """The plan with each waypoint's forward coordinate held at least at the previous one's (and at
+    0): the world's cars never reverse, and the tracker measures a plan by its path length, so a
+    stand-still plan a few centimetres behind the ego would otherwise be driven as a forward creep."""
+    out = np.array(plan_T2, dtype=np.float64)
+    out[:, 0] = np.maximum.accumulate(np.maximum(out[:, 0], 0.0))
+    return out
+
+
 def _to_global(pose: Pose, xy_T2: np.ndarray) -> np.ndarray:
     c, s = math.cos(pose[2]), math.sin(pose[2])
     return np.stack([pose[0] + c * xy_T2[:, 0] - s * xy_T2[:, 1], pose[1] + s * xy_T2[:, 0] + c * xy_T2[:, 1]], axis=1)
@@ -178,7 +191,8 @@ class _LineChecks:
         self.right_y = lay.road_right_y
 
     def check(self, front_before: np.ndarray, front_after: np.ndarray, yaw: float, speed: float,
-              t_s: float) -> InfractionEvent | None:
+              t_s: float, clock_s: float) -> InfractionEvent | None:
+        """`t_s`: route time (what the event records); `clock_s`: the world's clock, the light's."""
         if self.line_x is None:
             return None
         x = self.line_x
@@ -187,8 +201,8 @@ class _LineChecks:
             self.stopped_at_sign = True
         if not (front_before[0] < x <= front_after[0] and in_approach):
             return None
-        if self.light is not None and self.light.state(t_s).must_stop:
-            return InfractionEvent(Infraction.RED_LIGHT, t_s, f"crossed the stop line on {self.light.state(t_s).value}",
+        if self.light is not None and self.light.state(clock_s).must_stop:
+            return InfractionEvent(Infraction.RED_LIGHT, t_s, f"crossed the stop line on {self.light.state(clock_s).value}",
                                    speed)
         if self.stop is not None and not self.stopped_at_sign:
             return InfractionEvent(Infraction.STOP_SIGN, t_s, "crossed the stop line without stopping", speed)
@@ -216,6 +230,7 @@ def run_route(route: Route, make_policy: Callable[[RouteStart], DrivePolicy], im
     steps = int(math.ceil(route.time_limit_s / KEYFRAME_DT_S))
     for step in range(steps):
         t_s = step * KEYFRAME_DT_S
+        clock_s = world.t_s  # the light's clock (the route starts after the scene's burn-in)
         t_render = time.perf_counter()
         world.regulate()
         images = render_cameras(world, image_wh) if policy.needs_images or record_video else None
@@ -234,7 +249,7 @@ def run_route(route: Route, make_policy: Callable[[RouteStart], DrivePolicy], im
         if problem is not None:
             end, detail = RouteEnd.POLICY_FAILURE, f"t = {t_s:.1f} s: {problem}"
             break
-        states = track_plan(np.asarray(plan.waypoints_T2, dtype=np.float64), v)
+        states = track_plan(never_reversing(np.asarray(plan.waypoints_T2, dtype=np.float64)), v)
         seg_xy = _to_global(pose, states.xy_T2[: SUBSTEPS + 1])
         seg_yaw = pose[2] + states.yaw_T[: SUBSTEPS + 1]
         if record_video:
@@ -255,7 +270,8 @@ def run_route(route: Route, make_policy: Callable[[RouteStart], DrivePolicy], im
         for k in range(1, SUBSTEPS + 1):
             fb = seg_xy[k - 1] + EGO_LENGTH_M / 2 * np.array([math.cos(seg_yaw[k - 1]), math.sin(seg_yaw[k - 1])])
             fa = seg_xy[k] + EGO_LENGTH_M / 2 * np.array([math.cos(seg_yaw[k]), math.sin(seg_yaw[k])])
-            line = lines.check(fb, fa, float(seg_yaw[k]), float(states.speed_T[k]), t_s + k * TRACK_DT_S)
+            line = lines.check(fb, fa, float(seg_yaw[k]), float(states.speed_T[k]), t_s + k * TRACK_DT_S,
+                               clock_s + k * TRACK_DT_S)
             if line is not None and (hit is None or line.t_s <= hit.t_s):
                 events.append(line)
         pose, v = (float(seg_xy[-1, 0]), float(seg_xy[-1, 1]), float(seg_yaw[-1])), float(states.speed_T[SUBSTEPS])
