@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(f"--{flag}-lr", dest=f"{attr}_lr", type=float, default=budget.lr,
                             help=f"{name} peak learning rate (0: the named stage config's)")
     parser.add_argument("--image-size", type=int, default=d.world.image_size)
+    parser.add_argument("--world-version", type=int, choices=(1, 2), default=d.world.world_version,
+                        help="the synthetic world's version (1: the rule world of sessions 1-7; 2: the causal world)")
+    parser.add_argument("--val-fraction", type=float, default=d.world.val_fraction, help="share of the scenes that are val")
     parser.add_argument("--seed", type=int, default=d.world.seed)
     parser.add_argument("--global-batch-size", type=int, default=d.batch.global_size)
     parser.add_argument("--micro-batch-size", type=int, default=d.batch.micro_size)
@@ -57,7 +60,8 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
               for attr, _, _ in _STAGE_FLAGS}
     return DemoConfig(
         world=WorldConfig(scenes=args.scenes, frames_per_scene=args.frames_per_scene, image_size=args.image_size,
-                          seed=args.seed, workers=args.workers),
+                          seed=args.seed, workers=args.workers, world_version=args.world_version,
+                          val_fraction=args.val_fraction),
         steps_per_stage=args.steps_per_stage, **stages, cot_repeats=args.cot_repeats, base=args.base,
         batch=BatchConfig(global_size=args.global_batch_size, micro_size=args.micro_batch_size),
         eval=EvalSettings(max_frames=args.eval_max_frames, max_questions=args.eval_max_questions,

@@ -41,7 +41,10 @@ class DemoConfig:
     VQ-VAE: the VQ-VAE is then not trained here and the splits are tokenized with the base's tokenizer.
     None: everything from random weights (the VQ-VAE trained for `vqvae.steps`)."""
 
-    world: WorldConfig = field(default_factory=WorldConfig)
+    # The causal world (issue 24): its decisions are drawn in the cameras. 18 scenes, 10 of them val: the
+    # 8 train scenes of the earlier demo, and 100 labelled val frames, the fewest that can tell 3 predicted
+    # actions from 1 or a 15-point margin from noise (the evaluation scores more frames than stages 1-2 train on).
+    world: WorldConfig = field(default_factory=lambda: WorldConfig(scenes=18, val_fraction=0.55, world_version=2))
     steps_per_stage: int = 0  # 0: each stage's budget below; N > 0: every stage trains N steps
     # Peak learning rates; 0 keeps the named stage config's (occvla.train.stages: VQ-VAE and stage 3 1e-3).
     vqvae: StageBudget = field(default_factory=lambda: StageBudget(steps=20))

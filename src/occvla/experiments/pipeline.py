@@ -53,7 +53,7 @@ def synth_world(world_dir: Path, world: WorldConfig) -> dict | None:
     shutil.rmtree(world_dir, ignore_errors=True)
     return synthesize(SynthConfig(out=world_dir, scenes=world.scenes, frames_per_scene=world.frames_per_scene,
                                   image_size=world.image_size, seed=world.seed, workers=world.workers,
-                                  world_version=world.world_version),
+                                  world_version=world.world_version, val_fraction=world.val_fraction),
                       progress=False)
 
 

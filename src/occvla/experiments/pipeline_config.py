@@ -54,11 +54,13 @@ class WorldConfig:
     image_size: int = 112  # the tiny preset's view size
     seed: int = 0
     workers: int = 1  # synth processes (the output does not depend on it)
-    world_version: int = 1  # synth's (1: the world the shipped base was trained on; 2: the causal world)
+    world_version: int = 1  # synth's (1: the rule world of sessions 1-7; 2: the causal world, issue 24)
+    val_fraction: float = 0.2  # synth's share of the scenes that are val
 
     def check(self, owner: str) -> None:
         for name in ("scenes", "frames_per_scene", "image_size", "workers"):
             positive_int(owner, name, getattr(self, name))
+        fraction(owner, "val_fraction", self.val_fraction)
         non_negative_int(owner, "seed", self.seed)
         if self.world_version not in (1, 2):
             raise ValueError(f"{owner}.world_version must be 1 or 2, got {self.world_version!r}")
