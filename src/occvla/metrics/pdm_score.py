@@ -24,13 +24,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+import shapely
 from shapely import LineString, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M
-from occvla.metrics.ego_footprint import box, ego_box
+from occvla.metrics.ego_footprint import box as box  # re-exported: callers of pdm_score.box
+from occvla.metrics.ego_footprint import ego_box
 from occvla.metrics.pdm_lanes import ScoredLane
 from occvla.metrics.pdm_traffic_light import RedLightStopLine
 from occvla.metrics.plan_comfort import is_comfortable
@@ -53,6 +56,19 @@ class ScoredAgent:
     length: float
     width: float
     dynamic: bool  # a vehicle, pedestrian or cyclist; False: a static object (barrier, cone)
+
+    @cached_property
+    def boxes_T(self) -> np.ndarray:
+        """Its footprint at every step, built once: every proposal scored in the scene reads them."""
+        c, s = np.cos(self.yaw_T), np.sin(self.yaw_T)
+        half = np.array([(1, 1), (1, -1), (-1, -1), (-1, 1)]) * (self.length / 2, self.width / 2)  # (4, 2)
+        x = self.xy_T2[:, None, 0] + c[:, None] * half[:, 0] - s[:, None] * half[:, 1]
+        y = self.xy_T2[:, None, 1] + s[:, None] * half[:, 0] + c[:, None] * half[:, 1]
+        return shapely.polygons(np.stack([x, y], axis=2))
+
+    @property
+    def radius_m(self) -> float:
+        return math.hypot(self.length, self.width) / 2
 
 
 @dataclass(frozen=True)
@@ -88,8 +104,13 @@ def _ego_box(states: TrackedStates, k: int, shift_m: float = 0.0) -> Polygon:
 
 
 def _agent_box(agent: ScoredAgent, k: int) -> Polygon:
-    k = min(k, len(agent.yaw_T) - 1)
-    return box(float(agent.xy_T2[k, 0]), float(agent.xy_T2[k, 1]), float(agent.yaw_T[k]), agent.length, agent.width)
+    return agent.boxes_T[min(k, len(agent.yaw_T) - 1)]
+
+
+def _apart(centre_xy: np.ndarray, agent: ScoredAgent, k: int) -> bool:
+    """Too far apart for the boxes to touch (their bounding circles do not meet): skips the polygon test."""
+    gap = centre_xy - agent.xy_T2[min(k, len(agent.yaw_T) - 1)]
+    return math.hypot(gap[0], gap[1]) > _EGO_RADIUS_M + agent.radius_m
 
 
 def _relative(states: TrackedStates, k: int, agent: ScoredAgent, j: int) -> tuple[float, float]:
@@ -131,6 +152,8 @@ def no_at_fault_collision(states: TrackedStates, scene: ScoringScene) -> float:
         if _ego_box(states, 0).intersects(_agent_box(agent, 0)):
             continue  # already overlapping when the plan starts: not the plan's doing
         for k in range(len(states.t_s)):
+            if _apart(states.xy_T2[k], agent, k):
+                continue
             other = _agent_box(agent, k)
             if not _ego_box(states, k).intersects(other):
                 continue
@@ -158,11 +181,16 @@ def time_to_collision(states: TrackedStates, scene: ScoringScene) -> float:
         v = float(states.speed_T[k])
         if v < STOPPED_SPEED_MPS:
             continue
+        heading = np.array([math.cos(states.yaw_T[k]), math.sin(states.yaw_T[k])])
         for offset in TTC_OFFSETS_S:
             j = k + int(round(offset / TRACK_DT_S))
+            centre = states.xy_T2[k] + v * offset * heading
+            near = [a for i, a in enumerate(candidates) if i not in start_overlaps and not _apart(centre, a, j)]
+            if not near:
+                continue
             projected = _ego_box(states, k, shift_m=v * offset)
-            for i, agent in enumerate(candidates):
-                if i not in start_overlaps and projected.intersects(_agent_box(agent, j)) and _is_ahead(states, k, agent, j):
+            for agent in near:
+                if projected.intersects(_agent_box(agent, j)) and _is_ahead(states, k, agent, j):
                     return 0.0
     return 1.0
 
