@@ -107,10 +107,32 @@ class ExpertPolicy:
             step_causal_ego(twin, ahead.agents, lay)
             ahead.step_agents(pose, v, twin_main)
             future.append((twin.x, twin.y))
-        xy = np.array(future)
-        lx, ly = global_to_ego_xy(obs.pose, xy[:, 0], xy[:, 1])
         reason = "free road" if cause is None else f"{cause.kind.replace('_', ' ')} {cause.distance_m:.0f} m"
-        return PolicyPlan(np.stack([lx, ly], axis=1), None, reason)
+        return PolicyPlan(expert_waypoints(obs.pose, before[:2], np.array(future)), None, reason)
+
+
+EXPERT_STAND_STEP_M = 0.05  # the expert moving less than this in a 0.5 s step (0.1 m/s, the stop test's speed) stands
+
+
+def expert_waypoints(car_pose: Pose, expert_before_xy: tuple[float, float], expert_future_T2: np.ndarray) -> np.ndarray:
+    """The expert's next 6 positions (global) as the car's plan (car frame), with its stands kept stands.
+
+    The car follows the expert's positions, so the lag it drives with is closed as it goes; but where
+    the expert stands, its position is a few centimetres off the car (to a side, or behind): as a
+    target, that is a short path the tracker drives at the speed its length implies, and the car
+    creeps at 0.1-0.4 m/s while the expert stands (it never stopped at route w101-s0011's stop sign).
+    A step in which the expert stands is a step in which the car stands: that waypoint repeats the
+    previous one (the car's own position for the first)."""
+    lx, ly = global_to_ego_xy(car_pose, expert_future_T2[:, 0], expert_future_T2[:, 1])
+    targets_T2 = np.stack([lx, ly], axis=1)
+    moved_T = np.linalg.norm(np.diff(np.vstack([expert_before_xy, expert_future_T2]), axis=0), axis=1)
+    waypoints_T2 = targets_T2.copy()
+    previous = np.zeros(2)
+    for k, moved in enumerate(moved_T):
+        if moved < EXPERT_STAND_STEP_M:
+            waypoints_T2[k] = previous
+        previous = waypoints_T2[k]
+    return waypoints_T2
 
 
 # --- constant velocity -----------------------------------------------------------------------------
