@@ -7,7 +7,8 @@ still, each tracked by the bicycle model and scored by `occvla.metrics` on world
 Two tables per world, never merged: PDMS (NAVSIM v1: NC, DAC, TTC, EP, C) and EPDMS (NAVSIM v2: NC, DAC,
 DDC, TLC, EP, TTC, LK, HC, EC, with the human filter). EP is normalised by the best of the expert's
 and the row's own progress (the expert's counts only where it passes the multiplicative checks), so
-the expert's EP is 1 by construction. Every scoreable frame of a scene is scored in order, so that EC
+the expert's EP is 1 by construction. The human filter applies to every row but the logged ego's own,
+which is reported unfiltered (filtered by itself it would pass every sub-score it fails). Every scoreable frame of a scene is scored in order, so that EC
 (this plan against the same policy's plan one key frame earlier) is defined on all but each scene's
 first frame. PDMS here is "NAVSIM-style on our world", not a NAVSIM leaderboard number.
 """
@@ -63,8 +64,10 @@ def score_world(version: int, scenes: int, frames: int, seed: int) -> dict:
                                         previous["logged ego (human)"])
             for name, tracked in states.items():
                 v1[name].append(score_plan(tracked, context, norm_v1))
-                raw = score_plan_extended(tracked, context, norm_v2, history, previous[name])
-                v2[name].append(human_filtered(raw, human))
+                raw = human if name == "logged ego (human)" else score_plan_extended(
+                    tracked, context, norm_v2, history, previous[name])
+                # the human row is reported unfiltered: filtered by itself, it would pass whatever it fails
+                v2[name].append(raw if name == "logged ego (human)" else human_filtered(raw, human))
                 previous[name] = tracked
     n = len(v1["expert"])
     return {
@@ -106,7 +109,8 @@ def main() -> None:
           "Produced by `benchmarks/pdm_logged.py`; NAVSIM-style on our world, not a NAVSIM leaderboard number. "
           "PDMS (v1) and EPDMS (v2, human-filtered) are separate scores. EP is normalised by the expert "
           "(privileged, rule-based), whose EP is therefore 1. EC is averaged over the frames that have a "
-          "previous plan (each scene's first frame has none).", ""]
+          "previous plan (each scene's first frame has none). The human filter applies to every EPDMS row but "
+          "the logged ego's, which is unfiltered.", ""]
     for w in worlds:
         head = (f"world version {w['world_version']}: {w['scenes']} scenes x {w['frames_per_scene']} frames, "
                 f"{w['scored_frames']} scored frames, seed {w['seed']}, {w['seconds']} s")
