@@ -5,8 +5,9 @@ agents between their 0.5 s states interpolated linearly.
 
 The route ends on reaching its goal, at the first collision (the world's agents have no contact
 physics: an ego that hit something would drive through it), on leaving the route by more than
-ROUTE_DEVIATION_M, at the time limit, or when the policy's plan is unusable (non-finite, not 6 x 2, or
-the policy raised): that route is scored as a failure with the reason recorded, the run goes on.
+ROUTE_DEVIATION_M, at the time limit (a route whose logged drive ends standing completes when the ego
+stands at its goal, `routes.STANDING_END_MPS`), or when the policy's plan is unusable (non-finite, not
+6 x 2, or the policy raised): that route is scored as a failure with the reason recorded, the run goes on.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from occvla.drive.live_world import (
     render_cameras,
     start_route_world,
 )
-from occvla.drive.routes import SCENE_FRAMES, Route
+from occvla.drive.routes import SCENE_FRAMES, STANDING_END_MPS, Route
 from occvla.metrics.pdm_score import box
 from occvla.metrics.plan_tracking import TRACK_DT_S, TrackedStates, track_plan
 from occvla.sim.agents import PEDESTRIAN, Motion
@@ -291,7 +292,7 @@ def run_route(route: Route, make_policy: Callable[[RouteStart], DrivePolicy], im
         if offset > ROUTE_DEVIATION_M:
             end, detail = RouteEnd.ROUTE_DEVIATION, f"t = {t_s:.1f} s: {offset:.1f} m from the route"
             break
-        if progress_m >= route.length_m - GOAL_TOLERANCE_M:
+        if progress_m >= route.length_m - GOAL_TOLERANCE_M and (not route.ends_standing or v < STANDING_END_MPS):
             end, detail = RouteEnd.COMPLETED, f"goal reached at t = {t_s + KEYFRAME_DT_S:.1f} s"
             break
     fine["t"].append(len(ego_speeds) * KEYFRAME_DT_S)

@@ -1,4 +1,5 @@
-"""`occvla drive --world-seed S --routes N --policy expert|cv|admlp|CHECKPOINT --out DIR [--resume]`:
+"""`occvla drive --world-seed S --routes N [--scenario NAME] --policy expert|cv|admlp|CHECKPOINT --out DIR
+[--resume]`:
 drive a policy closed-loop on N routes of a causal world seed (occvla.drive.closed_loop) and score it
 the Bench2Drive way (occvla.drive.driving_score); per-route JSON and the summary table in DIR."""
 
@@ -12,7 +13,7 @@ from pathlib import Path
 from occvla.data.errors import DataFormatError
 from occvla.drive.drive_results import DriveResultsError
 from occvla.drive.drive_run import DriveRun, run_drive
-from occvla.drive.routes import draw_routes
+from occvla.drive.routes import SCENARIOS, draw_routes
 from occvla.models.checkpoint import CheckpointError
 
 DEFAULT_WORLD_SEED = 101  # not 0: the demo's models train on world seed 0
@@ -23,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the causal world (version 2) the routes are drawn from; held out from training")
     parser.add_argument("--routes", type=int, default=10, help="routes (one per scene, scenes 0, 1, ...)")
     parser.add_argument("--first-scene", type=int, default=0)
+    parser.add_argument("--scenario", choices=SCENARIOS, default=None,
+                        help="only routes of this scenario: scenes are drawn in order until --routes of it are found")
     parser.add_argument("--route-frames", type=int, default=30, help="0.5 s steps of the logged drive a route covers")
     parser.add_argument("--policy", required=True, help="expert | cv | admlp | an OccVLA checkpoint folder")
     parser.add_argument("--out", type=Path, required=True)
@@ -38,8 +41,9 @@ def run(args: argparse.Namespace) -> int:
         print("occvla drive: error: --admlp-train-seed must differ from --world-seed (held-out routes)", file=sys.stderr)
         return 2
     try:
-        routes = draw_routes(args.world_seed, args.routes, args.route_frames, args.first_scene)
-        header = (f"World seed {args.world_seed} (world version 2), {len(routes)} routes of {args.route_frames} "
+        routes = draw_routes(args.world_seed, args.routes, args.route_frames, args.first_scene, args.scenario)
+        which = "" if args.scenario is None else f" {args.scenario}"
+        header = (f"World seed {args.world_seed} (world version 2), {len(routes)}{which} routes of {args.route_frames} "
                   f"logged steps from scene {args.first_scene}; policy {args.policy}.")
         summary = run_drive(DriveRun(routes, args.policy, args.out, args.resume, args.video,
                                      (args.image_size, args.image_size), args.device, args.admlp_train_seed), header)
