@@ -90,6 +90,7 @@ class Summary:
     render_s_per_step: float
     policy_s_per_step: float
     sim_s_per_step: float
+    steps: int  # closed-loop steps driven over the routes (what the per-step timings are averaged over)
 
 
 def _mean(values) -> float | None:
@@ -104,10 +105,10 @@ def summarise(policy: str, records: list[dict]) -> Summary:
     for r in records:
         for e in r["infractions"]:
             infractions[e["kind"]] = infractions.get(e["kind"], 0) + 1
-    steps = sum(r["timing"]["steps"] for r in records) or 1
+    steps = sum(r["timing"]["steps"] for r in records)
 
     def per_step(key: str) -> float:
-        return sum(r["timing"][key] * r["timing"]["steps"] for r in records) / steps
+        return sum(r["timing"][key] * r["timing"]["steps"] for r in records) / max(steps, 1)
 
     ncap = [s["neuroncap"] for s in scores if s["neuroncap"] is not None]
     return Summary(
@@ -120,7 +121,7 @@ def summarise(policy: str, records: list[dict]) -> Summary:
         efficiency_pct=_mean(s["efficiency_pct"] for s in scores), comfort_pct=_mean(s["comfort_pct"] for s in scores),
         neuroncap=_mean(ncap), neuroncap_routes=len(ncap), infractions=infractions,
         render_s_per_step=per_step("render_s_per_step"), policy_s_per_step=per_step("policy_s_per_step"),
-        sim_s_per_step=per_step("sim_s_per_step"),
+        sim_s_per_step=per_step("sim_s_per_step"), steps=steps,
     )
 
 
