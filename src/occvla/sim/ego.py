@@ -38,7 +38,11 @@ STOP_MARGIN_M = 4.0
 LEAD_BRAKE_ASSUMED_MPS2 = 3.0  # how hard a lead vehicle may brake, for the ego's following distance
 TURN_CONFLICT_LOOKAHEAD_M = 30.0
 TURN_WAIT_BEFORE_ARC_M = 1.0
-ONCOMING_CLEAR_S = 5.0  # a left turn waits while oncoming traffic is this close in time
+ONCOMING_CLEAR_S = 5.0  # a left turn waits while oncoming traffic is this close in time, at least
+# ... and while it arrives before the ego has driven its turn arc (from where it is, at the turn speed) and
+# this margin more: a 12-13 m arc at the 5 m/s turn speed alone takes 4 s, so a fixed 5 s gap let the ego
+# start turns that an oncoming bus reached while the ego was still in its lane (world 1 seed 3 scene 7).
+ONCOMING_MARGIN_S = 1.5
 CREEP_SPEED_MPS = 1.0
 CREEP_STOP_RANGE_M = 10.0  # stop this far before an obstacle / crosswalk edge
 # Lane changes
@@ -246,11 +250,26 @@ class Ego:
             if a.motion != Motion.LANE or a.axis != 0:
                 continue
             if side > 0 and a.direction < 0 and a.x > lay.intersection_x - lay.cross_half_width:
-                if (a.x - lay.intersection_x) / max(a.v, 0.1) < ONCOMING_CLEAR_S:
-                    return True  # not yet through the intersection and arriving soon
+                # its front, not its centre, arrives first (a bus's is 5.5 m ahead of it)
+                arrives_s = (a.x - a.length / 2 - lay.intersection_x) / max(a.v, 0.1)
+                if arrives_s < max(ONCOMING_CLEAR_S, self._left_turn_clear_s(arc) + ONCOMING_MARGIN_S):
+                    return True  # not yet through the intersection and arriving before the ego is across
             if side < 0 and a.direction > 0 and a.y < self.y - 1.0 and cx - EGO_LENGTH_M < a.x < lay.intersection_x + 2.0:
                 return True
         return False
+
+    def _left_turn_clear_s(self, arc: tuple[float, float, float]) -> float:
+        """Time the ego needs from here to the end of its turn arc (and its rear half past it): at its
+        speed capped at the turn speed, accelerating comfortably from below it (a lower bound on the
+        accelerations of both worlds' egos, so the estimate errs long)."""
+        cx, radius, _ = arc
+        distance = max(cx - self.x, 0.0) + radius * math.pi / 2 + EGO_LENGTH_M / 2
+        v0 = min(self.v, TURN_SPEED_MPS)
+        ramp_s = (TURN_SPEED_MPS - v0) / ACCEL_MPS2
+        ramp_m = (v0 + TURN_SPEED_MPS) / 2 * ramp_s
+        if ramp_m >= distance:
+            return (math.sqrt(v0 * v0 + 2 * ACCEL_MPS2 * distance) - v0) / ACCEL_MPS2
+        return ramp_s + (distance - ramp_m) / TURN_SPEED_MPS
 
     def _choose_accel(self, agents: list[Agent]) -> float:
         v_target = self.v_des
