@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from occvla.experiments.demo_config import DemoConfig
+from occvla.experiments.demo_config import DemoConfig, DemoDriveSettings
 from occvla.experiments.pipeline_config import (
     BatchConfig,
     EvalSettings,
@@ -48,6 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-max-questions", type=int, default=d.eval.max_questions)
     parser.add_argument("--eval-pictures", type=int, default=d.eval.pictures)
     parser.add_argument("--workers", type=int, default=d.world.workers, help="synth processes")
+    parser.add_argument("--drive-routes", type=int, default=d.drive.routes,
+                        help="closed-loop routes after the evaluation (0: skip the drive phase)")
+    parser.add_argument("--drive-route-frames", type=int, default=d.drive.route_frames,
+                        help="logged 0.5 s steps a closed-loop route covers")
+    parser.add_argument("--drive-max-steps", type=int, default=d.drive.max_steps,
+                        help="closed-loop steps a route may take (its time limit)")
+    parser.add_argument("--drive-world-seed", type=int, default=d.drive.world_seed,
+                        help="the held-out causal world the routes are drawn from")
     parser.add_argument("--cot-repeats", type=int, default=d.cot_repeats,
                         help="stages 1-2 list each frame's CoT this many times beside its questions")
     add_base_arguments(parser, d.base, "the base stage 1 starts from and whose VQ-VAE stage 2 uses",
@@ -66,6 +74,8 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         batch=BatchConfig(global_size=args.global_batch_size, micro_size=args.micro_batch_size),
         eval=EvalSettings(max_frames=args.eval_max_frames, max_questions=args.eval_max_questions,
                           pictures=args.eval_pictures),
+        drive=DemoDriveSettings(routes=args.drive_routes, route_frames=args.drive_route_frames,
+                                max_steps=args.drive_max_steps, world_seed=args.drive_world_seed),
     )
 
 

@@ -18,11 +18,12 @@ from occvla.cli import main as occvla_main
 from occvla.demo_cli import add_arguments, config_from_args
 from occvla.eval.report import REPORT_SECTIONS
 from occvla.experiments.demo import PHASES
-from occvla.experiments.demo_config import SHIPPED_BASE, DemoConfig
+from occvla.experiments.demo_config import SHIPPED_BASE, DemoConfig, DemoDriveSettings
 from occvla.experiments.pipeline_config import BatchConfig, StageBudget
 
 MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--steps-per-stage", "2", "--global-batch-size", "1",
-         "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-pictures", "1", "--seed", "0"]
+         "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-pictures", "1", "--seed", "0",
+         "--drive-routes", "1", "--drive-route-frames", "12", "--drive-max-steps", "2"]
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def demo_run_without_base(tmp_path_factory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("demo") / "run"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        assert occvla_main(["demo", "--out", str(out), *MICRO, "--no-base"]) == 0
+        assert occvla_main(["demo", "--out", str(out), *MICRO, "--no-base", "--drive-routes", "0"]) == 0
     return out, printed.getvalue()
 
 
@@ -73,7 +74,9 @@ def test_demo_without_the_base_trains_its_own_vqvae_from_random_weights(demo_run
     assert list((out / "vqvae" / "checkpoints").glob("step_00000002/manifest.json"))
     assert json.loads((out / "stage1" / "config.json").read_text())["backbone_dir"] is None
     assert json.loads((out / "stage2" / "config.json").read_text())["vqvae_from"] == str((out / "vqvae").resolve())
-    assert "[3/8] vqvae done" in printed and "What the model learnt" in printed
+    assert f"[3/{len(PHASES)}] vqvae done" in printed and "What the model learnt" in printed
+    assert re.search(r"\] drive done in .*: skipped \(0 routes\)", printed)
+    assert "## Closed-loop driving" not in (out / "report.md").read_text() and not (out / "drive").exists()
 
 
 @pytest.mark.slow
@@ -91,7 +94,7 @@ def test_demo_report_holds_every_table_and_picture(demo_run):
     # Table 4's occupancy column follows the checkpoint lineage: stage 3 <- stage 2 (occupancy) <- stage 1.
     table4 = report.split("Table 4")[1].split("###")[0]
     assert re.search(r"^\| OccVLA \(tiny, step 2\) \| ✓ \|", table4, re.M)
-    pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+    pictures = [p for p in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report) if not p.startswith("drive/")]
     assert len(pictures) == 3 and all(p.startswith("eval/pictures/") for p in pictures)
     kinds = {Path(p).stem.rsplit("_", 1)[1] for p in pictures}
     assert kinds == {"views", "bev", "voxels3d"}
@@ -100,6 +103,32 @@ def test_demo_report_holds_every_table_and_picture(demo_run):
             assert image.format == "PNG"
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     assert {"l2_mean_upto_avg_m", "l2_at_avg_m", "occ_miou_pct", "meta_overall_acc_pct"} <= set(metrics["scalars"])
+
+
+@pytest.mark.slow
+def test_demo_drives_its_model_closed_loop_beside_the_expert_and_the_baselines(demo_run):
+    out, printed = demo_run
+    assert re.search(r"\] drive done in .*: expert DS [0-9.]+; cv DS [0-9.]+; admlp DS [0-9.]+; occvla:", printed)
+    report = (out / "report.md").read_text()
+    section = report.split("## Closed-loop driving")[1].split("\n## ")[0]
+    assert "World seed 101" in section and "1 routes of 12 logged steps, at most 2 closed-loop steps" in section
+    for policy in ("expert", "cv", "admlp", "occvla:"):
+        assert re.search(rf"^\| {policy}\S* \| 1 \| [0-9.]+ ± [0-9.]+ \|", section, re.M), policy
+    gif = re.search(r"!\[closed loop\]\((drive/occvla/videos/w101-s0000\.gif)\)", section).group(1)
+    with Image.open(out / gif) as image:
+        assert image.format == "GIF" and image.n_frames == 2  # one frame per closed-loop step
+    model = json.loads((out / "drive" / "occvla" / "routes" / "w101-s0000.json").read_text())
+    assert model["timing"]["steps"] <= 2 and model["timing"]["render_s_per_step"] > 0
+
+
+def test_demo_drive_settings_are_validated():
+    with pytest.raises(ValueError, match="DemoConfig.drive.world_seed must differ from the world the demo trains on"):
+        DemoConfig(drive=DemoDriveSettings(world_seed=0))
+    with pytest.raises(ValueError, match=r"DemoConfig.drive.route_frames must be an int in \[1, 40\]"):
+        DemoConfig(drive=DemoDriveSettings(route_frames=41))
+    with pytest.raises(ValueError, match="DemoConfig.drive.routes must be a non-negative int"):
+        DemoConfig(drive=DemoDriveSettings(routes=-1))
+    assert DemoConfig(drive=DemoDriveSettings(routes=0, world_seed=0)).drive.routes == 0  # skipped: any seed
 
 
 @pytest.mark.slow
@@ -150,8 +179,10 @@ def test_demo_cli_defaults_are_the_config_defaults_and_flags_fill_their_groups()
     assert config_from_args(parser.parse_args(["--out", "x"])) == DemoConfig()
     flags = parser.parse_args(["--out", "x", "--scenes", "3", "--seed", "5", "--stage-2-steps", "9", "--stage-1-lr",
                                "0.002", "--global-batch-size", "6", "--micro-batch-size", "3", "--eval-pictures", "0",
-                               "--workers", "2", "--cot-repeats", "4", "--steps-per-stage", "1"])
+                               "--workers", "2", "--cot-repeats", "4", "--steps-per-stage", "1",
+                               "--drive-routes", "0", "--drive-max-steps", "7"])
     c = config_from_args(flags)
     assert (c.world.scenes, c.world.seed, c.world.workers) == (3, 5, 2)
     assert c.stage2 == StageBudget(9, 1e-3) and c.stage1 == StageBudget(200, 0.002)
     assert c.batch == BatchConfig(6, 3) and c.eval.pictures == 0 and c.cot_repeats == 4 and c.steps_per_stage == 1
+    assert c.drive == DemoDriveSettings(routes=0, max_steps=7)

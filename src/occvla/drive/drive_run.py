@@ -48,22 +48,32 @@ def policy_factory(spec: str, device: str, admlp_train_seed: int) -> tuple[str, 
 
 
 def run_drive(run: DriveRun, header: str, log: Callable[[str], None] | None = None) -> Summary:
-    log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     out = Path(run.out)
     if (out / ROUTES_DIR).is_dir() and any((out / ROUTES_DIR).iterdir()) and not run.resume:
         raise DriveResultsError(f"{out / ROUTES_DIR} holds finished routes: pass --resume to go on, or a new --out")
     name, make_policy = policy_factory(run.policy, run.device, run.admlp_train_seed)
+    return drive_routes(run.routes, name, make_policy, out, header, run.resume, len(run.routes) if run.video else 0,
+                        run.image_wh, log)
+
+
+def drive_routes(routes: list[Route], name: str, make_policy: Callable[[RouteStart], DrivePolicy], out: Path,
+                 header: str, resume: bool = False, video_routes: int = 0, image_wh: tuple[int, int] = (112, 112),
+                 log: Callable[[str], None] | None = None) -> Summary:
+    """Drive the routes with a built policy (`policy_factory`), results written as each finishes; a GIF
+    of each of the first `video_routes` routes in OUT/videos."""
+    log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     records = []
-    for i, route in enumerate(run.routes):
-        done = finished_record(out, route, name) if run.resume else None
+    for i, route in enumerate(routes):
+        done = finished_record(out, route, name) if resume else None
         if done is not None:
-            log(f"[{i + 1}/{len(run.routes)}] {route.route_id}: finished earlier, skipped")
+            log(f"[{i + 1}/{len(routes)}] {route.route_id}: finished earlier, skipped")
             records.append(done)
             continue
-        result = run_route(route, make_policy, run.image_wh, record_video=run.video)
+        video = i < video_routes
+        result = run_route(route, make_policy, image_wh, record_video=video)
         record = route_record(result)
         write_route(out, record, route)
-        if run.video:
+        if video:
             from occvla.drive.live_world import start_route_world  # the layout only (cheap: no render)
             from occvla.drive.routes import SCENE_FRAMES
 
@@ -71,7 +81,7 @@ def run_drive(run: DriveRun, header: str, log: Callable[[str], None] | None = No
             write_route_gif(out / VIDEOS_DIR / f"{route.route_id}.gif", result, layout)
         records.append(record)
         s = record["scores"]
-        log(f"[{i + 1}/{len(run.routes)}] {route.route_id} ({route.scenario}): {result.end.value}, "
+        log(f"[{i + 1}/{len(routes)}] {route.route_id} ({route.scenario}): {result.end.value}, "
             f"DS {s['driving_score']:.1f}, RC {s['route_completion_pct']:.1f} %, "
             f"{len(result.events)} infraction(s), {result.duration_s:.1f} s driven")
         write_summary(out, name, records, header)

@@ -40,7 +40,8 @@ SCENARIO_BY_CAUSE = (
 FREE_DRIVING = "free driving"
 STATIONARY_OBSTACLE = "stationary obstacle"
 SCENARIOS = (*(name for _, name in SCENARIO_BY_CAUSE), FREE_DRIVING)
-MAX_SCENES_PER_ROUTE = 20  # draw_routes looks at most this many scenes per route asked for
+# draw_routes looks at most this many scenes per route asked for (a stationary-obstacle route is ~1 scene in 10)
+MAX_SCENES_PER_ROUTE = 50
 SCENE_FRAMES = 40  # the scene each route is drawn from: 20 s after its burn-in, as `occvla synth` writes
 MIN_ROUTE_LENGTH_M = 15.0  # a logged drive shorter than this (stood at a light throughout) is no route
 TIME_LIMIT_FACTOR = 1.5  # a route times out at this many times the logged drive's duration ...

@@ -1,6 +1,6 @@
 """`occvla demo --out RUN`: the whole pipeline on the embedded synthetic default, in one process.
 
-    synth -> prepare (train + val) -> VQ-VAE -> stage 1 -> stage 2 -> stage 3 -> eval -> report.md
+    synth -> prepare (train + val) -> VQ-VAE -> stage 1 -> stage 2 -> stage 3 -> eval -> drive -> report.md
 
 Each phase is one step of `pipeline.py` and prints one progress line when it starts and one when it
 ends. The run directory records the resolved demo config first (`demo_config.json`), each training
@@ -11,6 +11,7 @@ stage its own resolved config, and `report.md` last: a run without `report.md` d
     RUN/prepared/{train,val}/
     RUN/vqvae/ RUN/stage1/ RUN/stage2/ RUN/stage3/   training runs (checkpoints, logs, config.json)
     RUN/eval/              metrics.json, predictions.jsonl, report.md, pictures/
+    RUN/drive/             closed-loop routes per policy, the model's first route as a GIF (demo_drive)
     RUN/report.md          phase timings, training summary, the evaluation's tables and pictures
 """
 
@@ -27,6 +28,7 @@ from occvla.eval.results import PREDICTIONS_FILE
 from occvla.experiments import pipeline
 from occvla.experiments.base_check import vqvae_reconstruction
 from occvla.experiments.demo_config import STAGE_DIRS, DemoConfig
+from occvla.experiments.demo_drive import DRIVE_DIR, drive_demo, drive_line
 from occvla.experiments.demo_report import (
     DEMO_CONFIG_FILE,
     REPORT_FILE,
@@ -125,6 +127,15 @@ def phase_eval(state: DemoState) -> str:
     return pipeline.scalar_line(state.eval_results, _EVAL_SHOWN)
 
 
+def phase_drive(state: DemoState) -> str:
+    c = state.config
+    if c.drive.routes == 0:
+        return "skipped (0 routes)"
+    state.drive = drive_demo(c.drive, _run(state, "3"), state.out / pipeline.PREPARED_DIR / "train",
+                             c.world.image_size, state.out / DRIVE_DIR, log=lambda text: None)
+    return drive_line(state.drive)
+
+
 def phase_report(state: DemoState) -> str:
     path = state.out / REPORT_FILE
     write_text_atomic(path, render_demo_report(state))
@@ -139,6 +150,7 @@ PHASES: tuple[tuple[str, Callable[[DemoState], str]], ...] = (
     ("stage 2", phase_stage2),
     ("stage 3", phase_stage3),
     ("eval", phase_eval),
+    ("drive", phase_drive),
     ("report", phase_report),
 )
 

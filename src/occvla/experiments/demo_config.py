@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from occvla.config_validation import non_negative_int, positive_int
+from occvla.config_validation import int_in_range, non_negative_int, positive_int
 from occvla.experiments.pipeline_config import (
     SHIPPED_BASE,
     BatchConfig,
@@ -18,11 +18,40 @@ from occvla.experiments.pipeline_config import (
     shipped_base,
 )
 
-__all__ = ["SHIPPED_BASE", "STAGE_DIRS", "STAGE_KEYS", "DemoConfig"]
+__all__ = ["SHIPPED_BASE", "STAGE_DIRS", "STAGE_KEYS", "DemoConfig", "DemoDriveSettings"]
 
 # Stage keys in the order the demo trains them, and each one's run folder under OUT/.
 STAGE_KEYS = ("vqvae", "1", "2", "3")
 STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
+
+
+ROUTE_FRAMES_MAX = 40  # a route covers at most its scene's 40 logged steps (drive.routes.SCENE_FRAMES)
+
+
+@dataclass(frozen=True)
+class DemoDriveSettings:
+    """The demo's closed-loop phase (issue 25 item 6): `routes` held-out routes of the causal world
+    `world_seed`, each `route_frames` logged steps long and cut at `max_steps` closed-loop steps of
+    0.5 s, driven by the expert, constant velocity, the AD-MLP (fitted on the demo's train split) and
+    the trained stage-3 model. 0 routes: the phase is skipped. Sized for <= ~90 s on 2 cores: the
+    model's step (render 0.12 s + CoT generation and planning head 0.95 s) measured 1.1 s in the micro
+    demo on the 2-core CPU beside a training run, the three other policies ~0.1 s a step together, so
+    3 routes x at most 16 steps is ~55 s of model and ~15 s of the rest (a full demo's own model may
+    generate longer CoTs: up to ~2 s a step, ~100 s)."""
+
+    routes: int = 3
+    route_frames: int = 16
+    max_steps: int = 16
+    world_seed: int = 101  # held out: the demo trains on world.seed
+
+    def check(self, owner: str, train_seed: int) -> None:
+        non_negative_int(owner, "routes", self.routes)
+        int_in_range(owner, "route_frames", self.route_frames, 1, ROUTE_FRAMES_MAX)
+        positive_int(owner, "max_steps", self.max_steps)
+        non_negative_int(owner, "world_seed", self.world_seed)
+        if self.routes and self.world_seed == train_seed:
+            raise ValueError(f"{owner}.world_seed must differ from the world the demo trains on (seed {train_seed}): "
+                             "closed-loop routes are held out")
 
 
 @dataclass(frozen=True)
@@ -64,6 +93,7 @@ class DemoConfig:
     base: str | None = field(default_factory=shipped_base)
     batch: BatchConfig = field(default_factory=BatchConfig)
     eval: EvalSettings = field(default_factory=EvalSettings)
+    drive: DemoDriveSettings = field(default_factory=DemoDriveSettings)
 
     def __post_init__(self) -> None:
         owner = "DemoConfig"
@@ -72,6 +102,7 @@ class DemoConfig:
             self._budget(key).check(f"{owner}.{STAGE_DIRS[key]}")
         self.batch.check(f"{owner}.batch")
         self.eval.check(f"{owner}.eval")
+        self.drive.check(f"{owner}.drive", self.world.seed)
         non_negative_int(owner, "steps_per_stage", self.steps_per_stage)
         positive_int(owner, "cot_repeats", self.cot_repeats)
         check_base(owner, self.base)

@@ -12,6 +12,7 @@ from occvla.eval.report import render_eval_report
 from occvla.eval.results import EvalResults
 from occvla.eval.trained_model import TrainedModel
 from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
+from occvla.experiments.demo_drive import DemoDrive, render_drive_section
 from occvla.experiments.demo_targets import References, Target, render_targets
 from occvla.experiments.pipeline import EVAL_DIR, PREPARED_DIR, in_step_seconds, validation_summary
 from occvla.experiments.report_paths import portable_path
@@ -42,6 +43,7 @@ class DemoState:
     vqvae_reconstruction: tuple[int, dict[str, float]] | None = None  # the base VQ-VAE on this world
     references: References | None = None  # what needs no model, on the eval's frames
     targets: list[Target] = field(default_factory=list)
+    drive: DemoDrive | None = None  # the closed-loop phase (None: skipped)
 
 
 def step_split(result: TrainResult, phase_seconds: float) -> tuple[float, float]:
@@ -90,6 +92,9 @@ def render_demo_report(state: DemoState) -> str:
                   "L2 at waypoint T (UniAD convention) and the ST-P3 average, on the frames the evaluation scores: "
                   "the model against keeping the current velocity and against standing still.", "",
                   render_baselines_table("OccVLA", state.eval_results.planning_l2, state.baselines), ""]
+    if state.drive is not None:
+        gif = None if state.drive.gif is None else portable_path(state.drive.gif, state.out)
+        lines += render_drive_section(state.drive, gif)
     # The evaluation's section names its checkpoint and split as report_paths writes them (the report is
     # read elsewhere); its facts are taken first, so the display copy needs no path to crawl lineage from.
     trained = state.trained
