@@ -8,6 +8,7 @@ from shapely import box as rect
 from occvla.constants import EGO_LENGTH_M
 from occvla.drive.expert import expert_plan
 from occvla.drive.logged_scene import logged_plan, scoring_scene
+from occvla.metrics.pdm_lanes import ScoredLane
 from occvla.metrics.pdm_score import ScoredAgent, ScoringScene
 from occvla.metrics.pdm_traffic_light import RedLightStopLine, traffic_light_compliance
 from occvla.sim.scenario import simulate_scene
@@ -68,3 +69,19 @@ def test_the_expert_scores_high_on_logged_synthetic_frames(world_version):
             assert best.scores.nc * best.scores.dac == 1.0, (scene, frame)
             pdms.append(best.scores.pdms)
     assert len(pdms) == 12 and np.mean(pdms) >= 0.9
+
+
+def test_through_a_turn_the_expert_keeps_its_lane_rather_than_cut_the_corner_for_progress():
+    # a right turn of 10 m radius: 1 m inside it the route's stations pass faster, so that proposal has
+    # the best PDMS, but it stays off the lane's centreline the whole horizon (LK 0); the expert ranks
+    # LK as NAVSIM v2 does and keeps the centreline
+    radius, theta = 10.0, np.linspace(0.0, np.pi / 2, 30)
+    arc = np.column_stack([10.0 + radius * np.sin(theta), -radius * (1 - np.cos(theta))])
+    route = np.vstack([[[-20.0, 0.0], [10.0, 0.0]], arc[1:], [[10.0 + radius, -radius - 60.0]]])
+    scene = ScoringScene((), rect(-30.0, -100.0, 100.0, 30.0), route, lanes=(ScoredLane(route, 3.5),),
+                         speed_limit_mps=10.0)
+    expert = expert_plan(scene, 5.0)
+    inside = max((p for p in expert.proposals if p.lateral_offset_m == -1.0), key=lambda p: p.scores.pdms)
+    assert inside.scores.pdms > expert.best.scores.pdms and inside.lane_keeping == 0.0
+    assert expert.best.lateral_offset_m == 0.0 and expert.best.lane_keeping == 1.0
+    assert expert.best.scores.pdms > 0.9

@@ -3,7 +3,10 @@ Misconceptions about Learning-based Vehicle Motion Planning"): along the route's
 sideways by a few offsets, an intelligent driver model (IDM) drives towards a few target speeds and
 stops behind whatever the scene's logged futures put on its path (agents, a held stop line); every
 proposal becomes a 6-waypoint plan, tracked by the same bicycle model and scored by the same PDM
-scorer as any policy, and the best by PDMS is the expert's plan. It is EP's normaliser (NAVSIM's
+scorer as any policy, and the best is the expert's plan: best by PDMS with lane keeping added at NAVSIM
+v2's weight (2, beside EP's and TTC's 5, C's 2), as NAVSIM v2's scorer ranks PDM-Closed's proposals.
+By PDMS alone a proposal 1 m inside a turn won by its few per cent more progress along the route and
+held that offset for the whole horizon, failing LK (the expert's LK of 0.964 in world 2). It is EP's normaliser (NAVSIM's
 "best of the expert's and the agent's progress") and the ceiling row of the PDM tables.
 
 Privileged: it reads the scene's truth (every agent's logged future, the light's future state), which
@@ -19,7 +22,9 @@ import shapely
 from shapely import LineString
 
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M, FUTURE_STEPS, KEYFRAME_DT_S
+from occvla.metrics.pdm_lanes import lane_keeping
 from occvla.metrics.pdm_score import (
+    WEIGHTS,
     PDMSubScores,
     ScoringScene,
     drivable_area_compliance,
@@ -44,6 +49,7 @@ IDM_EXPONENT = 4.0
 MAX_BRAKE_MPS2 = 6.0  # what the IDM may ask for in an emergency (the tracker's limit)
 CORRIDOR_MARGIN_M = 0.5  # an obstacle this close beside the ego's path blocks it
 PDMS_TIE = 0.01
+LANE_KEEPING_WEIGHT = 2.0  # NAVSIM v2's lane_keeping weight, beside PDMS's ttc 5, ep 5, comfort 2
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,15 @@ class ExpertProposal:
     states: TrackedStates
     progress_m: float
     scores: PDMSubScores
+    lane_keeping: float  # LK {0, 1} (1 where the scene has no lanes)
+
+    @property
+    def ranking(self) -> float:
+        """What the expert maximises: PDMS with LK as one more weighted term."""
+        s = self.scores
+        weighted = (WEIGHTS["ttc"] * s.ttc + WEIGHTS["ep"] * s.ep + WEIGHTS["c"] * s.c
+                    + LANE_KEEPING_WEIGHT * self.lane_keeping) / (sum(WEIGHTS.values()) + LANE_KEEPING_WEIGHT)
+        return s.nc * s.dac * weighted
 
 
 @dataclass(frozen=True)
@@ -152,10 +167,11 @@ def expert_plan(scene: ScoringScene, speed_mps: float) -> ExpertPlan:
     for offset, target, plan, states, progress, nc, dac in drafts:
         ep = ego_progress(progress, best_progress) if nc * dac > 0 else 0.0
         scores = PDMSubScores(nc=nc, dac=dac, ttc=time_to_collision(states, scene), ep=ep, c=is_comfortable(states))
-        proposals.append(ExpertProposal(offset, target, plan, states, progress, scores))
-    # PDMS within PDMS_TIE of the best is a tie (EP moves by tenths of a percent with the tracker's
+        lk = lane_keeping(states, scene.lanes, scene.route_xy, scene.intersection)
+        proposals.append(ExpertProposal(offset, target, plan, states, progress, scores, lk))
+    # a ranking within PDMS_TIE of the best is a tie (EP moves by tenths of a percent with the tracker's
     # path through an offset): the proposal nearer the centreline wins it, then the one further along
-    top = max(p.scores.pdms for p in proposals)
-    best = min((p for p in proposals if p.scores.pdms >= top - PDMS_TIE),
+    top = max(p.ranking for p in proposals)
+    best = min((p for p in proposals if p.ranking >= top - PDMS_TIE),
                key=lambda p: (abs(p.lateral_offset_m), -p.progress_m))
     return ExpertPlan(best, tuple(proposals))
