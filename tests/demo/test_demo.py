@@ -62,7 +62,9 @@ def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_
     assert json.loads((out / "stage2" / "config.json").read_text())["vqvae_from"] == str(SHIPPED_BASE / "vqvae")
     # The targets table ends the printout: each target met, not met or not measured.
     table = printed.split("What the model learnt")[1]
-    assert len(re.findall(r"\| (met|not met|not measured) \|$", table, re.M)) == 7
+    # issue 24's ten: frames scored, History copy, both-right vs majority and vs ego state, distinct actions,
+    # per-class precision, L2 vs constant velocity and vs AD-MLP, VQ-VAE reconstruction, car IoU
+    assert len(re.findall(r"\| (met|not met|not measured) \|$", table, re.M)) == 10
     for reference in ("ego state only", "visible scene + ego state", "majority ("):
         assert f"| {reference}" in table
 
