@@ -23,13 +23,13 @@ from occvla.metrics.pdm_lanes import ScoredLane
 from occvla.metrics.pdm_score import ScoredAgent, ScoringScene
 from occvla.metrics.pdm_traffic_light import RedLightStopLine
 from occvla.metrics.plan_tracking import TRACK_DT_S, TrackedStates
+from occvla.sim.drivable_area import drivable_area
 from occvla.sim.ego import TURN_ARC_LEAD_M
 from occvla.sim.occupancy import global_to_ego_xy
 from occvla.sim.scene_sim import SceneSim
-from occvla.sim.world import CROSS_ROAD_HALF_LENGTH_M, LANE_WIDTH_M, STOP_LINE_DEPTH_M, Layout
+from occvla.sim.world import LANE_WIDTH_M, STOP_LINE_DEPTH_M, Layout
 
 AGENT_RANGE_M = 80.0  # agents farther than this from the ego cannot matter within 3 s
-KERB_RADIUS_M = 5.0
 STATIC_CATEGORIES = ("movable_object.",)  # NAVSIM's non-agent objects (a collision with them scores 1/2)
 ROUTE_EXTENSION_M = 80.0  # past the log's end the route goes straight on: more than 3 s at any limit
 # The intersection, for DDC and LK, reaches past the box where the roads overlap: the world's turn arcs
@@ -65,7 +65,7 @@ def scoring_scene(sim: SceneSim, frame: int) -> ScoringScene:
         xy, yaw = _to_ego(pose, fine[:, :2], fine[:, 2])
         w, length, _ = a.cls.size_wlh
         agents.append(ScoredAgent(xy, yaw, fine[:, 3], length, w, not a.cls.category.startswith(STATIC_CATEGORIES)))
-    drivable = _to_ego_geometry(pose, _drivable_area(sim.layout))
+    drivable = _to_ego_geometry(pose, drivable_area(sim.layout))
     route_global = np.array([(x, y) for x, y, _ in sim.ego_poses[frame:]])
     last_yaw = sim.ego_poses[-1][2]
     beyond = route_global[-1] + ROUTE_EXTENSION_M * np.array([math.cos(last_yaw), math.sin(last_yaw)])
@@ -82,17 +82,6 @@ def scoring_scene(sim: SceneSim, frame: int) -> ScoringScene:
 def _to_ego_geometry(pose: tuple[float, float, float], geometry: BaseGeometry) -> BaseGeometry:
     moved = affinity.translate(geometry, -pose[0], -pose[1])
     return affinity.rotate(moved, -pose[2], origin=(0, 0), use_radians=True)
-
-
-def _drivable_area(lay: Layout) -> BaseGeometry:
-    road = [box(lay.x_min, lay.road_right_y, lay.x_max, lay.road_left_y)]
-    if lay.intersection_x is not None:
-        half = lay.cross_half_width
-        road.append(box(lay.intersection_x - half, -CROSS_ROAD_HALF_LENGTH_M, lay.intersection_x + half,
-                        CROSS_ROAD_HALF_LENGTH_M))
-    # the intersection's kerbs are rounded (a closing: grow, then shrink), as real corners are: the
-    # turn arcs (7-9 m radius) sweep a car's corners over the two strips' sharp inner corner
-    return unary_union(road).buffer(KERB_RADIUS_M).buffer(-KERB_RADIUS_M)
 
 
 def _intersection(lay: Layout) -> BaseGeometry | None:

@@ -8,7 +8,8 @@ map's turn is the path the ego drives), and `connectivity` (incoming / outgoing)
 intersection is cut there: each forward lane ends where its turn arc (or the box) starts, a straight
 connector crosses the box, a turn connector (the lane's painted arrow) joins the crossing road.
 Adjacent lanes of one direction are not linked: like the real maps, neighbours follow from the
-geometry (`occvla.data.lane_map`). The other layers are written empty (drivable_area: the roads).
+geometry (`occvla.data.lane_map`). The drivable area is the roads as one polygon with rounded kerbs at
+the intersection (`occvla.sim.drivable_area`, the simulator truth's own); the other layers are written empty.
 
 Each scene's layout sits at its own place in the map (`nuscenes_tables.scene_origin`), since all
 synthetic scenes share one location, as many real scenes share one of nuScenes' four maps.
@@ -19,6 +20,7 @@ from __future__ import annotations
 import math
 
 from occvla.sim import nuscenes_tables as nt
+from occvla.sim.drivable_area import drivable_area
 from occvla.sim.ego import LEFT_TURN_MIN_RADIUS_M, RIGHT_TURN_RADIUS_M
 from occvla.sim.world import CROSS_ROAD_HALF_LENGTH_M, LANE_WIDTH_M, Layout, Turn
 
@@ -147,15 +149,8 @@ def scene_map(seed: int, scene: str, layout: Layout, origin: tuple[float, float]
             for turn, side, _ in turns:
                 if side == d:
                     m.connect(turn, out)
-        road = m.polygon([(lay.x_min, lay.road_right_y), (lay.x_max, lay.road_right_y), (lay.x_max, lay.road_left_y),
-                          (lay.x_min, lay.road_left_y)])
-        cross = m.polygon([(ix - lay.cross_half_width, -far), (box_out, -far), (box_out, far),
-                           (ix - lay.cross_half_width, far)])
-        m.layers["drivable_area"].append({"token": m.token("drivable_area"), "polygon_tokens": [road, cross]})
-    if ix is None:
-        road = m.polygon([(lay.x_min, lay.road_right_y), (lay.x_max, lay.road_right_y), (lay.x_max, lay.road_left_y),
-                          (lay.x_min, lay.road_left_y)])
-        m.layers["drivable_area"].append({"token": m.token("drivable_area"), "polygon_tokens": [road]})
+    road = m.polygon([(float(x), float(y)) for x, y in drivable_area(lay).exterior.coords[:-1]])
+    m.layers["drivable_area"].append({"token": m.token("drivable_area"), "polygon_tokens": [road]})
     incoming: dict[str, list[str]] = {tok: [] for tok in m.outgoing}
     for a, outs in m.outgoing.items():
         for b in outs:
