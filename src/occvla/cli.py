@@ -19,6 +19,7 @@ _COMMANDS: dict[str, tuple[str, str]] = {
     "predict": ("occvla.eval.predict_cli", "run the model on one frame: CoT text, meta action, waypoints"),
     "demo": ("occvla.demo_cli", "the whole pipeline on the embedded synthetic default, with a report"),
     "drive": ("occvla.drive.drive_cli", "drive a policy closed-loop on routes of the causal world; Bench2Drive scores"),
+    "pdm-score": ("occvla.drive.pdm_score_cli", "NAVSIM-style PDMS / EPDMS of occvla eval's predictions on a world or nuScenes"),
     "ablation": ("occvla.experiments.ablation_cli", "the paper's ablation: with / without occupancy and ego history, over seeds"),
 }
 
