@@ -25,9 +25,11 @@ def test_a_standing_expert_beside_the_car_is_a_stand_still_plan():
     assert waypoints[2:] == pytest.approx(future[2:] - CAR[:2])  # moving again: its positions, lag closed
     states = track_plan(never_reversing(waypoints), 0.25)
     assert states.speed_T[3:6].max() < STOP_SPEED_MPS  # stands within 0.3 s of the plan
-    # the raw positions as targets: an 8 cm path in 0.5 s is driven as a creep that never stops
+    # the raw positions as targets: an 8 cm path in 0.5 s is driven as a creep still above the stop
+    # speed at 0.3 s. (The linear reference of the first tracker crept at 0.16 m/s through the whole
+    # 0.5 s; the smooth one slows to rest at 0.5 s, so only its first 0.3 s creep.)
     creep = track_plan(never_reversing(future - CAR[:2]), 0.25)
-    assert creep.speed_T[:6].min() > STOP_SPEED_MPS
+    assert creep.speed_T[:4].min() > STOP_SPEED_MPS
 
 
 def test_a_moving_expert_is_followed_at_its_positions_in_the_car_frame():

@@ -78,10 +78,13 @@ def test_leaving_the_drivable_area_fails_dac_only_there():
 
 
 def test_ttc_fails_when_a_constant_velocity_projection_meets_an_agent_ahead_without_a_collision():
-    # brakes to a stop 2 m short of a standing car: no collision, but at 10 m/s 0.9 s ahead it would be there
+    # brakes to a stop 1 m short of a standing car: no collision, but its constant-velocity projection
+    # 0.9 s ahead at about 3 m/s reaches the car. (1 m, not the 2 m of the first version: the linear
+    # reference's tracker overran the plan's stop by 0.9 m; the smooth one stops within 0.1 m of it.)
     stop = np.array([[4.5, 0.0], [8.0, 0.0], [10.5, 0.0], [12.0, 0.0], [12.5, 0.0], [12.5, 0.0]])
     states = track_plan(stop, 10.0)
-    scene = _scene(_agent(12.5 + 2.0 + 2.3 + 2.0))
+    assert states.xy_T2[-1, 0] == pytest.approx(12.5, abs=0.1)
+    scene = _scene(_agent(12.5 + 2.0 + 2.3 + 1.0))
     assert no_at_fault_collision(states, scene) == 1.0 and time_to_collision(states, scene) == 0.0
     assert time_to_collision(states, _scene(_agent(18.8, y=3.5))) == 1.0  # beside, not ahead
     assert time_to_collision(track_plan(_straight(10.0), 10.0), _scene(_agent(60.0, speed=10.0))) == 1.0

@@ -2,10 +2,11 @@
 model with a simple controller, simulated at 10 Hz (NAVSIM scores a plan this way, not by teleporting
 the ego from pose to pose: an infeasible plan shows up as the path the car can actually follow).
 
-The plan is the model's 6 waypoints at 0.5 s in the ego frame of the current pose; it is interpolated
-to 10 Hz (positions linearly, the reference speed from the spacing) and tracked by pure pursuit on the
-interpolated path plus a controller of the distance along it, within a car's steering and
-acceleration limits.
+The plan is the model's 6 waypoints at 0.5 s in the ego frame of the current pose; `plan_reference`
+turns it into a reference (the polyline path, continued along its end curvature, and a cubic
+distance-along-time profile that starts at the current speed), tracked by pure pursuit on the path plus a controller of the distance along it
+(the reference acceleration fed forward, a critically damped correction of speed and distance errors),
+within a car's steering and acceleration limits.
 """
 
 from __future__ import annotations
@@ -15,9 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occvla.constants import KEYFRAME_DT_S
+from occvla.metrics.plan_reference import TRACK_DT_S, PlanReference, plan_reference
 
-TRACK_DT_S = 0.1  # NAVSIM simulates a proposal at 10 Hz
 WHEELBASE_M = 2.588  # nuScenes' Renault Zoe
 MAX_STEER_RAD = math.radians(35.0)
 MAX_ACCEL_MPS2 = 3.0
@@ -41,23 +41,11 @@ class TrackedStates:
     accel_lat_T: np.ndarray
 
 
-def interpolate_plan(plan_T2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(10 Hz points (T, 2) from the origin through every waypoint, the distance along them at each)."""
-    plan = np.asarray(plan_T2, dtype=np.float64)
-    if plan.ndim != 2 or plan.shape[1] != 2 or not np.isfinite(plan).all():
-        raise ValueError(f"a plan is (waypoints, 2) finite metres, got shape {plan.shape}")
-    knots_t = np.arange(len(plan) + 1) * KEYFRAME_DT_S
-    knots = np.vstack([[0.0, 0.0], plan])
-    t = np.arange(0.0, knots_t[-1] + 1e-9, TRACK_DT_S)
-    xy = np.stack([np.interp(t, knots_t, knots[:, 0]), np.interp(t, knots_t, knots[:, 1])], axis=1)
-    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    return xy, along
-
-
 def track_plan(plan_T2: np.ndarray, speed_mps: float) -> TrackedStates:
     """Drive the plan with the bicycle model from the origin, heading 0, at the current speed."""
-    path, along_ref = interpolate_plan(plan_T2)
-    n = len(path)
+    reference = plan_reference(plan_T2, speed_mps)
+    along_ref = reference.along_T
+    n = len(reference.t_s)
     x = y = yaw = travelled = 0.0
     v = float(speed_mps)
     xy, yaws, speeds, accels = np.zeros((n, 2)), np.zeros(n), np.zeros(n), np.zeros(n)
@@ -65,13 +53,15 @@ def track_plan(plan_T2: np.ndarray, speed_mps: float) -> TrackedStates:
         xy[k], yaws[k], speeds[k] = (x, y), yaw, v
         if k == n - 1:
             break
-        # longitudinal: towards the plan's speed over the next step, plus a pull on the distance lagged
-        # behind it (the plan's poses are where the car should be), within the car's limits
-        v_ref = (along_ref[k + 1] - along_ref[k]) / TRACK_DT_S
+        # longitudinal: the reference's own speed change over the step (fed forward: on the reference
+        # the car stays on it), plus pulls on the speed and the distance it is off it (the plan's poses
+        # are where the car should be), within the car's limits
+        feedforward = (reference.speed_T[k + 1] - reference.speed_T[k]) / TRACK_DT_S
         error = along_ref[k] - travelled
-        a = (v_ref - v) / SPEED_TIME_CONSTANT_S + POSITION_GAIN_PER_S2 * error
+        a = (feedforward + (reference.speed_T[k] - v) / SPEED_TIME_CONSTANT_S
+             + POSITION_GAIN_PER_S2 * error)
         a = float(np.clip(a, -MAX_DECEL_MPS2, MAX_ACCEL_MPS2))
-        steer = _pure_pursuit(path, k, x, y, yaw, v)
+        steer = _pure_pursuit(reference, k, x, y, yaw, v)
         accels[k] = a
         v_next = max(v + a * TRACK_DT_S, 0.0)
         mean_v = (v + v_next) / 2
@@ -87,18 +77,17 @@ def track_plan(plan_T2: np.ndarray, speed_mps: float) -> TrackedStates:
     return TrackedStates(t, xy, yaws, speeds, accels, speeds * yaw_rate_T)
 
 
-def _pure_pursuit(path: np.ndarray, k: int, x: float, y: float, yaw: float, v: float) -> float:
+def _pure_pursuit(reference: PlanReference, k: int, x: float, y: float, yaw: float, v: float) -> float:
     """Steering towards the path point a speed-dependent distance ahead of the nearest one from step k."""
     lookahead = LOOKAHEAD_BASE_M + LOOKAHEAD_TIME_S * v
-    remaining = path[k:]
+    remaining = reference.path_T2[k:]
     dist = np.hypot(remaining[:, 0] - x, remaining[:, 1] - y)
     ahead = np.nonzero(dist >= lookahead)[0]
     if len(ahead):
         tx, ty = remaining[ahead[0]]
-    else:  # past the plan's end: aim along its last direction (aiming at the end point turns in on it)
-        end, before = path[-1], path[-2] if len(path) > 1 else path[-1] - (1.0, 0.0)
-        heading = (end - before) / max(float(np.hypot(*(end - before))), 1e-9)
-        tx, ty = end + heading * max(lookahead - float(dist[-1]), 0.0)
+    else:  # past the plan's end: aim along its continuation (aiming at the end point turns in on it;
+        # a straight continuation would unwind a steady turn over the plan's last second)
+        tx, ty = reference.beyond_end(max(lookahead - float(dist[-1]), 0.0))
     dx, dy = tx - x, ty - y
     if math.hypot(dx, dy) < 1e-3:
         return 0.0
