@@ -10,6 +10,7 @@ from occvla.drive.expert import expert_plan
 from occvla.drive.logged_scene import logged_plan, scoring_scene
 from occvla.metrics.pdm_lanes import ScoredLane
 from occvla.metrics.pdm_score import ScoredAgent, ScoringScene
+from occvla.metrics.plan_comfort import MIN_LON_ACCEL, comfort_signals
 from occvla.metrics.pdm_traffic_light import RedLightStopLine, traffic_light_compliance
 from occvla.sim.scenario import simulate_scene
 
@@ -41,11 +42,22 @@ def test_the_expert_stops_behind_a_standing_car_without_touching_it():
     assert best.progress_m < expert_plan(ScoringScene((), ROAD, ROUTE, speed_limit_mps=LIMIT_MPS), 10.0).best.progress_m
 
 
-@pytest.mark.xfail(strict=True, reason="the expert's IDM brakes at 5-7 m/s^2 in the first second (nuPlan's bound "
-                   "is 4.05); the linear-reference tracker's lag hid it, the smooth reference tracks it")
 def test_the_expert_stops_behind_a_standing_car_comfortably():
+    # 10 m/s, 17.7 m to the car's rear: about 3.2 m/s^2 stops it with the 2 m standstill gap, inside
+    # nuPlan's 4.05 m/s^2 bound
     expert = expert_plan(ScoringScene((_standing_car(22.0),), ROAD, ROUTE, speed_limit_mps=LIMIT_MPS), 10.0)
     assert expert.best.scores.c == 1.0
+    assert comfort_signals(expert.best.states).lon_accel.min() > MIN_LON_ACCEL
+
+
+def test_the_expert_brakes_harder_only_when_a_comfortable_stop_cannot_keep_clear():
+    # 10 m/s, 13.7 m to the car's rear: a stop with the standstill gap needs about 4.4 m/s^2, so the
+    # comfortable cap would run into the car; the expert brakes past the comfort bound instead
+    car_x = 18.0
+    best = expert_plan(ScoringScene((_standing_car(car_x),), ROAD, ROUTE, speed_limit_mps=LIMIT_MPS), 10.0).best
+    assert best.scores.nc == 1.0
+    assert best.states.xy_T2[:, 0].max() + EGO_LENGTH_M / 2 < car_x - 4.6 / 2
+    assert comfort_signals(best.states).lon_accel.min() < MIN_LON_ACCEL
 
 
 def test_the_expert_stops_at_a_held_stop_line_and_drives_through_a_free_one():

@@ -46,6 +46,11 @@ IDM_DECEL_MPS2 = 3.0
 IDM_HEADWAY_S = 1.5
 IDM_MIN_GAP_M = 2.0
 IDM_EXPONENT = 4.0
+# The IDM's braking is capped at a comfortable deceleration: uncapped it asks for 5-7 m/s^2 in the first
+# second behind a standing car (its interaction term explodes at short gaps), past nuPlan's -4.05 m/s^2
+# comfort bound, and the smooth-reference tracker follows it. 3.5 leaves room for the tracker and the
+# Savitzky-Golay filter, which round a step in acceleration into a slightly deeper trough.
+COMFORT_BRAKE_MPS2 = 3.5
 MAX_BRAKE_MPS2 = 6.0  # what the IDM may ask for in an emergency (the tracker's limit)
 CORRIDOR_MARGIN_M = 0.5  # an obstacle this close beside the ego's path blocks it
 PDMS_TIE = 0.01
@@ -121,8 +126,10 @@ def _blocking(path: LineString, scene: ScoringScene, steps: int) -> list[list[tu
     return out
 
 
-def _idm_stations(speed_mps: float, target_mps: float, blocking: list[list[tuple[float, float]]]) -> np.ndarray:
-    """The ego's station along the path at every tracked step, driven by the IDM."""
+def _idm_stations(speed_mps: float, target_mps: float, blocking: list[list[tuple[float, float]]],
+                  max_brake_mps2: float) -> np.ndarray:
+    """The ego's station along the path at every tracked step, driven by the IDM braking at most
+    `max_brake_mps2`."""
     s, v = 0.0, float(speed_mps)
     stations = [s]
     for k in range(len(blocking) - 1):
@@ -135,12 +142,29 @@ def _idm_stations(speed_mps: float, target_mps: float, blocking: list[list[tuple
             gap = max(near - front, 0.1)
             wanted = IDM_MIN_GAP_M + v * IDM_HEADWAY_S + v * (v - lead_v) / (2 * np.sqrt(IDM_ACCEL_MPS2 * IDM_DECEL_MPS2))
             interaction = (max(wanted, 0.0) / gap) ** 2
-        a = float(np.clip(IDM_ACCEL_MPS2 * (free - interaction), -MAX_BRAKE_MPS2, IDM_ACCEL_MPS2))
+        a = float(np.clip(IDM_ACCEL_MPS2 * (free - interaction), -max_brake_mps2, IDM_ACCEL_MPS2))
         v_next = max(v + a * TRACK_DT_S, 0.0)
         s += (v + v_next) / 2 * TRACK_DT_S
         v = v_next
         stations.append(s)
     return np.array(stations)
+
+
+def _closest_gap_m(stations: np.ndarray, blocking: list[list[tuple[float, float]]]) -> float:
+    """The smallest gap, over the horizon, between the ego's front at `stations` and the nearest
+    obstacle still ahead of its centre (infinite where nothing blocks the path)."""
+    gaps = [near - (s + EGO_LENGTH_M / 2) for s, step in zip(stations, blocking) for near, _ in step if near > s]
+    return min(gaps, default=float("inf"))
+
+
+def _speed_profile(speed_mps: float, target_mps: float, blocking: list[list[tuple[float, float]]]) -> np.ndarray:
+    """The proposal's stations: the IDM capped at a comfortable deceleration, unless that cap would
+    let the ego close in below the IDM's own standstill gap; only then may it brake as hard as the
+    tracker allows (a comfortable stop that cannot keep clear is no option: NC outweighs C)."""
+    comfortable = _idm_stations(speed_mps, target_mps, blocking, COMFORT_BRAKE_MPS2)
+    if _closest_gap_m(comfortable, blocking) >= IDM_MIN_GAP_M:
+        return comfortable
+    return _idm_stations(speed_mps, target_mps, blocking, MAX_BRAKE_MPS2)
 
 
 def expert_plan(scene: ScoringScene, speed_mps: float) -> ExpertPlan:
@@ -155,7 +179,7 @@ def expert_plan(scene: ScoringScene, speed_mps: float) -> ExpertPlan:
         start = float(path.project(shapely.Point(0.0, 0.0)))
         blocking = [[(near - start, u) for near, u in step] for step in _blocking(path, scene, steps)]
         for fraction in SPEED_FRACTIONS:
-            stations = start + _idm_stations(speed_mps, fraction * limit, blocking)
+            stations = start + _speed_profile(speed_mps, fraction * limit, blocking)
             plan = np.array([path.interpolate(float(stations[(i + 1) * per_step])).coords[0]
                              for i in range(FUTURE_STEPS)])
             states = track_plan(plan, speed_mps)
