@@ -1,5 +1,6 @@
 """The CI-sized ablation: a micro synthetic world, two seeds, one optimizer step per run, the four
-variants trained through the shared prefix, evaluated, and reported side by side."""
+variants trained through the shared prefix, evaluated, scored (PDMS / EPDMS, 1 closed-loop route of
+2 steps), and reported side by side."""
 
 from __future__ import annotations
 
@@ -14,15 +15,25 @@ import pytest
 from occvla.cli import main as occvla_main
 from occvla.eval.results import PREDICTIONS_FILE
 from occvla.eval.trained_model import load_trained_model
-from occvla.experiments.ablation_config import VARIANTS, AblationConfig
+from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant, read_written_config
 from occvla.experiments.ablation_plan import eval_dir, seed_dir
-from occvla.experiments.ablation_report import COMPARISONS, constant_meta_actions, paired_differences
+from occvla.experiments.ablation_report import (
+    CLOSED_LOOP_COMPARISONS,
+    COMPARISONS,
+    NON_REACTIVE_COMPARISONS,
+    _finding,
+    comparisons,
+    constant_meta_actions,
+    paired_differences,
+)
+from occvla.experiments.ablation_scores import DRIVE_DIR, SCORES_FILE
 from occvla.train.metrics_log import read_metrics
 
 SEEDS = (0, 1)
 MICRO = ["--scenes", "2", "--frames-per-scene", "12", "--seeds", *map(str, SEEDS), "--vqvae-steps", "1",
          "--stage1-steps", "1", "--stage2-steps", "1", "--stage3-steps", "1", "--global-batch-size", "1",
-         "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-max-frames", "4"]
+         "--micro-batch-size", "1", "--eval-max-questions", "2", "--eval-max-frames", "4",
+         "--drive-routes", "1", "--drive-route-frames", "8", "--drive-max-steps", "2"]
 CHECKOUT = Path(__file__).resolve().parents[2]
 SHARED_RUNS = ("stage1",)  # from the shipped base: no VQ-VAE trained here
 
@@ -83,6 +94,34 @@ def test_report_holds_table4_and_table5_with_mean_and_sd_for_every_variant(ablat
 
 
 @pytest.mark.slow
+def test_every_variant_gets_pdms_epdms_and_a_driving_score_with_paired_findings(ablation_run):
+    out, _ = ablation_run
+    report = (out / "ablation.md").read_text()
+    content = json.loads((out / "ablation.json").read_text())
+    table = report.split("## Driving scores")[1].split("## ")[0]
+    for v in VARIANTS:
+        row = re.search(rf"^\| {v.key} \| [✓✗] \| [✓✗] \|(.*)$", table, re.M)
+        assert row, (v.key, table)
+        cells = [c.strip() for c in row.group(1).split("|")[:-1]]
+        assert len(cells) == 4 and all("±" in c for c in cells), cells  # two seeds each: mean ± sd
+        for seed in SEEDS:
+            scores = json.loads((eval_dir(out, seed, v) / SCORES_FILE).read_text())["scalars"]
+            assert scores["pdm_frames"] > 0 and 0 <= scores["pdms"] <= 1 and 0 <= scores["epdms"] <= 1
+            assert 0 <= scores["driving_score"] <= 100 and 0 <= scores["route_completion_pct"] <= 100
+            assert content["variants"][v.key]["scalars"][str(seed)]["pdms"] == scores["pdms"]
+            assert (eval_dir(out, seed, v) / DRIVE_DIR / "summary.json").is_file()
+    # The four variants drove the same route: one route file each, of the same route.
+    routes = {p.name for v in VARIANTS for p in (eval_dir(out, 0, v) / DRIVE_DIR / "routes").iterdir()}
+    assert len(routes) == 1
+    measured = {f["metric"]: f for f in content["findings"]}
+    for metric in ("pdms", "epdms", "driving_score"):
+        assert metric in measured and measured[metric]["paired"] is not None, metric
+        assert set(measured[metric]["paired"]["per_seed"]) == {str(s) for s in SEEDS}
+    assert "occupancy (with ego history): driving score (closed loop)" in report
+    assert "ego history (without occupancy): PDMS (non-reactive, val predictions)" in report
+
+
+@pytest.mark.slow
 def test_variants_differ_in_their_configs_and_share_the_common_prefix(ablation_run):
     out, printed = ablation_run
     for seed in SEEDS:
@@ -133,10 +172,15 @@ def test_rerun_reuses_every_run_and_a_different_config_is_refused(ablation_run, 
     first = json.loads((out / "ablation.json").read_text())["timings"]
     # Named relative this time (the first run had it absolute): the same runs and evaluations, reused.
     monkeypatch.chdir(out.parent)
+    scores = {(s, v.key): (eval_dir(out, s, v) / SCORES_FILE).stat().st_mtime_ns for s in SEEDS for v in VARIANTS}
     printed = _run(Path(out.name))
     done = [line for line in printed.splitlines() if " done in " in line]
     assert done and all("reused" in line for line in done[1:]), done
     assert sum("eval" in line for line in done) == len(SEEDS) * len(VARIANTS)
+    assert sum("PDMS / EPDMS + closed loop (1 routes)" in line for line in done) == len(SEEDS) * len(VARIANTS)
+    # The driving scores too: not one rewritten.
+    assert scores == {(s, v.key): (eval_dir(out, s, v) / SCORES_FILE).stat().st_mtime_ns
+                      for s in SEEDS for v in VARIANTS}
     assert (out / "ablation.md").is_file()
     # The reused runs keep the timings measured when they were trained.
     content = json.loads((out / "ablation.json").read_text())
@@ -198,7 +242,57 @@ def test_the_paired_comparison_is_the_per_seed_difference_and_its_t_test():
     assert (same["sd"], same["t"], same["p"]) == (0.0, None, 0.0)
 
 
+def test_the_driving_scores_are_compared_pairwise_like_the_other_metrics():
+    # Hand case: PDMS on - off per seed +0.1, +0.2, +0.3 and the driving score -10, -20, -30 (an effect
+    # may fall either way): mean +0.2 / -20, sd 0.1 / 10, t = +-3.464.
+    pdms = next(c for c in NON_REACTIVE_COMPARISONS if c.metric == "pdms" and c.switch == "ego history"
+                and c.context == "without occupancy")
+    ds = next(c for c in CLOSED_LOOP_COMPARISONS if c.switch == "occupancy")
+    assert (pdms.a, pdms.b) == (Variant(False, True), Variant(False, False))
+    assert (ds.a, ds.b) == (Variant(True, True), Variant(False, True))
+    per_variant = {v.key: {"scalars": {str(s): {"pdms": 0.5, "driving_score": 50.0} for s in range(3)}}
+                   for v in VARIANTS}
+    for s in range(3):
+        per_variant[pdms.a.key]["scalars"][str(s)]["pdms"] = 0.5 + 0.1 * (s + 1)
+        per_variant[ds.a.key]["scalars"][str(s)]["driving_score"] = 50.0 - 10.0 * (s + 1)
+    on_pdms, on_ds = paired_differences(pdms, per_variant), paired_differences(ds, per_variant)
+    assert on_pdms["mean"] == pytest.approx(0.2) and on_pdms["sd"] == pytest.approx(0.1)
+    assert on_pdms["seeds_higher"] == 3 and on_pdms["t"] == pytest.approx(3.4641, abs=1e-3)
+    assert on_ds["mean"] == pytest.approx(-20.0) and on_ds["seeds_lower"] == 3
+    assert on_ds["t"] == pytest.approx(-3.4641, abs=1e-3) and on_ds["p"] == pytest.approx(0.0742, abs=1e-4)
+    text = _finding(ds, per_variant)["text"]
+    assert text.startswith("occupancy (with ego history): driving score (closed loop) 30.000 ± 10.000 with vs "
+                           "50.000 ± 0.000 without (difference -20.000;"), text
+    # Without a closed loop the ablation reports the non-reactive scores only.
+    metrics = lambda config: {c.metric for c in comparisons(config)}  # noqa: E731
+    assert {"pdms", "epdms", "driving_score"} <= metrics(AblationConfig(drive_routes=1))
+    assert "driving_score" not in metrics(AblationConfig(drive_routes=0)) and "pdms" in metrics(AblationConfig(drive_routes=0))
+
+
+def test_a_config_written_before_world_version_reads_as_world_1(tmp_path):
+    # results/ablation_small's config predates world_version and the drive settings.
+    shipped = CHECKOUT / "results" / "ablation_small" / "ablation_config.json"
+    assert "world_version" not in json.loads(shipped.read_text())
+    read = read_written_config(shipped)
+    assert read["world_version"] == 1 and read["drive_routes"] == AblationConfig().drive_routes
+    future = tmp_path / "ablation_config.json"
+    future.write_text(json.dumps({**json.loads(shipped.read_text()), "world_version": 2}))
+    assert read_written_config(future)["world_version"] == 2  # a written value is kept
+    future.write_text(json.dumps({**json.loads(shipped.read_text()), "warp": 9}))
+    with pytest.raises(ValueError, match="unknown AblationConfig field.*warp"):
+        read_written_config(future)
+
+
 def test_config_is_validated():
+    with pytest.raises(ValueError, match="world_version"):
+        AblationConfig(world_version=3)
+    with pytest.raises(ValueError, match="drive_world_seed"):
+        AblationConfig(world_seed=5, drive_world_seed=5)
+    AblationConfig(world_seed=5, drive_world_seed=5, drive_routes=0)  # no routes: nothing to hold out
+    with pytest.raises(ValueError, match="drive_route_frames"):
+        AblationConfig(drive_route_frames=0)
+    with pytest.raises(ValueError, match="drive_max_steps"):
+        AblationConfig(drive_max_steps=0)
     with pytest.raises(ValueError, match="seeds"):
         AblationConfig(seeds=(0, 0))
     with pytest.raises(ValueError, match="occ_loss_weight"):

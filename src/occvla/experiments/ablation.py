@@ -12,28 +12,36 @@ By default every seed starts from the shipped base (base/tiny-synthetic), as the
 PaliGemma2 and OccWorld's VQ-VAE: stage 1 from its backbone, stage 2 decoding through its VQ-VAE
 (no VQ-VAE is trained here); `--no-base` trains everything from random weights.
 
-Then each stage-3 checkpoint is evaluated on the val split, and `ablation.md` puts the four variants
-side by side with `occvla.eval.compare` (mean ± sd over seeds), `ablation.json` holding the same
-numbers and every run's resolved config.
+Then each stage-3 checkpoint is evaluated on the val split, its val predictions scored non-reactive
+PDMS / EPDMS on the ablation's world and, with drive_routes > 0, the checkpoint driven closed loop on
+held-out routes of the causal world (`ablation_scores.py`); `ablation.md` puts the four variants side
+by side with `occvla.eval.compare` (mean ± sd over seeds) and a table of the driving scores,
+`ablation.json` holding the same numbers and every run's resolved config.
 
     OUT/ablation_config.json     the resolved AblationConfig (written first; the base's path relative to the
                                  checkout where inside it, as in the reports: occvla.experiments.report_paths)
     OUT/world/ OUT/prepared/     the synthetic source and its train / val splits
     OUT/seed_S/<run>/            training runs (checkpoints, logs, config.json)
-    OUT/seed_S/eval/<variant>/   `occvla eval` outputs
+    OUT/seed_S/eval/<variant>/   `occvla eval` outputs, and its driving scores (pdm_score/, drive/,
+                                 driving_scores.json: see ablation_scores.py)
     OUT/ablation.json, OUT/ablation.md   written last, atomically: without them the run is unfinished
 
-Re-running with the same config reuses every finished run and evaluation (a run is finished when its
-newest checkpoint is at max_steps and holds the same resolved config) and resumes an interrupted one.
+Re-running with the same config reuses every finished run, evaluation and its driving scores (a run
+is finished when its newest checkpoint is at max_steps and holds the same resolved config; scores when
+they record the evaluation's checkpoint and the drive settings) and resumes an interrupted one. A
+folder whose ablation_config.json predates a field reads as `ablation_config.WRITTEN_BEFORE` says
+(world_version 1), and is rewritten with every field.
 
 Sizing. The runner measures what each part costs (its progress lines; `timings` in ablation.json:
 wall seconds per optimizer step of every run; results/ablation_small/ holds the default run's, and
 README's "Measured numbers" quotes them). Both stage-2 variants cost the same (the occupancy loss is
 computed at lambda 0 too); each stage-3 lineage first generates a CoT for every train frame (the cache
 of predicted meta actions), and each variant is evaluated once. With t_vq, t_1, t_2, t_3 the seconds
-per step of each stage, t_cot per cached train frame and t_eval per evaluation, a seed costs about
+per step of each stage, t_cot per cached train frame, t_eval per evaluation and t_score for its
+driving scores (PDMS of the val predictions, and drive_routes x at most drive_max_steps closed-loop
+steps of the model: ~1-2 s each on the 2-core CPU), a seed costs about
 
-    K_vq t_vq + K_1 t_1 + 2 K_2 t_2 + 4 K_3 t_3 + 2 t_cot x train frames + 4 t_eval
+    K_vq t_vq + K_1 t_1 + 2 K_2 t_2 + 4 K_3 t_3 + 2 t_cot x train frames + 4 (t_eval + t_score)
 
 The defaults are the `small` experiment: 24 scenes x 16 frames (304 train / 80 val frames), from the
 base, 150 / 50 / 100 steps of stages 1-3, seeds 0-4.
@@ -56,9 +64,10 @@ from pathlib import Path
 from occvla.atomic_write import write_text_atomic
 from occvla.eval.results import METRICS_FILE
 from occvla.experiments import pipeline
-from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
+from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant, read_written_config
 from occvla.experiments.ablation_plan import RunSpec, eval_dir, plan_runs, seed_dir
 from occvla.experiments.ablation_report import render_ablation, written_config
+from occvla.experiments.ablation_scores import score_evaluation
 from occvla.experiments.pipeline_config import EvalSettings, WorldConfig
 from occvla.models.checkpoint import CHECKPOINTS_DIR, list_checkpoints, load_trainer_state
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
@@ -149,10 +158,19 @@ def _previous_timings(report_json: Path) -> dict[tuple[int, str], dict]:
 
 def _prepare_world(out: Path, config: AblationConfig) -> str:
     world = WorldConfig(scenes=config.scenes, frames_per_scene=config.frames_per_scene,
-                        image_size=config.image_size, seed=config.world_seed, workers=config.workers)
+                        image_size=config.image_size, seed=config.world_seed, workers=config.workers,
+                        world_version=config.world_version)
     pipeline.synth_world(out / pipeline.WORLD_DIR, world)
     return pipeline.prepare_world(out / pipeline.WORLD_DIR, out / pipeline.PREPARED_DIR,
                                   tokenizer_from=None if config.base is None else Path(config.base))
+
+
+def _same_config(written: Path, wanted: str) -> bool:
+    """The folder's ablation_config.json, read with the fields it predates filled in, is `wanted`."""
+    try:
+        return read_written_config(written) == json.loads(wanted)
+    except ValueError:  # unreadable, or of another AblationConfig: not this ablation
+        return False
 
 
 def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
@@ -166,7 +184,7 @@ def run_ablation(out: Path, config: AblationConfig, overwrite: bool = False,
         config_path = out / CONFIG_FILE
         wanted = json.dumps(written_config(out, config), indent=1)
         if out.exists() and any(out.iterdir()):
-            same = config_path.is_file() and config_path.read_text() == wanted
+            same = config_path.is_file() and _same_config(config_path, wanted)
             if overwrite:
                 check_replaceable(out, COMMAND)
                 shutil.rmtree(out)
@@ -189,8 +207,12 @@ def _run_steps(out: Path, config: AblationConfig, echo: Callable[[str], None]) -
     timings: list[dict] = []
     steps += [(f"seed {r.seed}: {r.label} -> seed_{r.seed}/{r.name}",
                functools.partial(train_run, out, r, timings, previous)) for r in runs]
-    steps += [(f"seed {s}: eval {v.key}", functools.partial(evaluate_variant, out, config, s, v))
-              for s in config.seeds for v in VARIANTS]
+    for s in config.seeds:
+        for v in VARIANTS:
+            steps.append((f"seed {s}: eval {v.key}", functools.partial(evaluate_variant, out, config, s, v)))
+            closed_loop = f" + closed loop ({config.drive_routes} routes)" if config.drive_routes else ""
+            steps.append((f"seed {s}: {v.key} PDMS / EPDMS{closed_loop}",
+                          functools.partial(score_evaluation, out, config, eval_dir(out, s, v))))
     t_all = time.perf_counter()
     for number, (label, step) in enumerate(steps, start=1):
         echo(f"[{number}/{len(steps)}] {label} ...")

@@ -8,7 +8,9 @@ effect on the metric the paper reports for it, whichever way it falls, beside th
 which differences are worth more seeds), and the paired comparison the seeds allow: both variants of a
 seed share its world, its stage 1 and (for the ego-history switch) its stage 2, so the per-seed
 differences on - off are what the switch changed; their mean, sd, how many seeds each way, and a
-two-sided paired t-test over seeds.
+two-sided paired t-test over seeds. The driving scores (non-reactive PDMS / EPDMS of the val
+predictions, the closed-loop driving score: `ablation_scores.py`) get their own table and the same
+findings for both switches.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from occvla.eval.compare import ComparedRun, comparison_report
 from occvla.eval.results import METRICS_FILE, PREDICTIONS_FILE
 from occvla.experiments.ablation_config import VARIANTS, AblationConfig, Variant
 from occvla.experiments.ablation_plan import RunSpec, eval_dir, seed_dir
+from occvla.experiments.ablation_scores import DRIVING_SCORE, EPDMS, PDMS, ROUTE_COMPLETION, read_scores
 from occvla.experiments.demo_targets import distinct_meta_actions, history_copy, read_predictions, references
 from occvla.experiments.pipeline import PREPARED_DIR, eval_frame_baselines
 from occvla.experiments.report_paths import PATHS_NOTE, TRAIN_PATH_FIELDS, portable_fields, portable_path
@@ -72,6 +75,28 @@ COMPARISONS = (
 )
 
 
+def _both_switches(metric: str, label: str, unit: str) -> tuple[Comparison, ...]:
+    """Occupancy (with ego history) and ego history (with and without occupancy) on one metric."""
+    return (_occupancy_switch(metric, label, unit),
+            Comparison("ego history", "with occupancy", metric, label, unit, Variant(True, True), Variant(True, False)),
+            Comparison("ego history", "without occupancy", metric, label, unit, Variant(False, True),
+                       Variant(False, False)))
+
+
+# Scored on every evaluation; the closed loop only with drive_routes > 0 (`comparisons`).
+NON_REACTIVE_COMPARISONS = (*_both_switches(PDMS, "PDMS (non-reactive, val predictions)", ""),
+                            *_both_switches(EPDMS, "EPDMS (non-reactive, val predictions)", ""))
+CLOSED_LOOP_COMPARISONS = _both_switches(DRIVING_SCORE, "driving score (closed loop)", "")
+# The driving-score table's columns: (scalar, header, decimals).
+DRIVING_COLUMNS = ((PDMS, "PDMS", 3), (EPDMS, "EPDMS", 3), (DRIVING_SCORE, "driving score", 1),
+                   (ROUTE_COMPLETION, "route completion %", 1))
+
+
+def comparisons(config: AblationConfig) -> tuple[Comparison, ...]:
+    """Every finding the ablation reports: the closed-loop ones only when it drove routes."""
+    return COMPARISONS + NON_REACTIVE_COMPARISONS + (CLOSED_LOOP_COMPARISONS if config.drive_routes else ())
+
+
 def _mark(flag: bool) -> str:
     return CHECK if flag else CROSS
 
@@ -81,7 +106,12 @@ def _mean_sd(values: list[float]) -> tuple[float, float | None]:
 
 
 def _scalars(out: Path, seed: int, variant: Variant) -> dict[str, float]:
-    return json.loads((eval_dir(out, seed, variant) / METRICS_FILE).read_text())["scalars"]
+    """The evaluation's scalars and the driving scores recorded beside it (their keys do not overlap)."""
+    folder = eval_dir(out, seed, variant)
+    scalars = json.loads((folder / METRICS_FILE).read_text())["scalars"]
+    driving = read_scores(folder)
+    assert not set(scalars) & set(driving), sorted(set(scalars) & set(driving))
+    return {**scalars, **driving}
 
 
 def paired_differences(c: Comparison, per_variant: dict[str, dict]) -> dict | None:
@@ -120,16 +150,18 @@ def _finding(c: Comparison, per_variant: dict[str, dict]) -> dict:
     else:
         verdict = "within the spread over seeds"
 
+    unit = f" {c.unit}" if c.unit else ""  # PDMS and the driving score are unitless
+
     def show(mean: float, sd: float | None) -> str:
-        return f"{mean:.3f}" + ("" if sd is None else f" ± {sd:.3f}") + f" {c.unit}"
+        return f"{mean:.3f}" + ("" if sd is None else f" ± {sd:.3f}") + unit
 
     text = (f"{c.switch} ({c.context}): {c.label} {show(mean_on, sd_on)} with vs {show(mean_off, sd_off)} "
-            f"without (difference {diff:+.3f} {c.unit}; {verdict})")
+            f"without (difference {diff:+.3f}{unit}; {verdict})")
     paired = paired_differences(c, per_variant)
     if paired is not None:
         n = len(paired["per_seed"])
         t = "t undefined (no spread)" if paired["t"] is None else f"t = {paired['t']:+.2f}"
-        text += (f"; paired over {n} seeds: {paired['mean']:+.3f} ± {paired['sd']:.3f} {c.unit}, higher with it "
+        text += (f"; paired over {n} seeds: {paired['mean']:+.3f} ± {paired['sd']:.3f}{unit}, higher with it "
                  f"in {paired['seeds_higher']} of {n}, lower in {paired['seeds_lower']}, {t}, p = {paired['p']:.3f}")
     return {"switch": c.switch, "context": c.context, "metric": c.metric, "with": variant_stats(mean_on, sd_on),
             "without": variant_stats(mean_off, sd_off), "difference": diff, "verdict": verdict,
@@ -159,7 +191,7 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
             "mean": {k: m for k, (m, _) in summary.items()},
             "sd": {k: sd for k, (_, sd) in summary.items()},
         }
-    findings = [_finding(c, per_variant) for c in COMPARISONS]
+    findings = [_finding(c, per_variant) for c in comparisons(config)]
     baselines = kinematic_baselines(out, config)
     # Each run's resolved config as it trained, its paths written relative (report_paths): the run's own
     # config.json keeps them absolute, for its lineage and for the re-run's reuse check.
@@ -180,7 +212,8 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
               "0: the stage config's)")
     lines = [comparison_report(compared, TITLE), "## Setup", "",
              f"One synthetic world ({config.scenes} scenes x {config.frames_per_scene} key frames, "
-             f"{config.image_size}-px views, world seed {config.world_seed}); training seeds "
+             f"{config.image_size}-px views, world version {config.world_version}, world seed {config.world_seed}); "
+             "training seeds "
              f"{', '.join(map(str, config.seeds))}; model preset `{config.model_preset}`; budget per variant: {budget}. "
              f"Occupancy ✓ is stage 2 with lambda = {config.occ_loss_weight:g}, ✗ with lambda = 0 (the occupancy "
              "loss is computed and logged but carries no weight); Ego trajectory is the planning head's history "
@@ -197,6 +230,7 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
     lines += ["", "Kinematic baselines on the same val frames (no model): "
               + "; ".join(f"{b['name']} planning L2 avg (ST-P3) {b['l2_mean_upto_avg_m']:.3f} m, "
                           f"(UniAD) {b['l2_at_avg_m']:.3f} m" for b in baselines) + "."]
+    lines += ["", *driving_section(config, per_variant)]
     content["learning"] = learning_indicators(out, config)
     lines += ["", "## What needs no model, and what the variants learnt", ""]
     lines += no_model_lines(out, config, content)
@@ -209,6 +243,36 @@ def render_ablation(out: Path, config: AblationConfig, runs: list[RunSpec]) -> t
     lines += [f"| {r.seed} | `seed_{r.seed}/{r.name}/` | {r.stage.value} | {' '.join(f'`{o}`' for o in r.switches)} |"
               for r in runs]
     return content, "\n".join(lines) + "\n"
+
+
+def driving_section(config: AblationConfig, per_variant: dict[str, dict]) -> list[str]:
+    """The driving scores of every variant, mean ± sd over the seeds that have each."""
+    closed_loop = (f"the checkpoint driven closed loop on {config.drive_routes} held-out route(s) of the causal world "
+                   f"(world seed {config.drive_world_seed}, {config.drive_route_frames} logged steps each, cut at "
+                   f"{config.drive_max_steps} closed-loop steps of 0.5 s; the other agents react): driving score = "
+                   "route completion x infraction penalties (Bench2Drive), 0-100"
+                   if config.drive_routes else "no closed loop (drive_routes 0)")
+    if config.drive_routes and config.world_version != 2:
+        closed_loop += f"; the routes are of the causal world (version 2), the variants trained on version {config.world_version}"
+    lines = ["## Driving scores", "",
+             "PDMS (v1) and EPDMS (v2, human-filtered) of each evaluation's val predictions, non-reactive "
+             "(NAVSIM-style on the ablation's own world, EP normalised by the rule-based expert; "
+             "occvla.drive.prediction_scores); " + closed_loop + ". Rows: mean ± sd over seeds.", "",
+             "| variant | Occupancy | Ego trajectory | " + " | ".join(h for _, h, _ in DRIVING_COLUMNS) + " |",
+             "| --- | :---: | :---: |" + " ---: |" * len(DRIVING_COLUMNS)]
+    for variant in VARIANTS:
+        seeds = per_variant[variant.key]["scalars"].values()
+        cells = []
+        for key, _, decimals in DRIVING_COLUMNS:
+            values = [s[key] for s in seeds if key in s]
+            if not values:
+                cells.append("-")
+                continue
+            mean, sd = _mean_sd(values)
+            cells.append(f"{mean:.{decimals}f}" + ("" if sd is None else f" ± {sd:.{decimals}f}"))
+        lines.append(f"| {variant.key} | {_mark(variant.occupancy)} | {_mark(variant.ego_history)} | "
+                     + " | ".join(cells) + " |")
+    return lines
 
 
 def written_config(out: Path, config: AblationConfig) -> dict:
@@ -244,7 +308,8 @@ def no_model_lines(out: Path, config: AblationConfig, content: dict) -> list[str
     split and scored on the frames seed 0's full model was evaluated on (every variant's are the same)."""
     predictions = read_predictions(eval_dir(out, config.seeds[0], VARIANTS[0]) / PREDICTIONS_FILE)
     try:
-        refs = references(Path(out) / PREPARED_DIR, predictions, config.world_seed, config.frames_per_scene, (), None)
+        refs = references(Path(out) / PREPARED_DIR, predictions, config.world_seed, config.frames_per_scene, (), None,
+                          config.world_version)
     except ValueError as exc:  # a micro world without labelled frames in a split
         content["no_model"] = {"error": str(exc)}
         return [f"Not measured: {exc}."]
