@@ -34,6 +34,12 @@ BASE_OUT=${BASE_OUT:-base/tiny-synthetic}
 FROM_BASE=${FROM_BASE:-}  # an earlier base folder to fine-tune (see above); empty: from random weights
 VQVAE_STEPS=${VQVAE_STEPS:-300}  # the VQ-VAE fine-tune's budget, with FROM_BASE only
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+# the settings that differ from the defaults, as the card's command line states them
+COMMAND_ENV=""
+[ "$WORLD_VERSION" != 1 ] && COMMAND_ENV+="WORLD_VERSION=$WORLD_VERSION "
+[ "$STREAM" != 0 ] && COMMAND_ENV+="STREAM=$STREAM "
+[ -n "$FROM_BASE" ] && COMMAND_ENV+="FROM_BASE=$FROM_BASE "
+[ "$BASE_OUT" != base/tiny-synthetic ] && COMMAND_ENV+="BASE_OUT=$BASE_OUT "
 
 mkdir -p "$ROOT"
 tokenizer_args=()
@@ -96,4 +102,4 @@ if [ "$STREAM" = 1 ]; then
 fi
 
 "$PY" -m occvla.experiments.base_card --root "$ROOT" --out "$BASE_OUT" \
-    --command "benchmarks/pretrain_base.sh $ROOT" --seed "$SEED" --notes configs/pretrain/README.md
+    --command "${COMMAND_ENV}benchmarks/pretrain_base.sh $ROOT" --seed "$SEED" --notes configs/pretrain/README.md

@@ -25,6 +25,7 @@ import argparse
 import json
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
@@ -319,7 +320,10 @@ def build_base(root: Path, out: Path, command: str, dtype: str = "float32", seed
     `notes`: a markdown file quoted in the card (e.g. configs/pretrain/README.md); `check`: the held-out
     slice the folder is measured on (check_slice.json and the card's section)."""
     root, out = Path(root), Path(out)
-    world_seed = json.loads((root / "world" / "synth_meta.json").read_text())["seed"]
+    world_meta = json.loads((root / "world" / "synth_meta.json").read_text())
+    world_seed = world_meta["seed"]
+    # the slice is of the base's own world version (a world written before versions existed is 1)
+    check = replace(check, world_version=world_meta["args"].get("world_version", 1))
     if seed is not None and seed != world_seed:
         raise ValueError(f"{root / 'world'}: synthesised with seed {world_seed}, not --seed {seed}")
     if check.seed == world_seed:

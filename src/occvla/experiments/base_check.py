@@ -67,6 +67,9 @@ class CheckSlice:
     scenes: int = 2
     frames_per_scene: int = 14  # 8 labelled (CoT) frames per scene: 6 of a scene's last frames lack the 3 s future
     image_size: int = 112
+    # the base's own world version (a base trained on the causal world is checked on it); a
+    # check_slice.json written before the field existed is version 1's
+    world_version: int = 1
 
 
 HELD_OUT = CheckSlice()
@@ -94,7 +97,8 @@ def prepare_slice(check: CheckSlice, tokenizer_from: Path, work: Path) -> Path:
     returns WORK/prepared."""
     world, prepared = Path(work) / "world", Path(work) / "prepared"
     synthesize(SynthConfig(out=world, scenes=check.scenes, frames_per_scene=check.frames_per_scene,
-                           image_size=check.image_size, seed=check.seed, workers=1), progress=False)
+                           image_size=check.image_size, seed=check.seed, workers=1,
+                           world_version=check.world_version), progress=False)
     for split in SPLITS:
         prepare_split(PrepareSources.synthetic(world), split, prepared / split, PrepareConfig(workers=1),
                       tokenizer_from=Path(tokenizer_from))
@@ -222,7 +226,7 @@ A world the base never trained on, prepared with the base's vocabulary, measured
 (`{CHECK_FILE}` holds the numbers and the slice's definition):
 
 ```bash
-occvla synth --out WORLD --seed {s.seed} --scenes {s.scenes} --frames-per-scene {s.frames_per_scene} --image-size {s.image_size} --workers 1
+occvla synth --out WORLD --seed {s.seed} --scenes {s.scenes} --frames-per-scene {s.frames_per_scene} --image-size {s.image_size} --workers 1 --world-version {s.world_version}
 occvla prepare --synthetic WORLD --split train --out SLICE/train --tokenizer-from {where}
 occvla prepare --synthetic WORLD --split val --out SLICE/val --tokenizer-from {where}
 ```
@@ -257,13 +261,16 @@ def with_section(card: str, section: str) -> str:
     return "".join(lines[:start]) + section + "\n" + "".join(lines[end:])
 
 
-def refresh(base: Path, card_path: Path | None = None, check: CheckSlice = HELD_OUT) -> CheckNumbers:
+def refresh(base: Path, card_path: Path | None = None, check: CheckSlice | None = None) -> CheckNumbers:
     """Measure `base` and rewrite only its check_slice.json and its card's check section
-    (`card_path`: the folder's path as the card names it; default `base` as given)."""
+    (`card_path`: the folder's path as the card names it; default `base` as given; `check`: default the
+    slice its check_slice.json defines, else HELD_OUT)."""
     base = Path(base)
     card = base / CARD_FILE
     if not card.is_file():
         raise FileNotFoundError(f"{card}: no model card (build the folder with occvla.experiments.base_card)")
+    if check is None:
+        check = read_numbers(base / CHECK_FILE).slice if (base / CHECK_FILE).is_file() else HELD_OUT
     numbers = measure(base, check)
     write_numbers(base / CHECK_FILE, numbers)
     write_text_atomic(card, with_section(card.read_text(), card_section(numbers, card_path or base)))
