@@ -10,8 +10,8 @@ from occvla.drive.expert import expert_plan
 from occvla.drive.logged_scene import logged_plan, scoring_scene
 from occvla.metrics.pdm_lanes import ScoredLane
 from occvla.metrics.pdm_score import ScoredAgent, ScoringScene
-from occvla.metrics.plan_comfort import MIN_LON_ACCEL, comfort_signals
 from occvla.metrics.pdm_traffic_light import RedLightStopLine, traffic_light_compliance
+from occvla.metrics.plan_comfort import MIN_LON_ACCEL, comfort_signals
 from occvla.sim.scenario import simulate_scene
 
 ROAD = rect(-20.0, -5.0, 200.0, 5.0)

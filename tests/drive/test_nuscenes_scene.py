@@ -77,3 +77,17 @@ def test_a_key_frame_without_a_full_future_is_refused(tiny_world):
     last = scene_samples(scenes.nusc, scenes.nusc.scene[0])[-3]["token"]
     with pytest.raises(ValueError, match="no full 3 s future"):
         scenes.frame(last)
+
+
+def test_a_map_location_that_is_not_a_safe_name_is_refused_before_any_file_is_read(tiny_world, tmp_path):
+    # log.json's location names the map expansion file (maps/expansion/<location>.json): "../x" would
+    # read outside the dataroot, in the scene builder and in prepare's lane graph alike
+    from occvla.data.lane_map import LaneGraph
+
+    nusc = open_nuscenes(tiny_world / "nuscenes", "v1.0-synth")
+    token = scene_samples(nusc, nusc.scene[0])[0]["token"]
+    nusc.get("log", nusc.scene[0]["log_token"])["location"] = "../../outside"
+    with pytest.raises(DataFormatError, match=r"log\.json: log .* field 'location': '../../outside' is not a safe name"):
+        NuScenesScenes(nusc, tiny_world / "nuscenes").frame(token)
+    with pytest.raises(DataFormatError, match=r"log\.json field 'location': '../../outside' is not a safe name"):
+        LaneGraph.load(tiny_world / "nuscenes", "../../outside")

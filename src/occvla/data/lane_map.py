@@ -34,6 +34,7 @@ from occvla.config_validation import fraction, positive_int, positive_number
 from occvla.core.meta_action import DirectionAction, MetaAction
 from occvla.data.devkit import NuScenesMap
 from occvla.data.errors import DataFormatError
+from occvla.data.safe_names import check_name
 
 MAP_EXPANSION_DIR = "maps/expansion"
 # Why a frame's direction came from where it did (summary.json `meta_direction_source`).
@@ -122,6 +123,7 @@ class LaneGraph:
 
     @classmethod
     def load(cls, dataroot: Path, location: str, config: LaneMatchConfig = LaneMatchConfig()) -> LaneGraph:
+        check_name(location, f"{Path(dataroot)}: log.json field 'location'")  # it names the map file
         path = Path(dataroot) / MAP_EXPANSION_DIR / f"{location}.json"
         try:
             return cls(NuScenesMap(str(dataroot), location), config)

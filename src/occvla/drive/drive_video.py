@@ -14,6 +14,7 @@ from PIL import Image, ImageDraw
 from occvla.atomic_write import write_file_atomic
 from occvla.constants import EGO_LENGTH_M, EGO_WIDTH_M
 from occvla.drive.closed_loop import RouteResult, VideoFrame
+from occvla.sim.drivable_area import drivable_area
 from occvla.sim.world import Layout
 
 PANEL_PX = 240
@@ -40,18 +41,13 @@ def _poly(pose, cx, cy, yaw, length, width):
     return [tuple(map(float, _to_px(pose, x, y))) for x, y in pts]
 
 
-def _bev(frame: VideoFrame, layout: Layout, trace: list[tuple[float, float]]) -> Image.Image:
+def _bev(frame: VideoFrame, road_xy: np.ndarray, trace: list[tuple[float, float]]) -> Image.Image:
+    """`road_xy`: the drivable area's outline (global), the one the scorers read."""
     img = Image.new("RGB", (PANEL_PX, PANEL_PX), COLOURS["ground"])
     draw = ImageDraw.Draw(img)
     pose = frame.pose
-    road = [(layout.x_min, layout.road_right_y), (layout.x_max, layout.road_right_y), (layout.x_max, layout.road_left_y),
-            (layout.x_min, layout.road_left_y)]
-    draw.polygon([tuple(map(float, _to_px(pose, x, y))) for x, y in road], fill=COLOURS["road"])
-    if layout.intersection_x is not None:
-        h = layout.cross_half_width
-        cross = [(layout.intersection_x - h, -400), (layout.intersection_x + h, -400), (layout.intersection_x + h, 400),
-                 (layout.intersection_x - h, 400)]
-        draw.polygon([tuple(map(float, _to_px(pose, x, y))) for x, y in cross], fill=COLOURS["road"])
+    px, py = _to_px(pose, road_xy[:, 0], road_xy[:, 1])
+    draw.polygon([(float(x), float(y)) for x, y in zip(px, py, strict=True)], fill=COLOURS["road"])
     for x, y, yaw, length, width, category in frame.agents:
         if math.hypot(x - pose[0], y - pose[1]) > 1.5 * BEV_HALF_RANGE_M:
             continue
@@ -66,10 +62,11 @@ def _bev(frame: VideoFrame, layout: Layout, trace: list[tuple[float, float]]) ->
 
 
 def route_frames(result: RouteResult, layout: Layout) -> list[Image.Image]:
+    road_xy = np.asarray(drivable_area(layout).exterior.coords)
     frames = []
     for k, frame in enumerate(result.video):
         canvas = Image.new("RGB", (2 * PANEL_PX, PANEL_PX + TEXT_PX), (0, 0, 0))
-        canvas.paste(_bev(frame, layout, result.trace_xy[: k + 1]), (0, 0))
+        canvas.paste(_bev(frame, road_xy, result.trace_xy[: k + 1]), (0, 0))
         if frame.front_camera is not None:
             canvas.paste(Image.fromarray(frame.front_camera).resize((PANEL_PX, PANEL_PX)), (PANEL_PX, 0))
         draw = ImageDraw.Draw(canvas)

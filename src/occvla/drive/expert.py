@@ -153,7 +153,7 @@ def _idm_stations(speed_mps: float, target_mps: float, blocking: list[list[tuple
 def _closest_gap_m(stations: np.ndarray, blocking: list[list[tuple[float, float]]]) -> float:
     """The smallest gap, over the horizon, between the ego's front at `stations` and the nearest
     obstacle still ahead of its centre (infinite where nothing blocks the path)."""
-    gaps = [near - (s + EGO_LENGTH_M / 2) for s, step in zip(stations, blocking) for near, _ in step if near > s]
+    gaps = [near - (s + EGO_LENGTH_M / 2) for s, step in zip(stations, blocking, strict=True) for near, _ in step if near > s]
     return min(gaps, default=float("inf"))
 
 

@@ -38,6 +38,7 @@ from occvla.data import nuscenes_source as nus
 from occvla.data.devkit import NuScenes, NuScenesMap
 from occvla.data.errors import DataFormatError
 from occvla.data.lane_map import MAP_EXPANSION_DIR
+from occvla.data.safe_names import check_name
 from occvla.data.trajectory import US_PER_S, check_pose_finite
 from occvla.drive.logged_scene import AGENT_RANGE_M, HISTORY_KEYFRAMES, ROUTE_EXTENSION_M
 from occvla.metrics.pdm_lanes import ScoredLane
@@ -205,8 +206,9 @@ class NuScenesScenes:
     # --- the map ---------------------------------------------------------------------------------
     def _map(self, scene_token: str) -> NuScenesMap:
         scene = self.nusc.get("scene", scene_token)
-        location = self.nusc.get("log", scene["log_token"])["location"]
-        if location not in self._maps:
+        location = check_name(self.nusc.get("log", scene["log_token"])["location"],
+                              f"log.json: log {scene['log_token']} (scene {scene['name']}) field 'location'")
+        if location not in self._maps:  # the location names the map file
             path = self.dataroot / MAP_EXPANSION_DIR / f"{location}.json"
             if not path.is_file():
                 raise DataFormatError(f"{path}: no map expansion for location {location!r} (scene {scene['name']}): "
