@@ -20,6 +20,7 @@ _COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("occvla.demo_cli", "the whole pipeline on the embedded synthetic default, with a report"),
     "drive": ("occvla.drive.drive_cli", "drive a policy closed-loop on routes of the causal world; Bench2Drive scores"),
     "pdm-score": ("occvla.drive.pdm_score_cli", "NAVSIM-style PDMS / EPDMS of occvla eval's predictions on a world or nuScenes"),
+    "review": ("occvla.review.review_cli", "a local web page to accept, edit or reject annotated chains of thought"),
     "ablation": ("occvla.experiments.ablation_cli", "the paper's ablation: with / without occupancy and ego history, over seeds"),
 }
 
