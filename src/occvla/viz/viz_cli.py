@@ -1,6 +1,10 @@
 """`occvla viz --split PREP --frame <sample_token|index> --out DIR`: a prepared frame's 6 views
 tiled (`<token>_views.png`) and a BEV of its occupancy with the ego history, future and meta
-action (`<token>_bev.png`)."""
+action (`<token>_bev.png`).
+
+`--rerun FILE.rrd` (with --frame, or --scene NAME for all its key frames on the scene's time line)
+writes a Rerun recording instead of or beside the PNGs (occvla.viz.rerun_split; open it with
+`rerun FILE.rrd`); it needs the optional rerun-sdk (`pip install 'occvla[rerun]'`)."""
 
 from __future__ import annotations
 
@@ -31,8 +35,25 @@ DPI = 120
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", required=True, type=Path, help="a prepared split directory")
-    parser.add_argument("--frame", required=True, help="sample token, or an index in [0, frames in the split)")
-    parser.add_argument("--out", required=True, type=Path, help="folder for the PNGs")
+    parser.add_argument("--frame", help="sample token, or an index in [0, frames in the split)")
+    parser.add_argument("--scene", help="a scene name of the split: every key frame of it (--rerun only)")
+    parser.add_argument("--out", type=Path, help="folder for the PNGs")
+    parser.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+                        help="write a Rerun recording of the frame or scene (needs the rerun extra)")
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    if (args.frame is None) == (args.scene is None):
+        raise ValueError("give one of --frame ID or --scene NAME")
+    if args.scene is not None and args.rerun is None:
+        raise ValueError("--scene writes a recording: it needs --rerun FILE.rrd (the PNGs are per --frame)")
+    if args.out is None and args.rerun is None:
+        raise ValueError("nothing to write: give --out DIR (PNGs) and / or --rerun FILE.rrd")
+    if args.rerun is not None:
+        from occvla.viz.rerun_recording import check_rrd_path, import_rerun
+
+        check_rrd_path(args.rerun)
+        import_rerun()
 
 
 def resolve_frame(index: SplitIndex, frame: str) -> str:
@@ -83,10 +104,23 @@ def render_frame(split_dir: Path, record: FrameRecord, index: SplitIndex, out_di
 
 
 def run(args: argparse.Namespace) -> int:
+    paths: list[Path] = []
     try:
+        _check_arguments(args)
         index = read_index(args.split)
-        token = resolve_frame(index, args.frame)
-        paths = render_frame(args.split, read_record(args.split, token), index, args.out)
+        if args.scene is not None:
+            from occvla.viz.rerun_split import scene_tokens
+
+            tokens, name = scene_tokens(index, args.scene), args.scene
+        else:
+            tokens = [resolve_frame(index, args.frame)]
+            name = tokens[0]
+        if args.out is not None:
+            paths += render_frame(args.split, read_record(args.split, tokens[0]), index, args.out)
+        if args.rerun is not None:
+            from occvla.viz.rerun_split import write_split_recording
+
+            paths.append(write_split_recording(args.split, tokens, args.rerun, f"occvla viz {name}"))
     except (DataFormatError, ValueError, OSError) as exc:
         print(f"occvla viz: error: {exc}", file=sys.stderr)
         return 2
