@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from nuscenes.can_bus.can_bus_api import NuScenesCanBus
 from nuscenes.nuscenes import NuScenes
 from pyquaternion import Quaternion
 
@@ -39,6 +40,9 @@ def test_devkit_loads_the_micro_world_and_prepare_matches_its_raw_tables(micro_w
     key_data = {(d["sample_token"], cs_channel[d["calibrated_sensor_token"]]): d
                 for d in t["sample_data"] if d["is_key_frame"]}
     occ3d_split = json.loads((micro_world / "occ3d" / "annotations.json").read_text())
+    can = NuScenesCanBus(dataroot=str(micro_world / "nuscenes"))
+    can_at = {(scene["name"], m["utime"]): m for scene in t["scene"]
+              for m in can.get_messages(scene["name"], "pose", print_warnings=False)}
     checked = 0
     for split, split_dir in micro_splits.items():
         index = read_index(split_dir)
@@ -62,11 +66,11 @@ def test_devkit_loads_the_micro_world_and_prepare_matches_its_raw_tables(micro_w
                 np.testing.assert_allclose(record.ego_future, future, rtol=0, atol=1e-9)
                 assert record.history_valid == tuple(j >= 0 for j in range(i - HISTORY_STEPS, i))
                 assert record.future_valid == tuple(j < len(chain) for j in range(i + 1, i + 1 + FUTURE_STEPS))
-                if i >= 1:
-                    dt = (now["timestamp"] - pose_of[i - 1]["timestamp"]) / 1e6
-                    np.testing.assert_allclose(record.velocity, (np.zeros(2) - history[-1]) / dt, atol=1e-9)
-                else:
-                    assert record.velocity == (0.0, 0.0)  # no past pose: unknown, never a forward difference
+                # The world writes the CAN bus expansion: the ego state is its message at the key frame
+                # (tests/data/test_prepare_can_bus.py; without the expansion, the poses' differences).
+                message = can_at[(scene["name"], now["timestamp"])]
+                np.testing.assert_allclose(record.velocity, message["vel"][:2], rtol=0, atol=1e-12)
+                np.testing.assert_allclose(record.acceleration, message["accel"][:2], rtol=0, atol=1e-12)
                 # Annotated agents: same count, centres in the ego frame.
                 anns = [a for a in t["sample_annotation"] if a["sample_token"] == chain[i]]
                 assert len(record.objects) == len(anns)
@@ -210,7 +214,8 @@ def test_first_frames_of_a_scene_have_padded_flagged_history_and_an_unknown_past
         assert record.meta_action is not None and parse_cot(record.cot.target).history is None
     for record in records[2:]:
         assert record.past_meta_action is not None and "unknown" not in record.cot.prompt
-    assert records[0].acceleration == records[1].acceleration == (0.0, 0.0)
+    # the world's ego drives from its first key frame on: the CAN bus says so (the poses cannot)
+    assert records[0].velocity[0] > 0
 
 
 def test_min_future_steps_sets_which_frames_are_labelled_never_which_are_prepared(micro_world, micro_splits,

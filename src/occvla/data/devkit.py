@@ -14,6 +14,7 @@ from PIL import Image
 
 _PIL_MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS
 
+from nuscenes.can_bus.can_bus_api import NuScenesCanBus  # noqa: E402
 from nuscenes.eval.detection.utils import category_to_detection_name  # noqa: E402
 from nuscenes.map_expansion.map_api import NuScenesMap  # noqa: E402
 from nuscenes.map_expansion.map_api import locations as MAP_LOCATIONS  # noqa: E402
@@ -21,4 +22,4 @@ from nuscenes.nuscenes import NuScenes  # noqa: E402
 
 Image.MAX_IMAGE_PIXELS = _PIL_MAX_IMAGE_PIXELS
 
-__all__ = ["MAP_LOCATIONS", "NuScenes", "NuScenesMap", "category_to_detection_name"]
+__all__ = ["MAP_LOCATIONS", "NuScenes", "NuScenesCanBus", "NuScenesMap", "category_to_detection_name"]

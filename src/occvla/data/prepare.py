@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from occvla.atomic_write import dir_swapped_in, hidden_temp
 from occvla.data.cot import UNKNOWN_PAST_TEXT
+from occvla.data.cot_source import AnnotatedChains
 from occvla.data.errors import DataFormatError, OutOfSpaceError
 from occvla.data.occ3d import ANNOTATIONS_FILENAME, SPLIT_KEYS, load_scene_split
 from occvla.data.prepare_config import SPLITS, PrepareConfig, PrepareSources
@@ -48,7 +49,7 @@ COMMAND = "prepare"  # the name in the output folder's marker and lock (occvla/o
 
 
 def _summary(split: str, sources: PrepareSources, config: PrepareConfig, records: list[Written], skipped: list[dict],
-             counts: Counter) -> dict:
+             counts: Counter, annotated: AnnotatedChains | None = None) -> dict:
     def dist(values) -> dict:
         return dict(sorted(Counter(values).items()))
 
@@ -81,14 +82,35 @@ def _summary(split: str, sources: PrepareSources, config: PrepareConfig, records
         # Where each label's direction came from: the HD map, or the trajectory rule and why (lane_map.py).
         "meta_direction_source": {k.split(":", 1)[1]: v for k, v in sorted(counts.items())
                                   if k.startswith("meta_direction_source:")},
+        # Where each prepared frame's velocity / acceleration came from (data/can_bus.py): the CAN bus
+        # expansion's pose message at the key frame, or the ego poses' differences, and why.
+        "ego_state_source": _prefixed(counts, "ego_state_source:"),
+        "ego_state_fallback": _prefixed(counts, "ego_state_fallback:"),
         "past_meta_action": dist(UNKNOWN_PAST_TEXT if r.past_meta_action is None else r.past_meta_action.to_text()
                                  for r in records),
         "qa_template_types": dist(kind for r in records for kind in r.qa_kinds),
+        # Where each labelled frame's CoT target came from (template / llm / reviewed-*; cot_source.py).
+        "cot_source": _prefixed(counts, "cot_source:"),
+        "cot_from": _cot_from_summary(annotated, records, counts),
         "omnidrive": _omnidrive_summary(sources, records, counts),
         "num_skipped": len(skipped),
         "num_skipped_by_reason": dict(sorted(Counter(skip_reason(s) for s in skipped).items())),
         "skipped": skipped,
     }
+
+
+def _prefixed(counts: Counter, prefix: str) -> dict[str, int]:
+    return {k.removeprefix(prefix): v for k, v in sorted(counts.items()) if k.startswith(prefix)}
+
+
+def _cot_from_summary(annotated: AnnotatedChains | None, records: list[Written], counts: Counter) -> dict | None:
+    """The annotations file behind the chains, its prompt versions, and why frames kept the template."""
+    if annotated is None:
+        return None
+    prepared = {r.sample_token for r in records}
+    return {**annotated.provenance(),
+            "frames_in_file_not_in_split": sum(t not in prepared for t in (*annotated.chosen, *annotated.excluded)),
+            "template_because": _prefixed(counts, "cot_template_because:")}
 
 
 _RECORD_FIELD = re.compile(r"(\w+)\.json record '[^']*' field '([^']+)'")
@@ -164,7 +186,7 @@ def _prepare_scenes(sources: PrepareSources, split: str, config: PrepareConfig, 
     counts.update({f"omnidrive_{k}": v for k, v in preparer.omnidrive.counts.items()})
     counts["omnidrive_samples_dropped_outside_prepared_frames"] = sum(
         t not in used for t in preparer.omnidrive.by_sample)
-    return written, texts, _summary(split, sources, config, written, skipped, counts)
+    return written, texts, _summary(split, sources, config, written, skipped, counts, preparer.annotated)
 
 
 def prepare_split(
@@ -191,7 +213,7 @@ def prepare_split(
             check_replaceable(out_dir, COMMAND, {
                 "the nuScenes dataroot": sources.nuscenes_dataroot, "the Occ3D root": sources.occ3d_root,
                 "the NuScenes-QA folder": sources.qa_root, "the lane map": sources.lanes_path,
-                "the OmniDrive folder": sources.omnidrive_root,
+                "the OmniDrive folder": sources.omnidrive_root, "--cot-from": sources.cot_from,
                 "--tokenizer-from": tokenizer_from})
         return _write_split(sources, split, out_dir, config, tokenizer_from, progress)
 

@@ -29,6 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="OmniDrive-nuScenes folder (holds desc/ vqa/ conv/<split>/<sample_token>.json; "
                              "synthetic worlds: WORLD/omnidrive): adds the omni_desc / omni_vqa / omni_conv text "
                              "tasks (optional; also with --synthetic)")
+    parser.add_argument("--cot-from", type=Path,
+                        help="`occvla annotate`'s annotations JSONL: the CoT targets are its chains where one is "
+                             "chosen (unflagged, or accepted / edited in `occvla review`), the template elsewhere; "
+                             "summary.json counts each source")
     parser.add_argument("--split", required=True, choices=SPLITS)
     parser.add_argument("--out", required=True, type=Path, help="the prepared split directory to create")
     parser.add_argument("--tokenizer-from", type=Path,
@@ -61,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
         sources = _sources(args)
         if args.omnidrive is not None:
             sources = replace(sources, omnidrive_root=args.omnidrive)
+        if args.cot_from is not None:
+            sources = replace(sources, cot_from=args.cot_from)
         config = PrepareConfig(skip_bad=args.skip_bad, verify_images=not args.no_verify_images, workers=args.workers,
                                min_future_steps=args.min_future_steps)
         summary = prepare_split(sources, args.split, args.out, config, tokenizer_from=args.tokenizer_from,

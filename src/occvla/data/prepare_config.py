@@ -27,6 +27,9 @@ class PrepareSources:
     omnidrive_root: Path | None = None  # OmniDrive-nuScenes (desc/ vqa/ conv/); None: no OmniDrive texts
     # a version-2 synthetic world's per-frame truth (lights, stop signs, limits for the CoT); None: none
     control_truth_path: Path | None = None
+    # `occvla annotate`'s chains (an annotations JSONL, its review decisions beside it) for the CoT
+    # targets; None: the template everywhere (occvla/data/cot_source.py)
+    cot_from: Path | None = None
 
     @classmethod
     def synthetic(cls, root: Path) -> PrepareSources:

@@ -18,6 +18,7 @@ from occvla.core.geometry import global_to_ego, quaternion_to_matrix, wrap_angle
 from occvla.core.meta_action import MetaAction
 from occvla.core.nuscenes_qa_vocabulary import QAPair
 from occvla.data import nuscenes_source as nus
+from occvla.data.can_bus import GAP, CanBusReader, ScenePoseMessages
 from occvla.data.control_causes import read_control_causes
 from occvla.data.cot import (
     DESCRIPTION_PROMPT,
@@ -27,6 +28,7 @@ from occvla.data.cot import (
     format_scene,
     scene_mentions,
 )
+from occvla.data.cot_source import SOURCE_TEMPLATE, AnnotatedChains
 from occvla.data.errors import BadFrameError, DataFormatError
 from occvla.data.file_kind import not_a_regular_file
 from occvla.data.images import verify_image
@@ -38,7 +40,7 @@ from occvla.data.omnidrive import OmniDriveFiles, read_omnidrive
 from occvla.data.prepare_config import PrepareConfig, PrepareSources
 from occvla.data.records import AgentBox, FrameRecord, OmniDriveTexts, TextPair, write_record
 from occvla.data.safe_names import check_name, check_relative_path
-from occvla.data.trajectory import ego_window, window_frames
+from occvla.data.trajectory import EgoWindow, ego_window, window_frames
 
 
 def _check_image(dataroot: Path, camera: nus.CameraInfo, sample_token: str, decode: bool) -> None:
@@ -132,6 +134,8 @@ class ScenePreparer:
         self.omnidrive = self._read_omnidrive()
         self.control_causes = ({} if sources.control_truth_path is None
                                else read_control_causes(sources.control_truth_path, config.cot))
+        self.annotated = None if sources.cot_from is None else AnnotatedChains.load(sources.cot_from)
+        self.can_bus = CanBusReader(Path(sources.nuscenes_dataroot))
 
     def _load_hd_maps(self) -> dict[str, LaneGraph]:
         """The map expansion of every log location that has one (`maps/expansion/<location>.json`)."""
@@ -180,6 +184,7 @@ class ScenePreparer:
         result.counts["scenes"] += 1
         result.counts["key_frames"] += len(samples)
         poses, pose_errors = _scene_poses(self.nusc, samples)
+        can = self.can_bus.scene(name)  # a malformed file is refused here (DataFormatError naming it)
         order_errors = nus.scene_time_order(self.nusc, scene, samples)  # by the later key frame of an interval
         agents_cache: dict = {}
         # Every key frame, as Occ3D / NuScenes-QA score them: the scene ends pad their windows.
@@ -194,7 +199,7 @@ class ScenePreparer:
                         raise BadFrameError(token, order_errors[frame])
                 frame_counts: Counter = Counter()  # counted only once the frame is written
                 record = self.frame_record(scene, samples, poses, index, self.qa.get(token, []), agents_cache,
-                                           frame_counts)
+                                           frame_counts, can)
                 write_record(out_tmp, record)
             except BadFrameError as error:
                 # Keyed by this frame: the error may come from a frame its window reads (a future agent's box).
@@ -214,11 +219,13 @@ class ScenePreparer:
         return result
 
     def frame_record(self, scene: dict, samples, poses, index: int, qa: list[QAPair], agents_cache,
-                     counts: Counter | None = None) -> FrameRecord:
-        """The record of key frame `index` of a scene; BadFrameError names what is wrong."""
+                     counts: Counter | None = None, can: ScenePoseMessages | str | None = None) -> FrameRecord:
+        """The record of key frame `index` of a scene; BadFrameError names what is wrong. `can`: the
+        scene's CAN bus pose messages (the ego state is read from them), or why it has none."""
         sample, token = samples[index], samples[index]["token"]
         tokens = [s["token"] for s in samples]
         window = ego_window(poses, index, tokens)
+        velocity, acceleration = _ego_state(window, can, poses[index].timestamp_us, counts)
         cameras = nus.sample_cameras(self.nusc, sample)
         for camera in cameras:
             check_relative_path(camera.path, f"{self.sources.nuscenes_dataroot}: sample_data of sample {token} "
@@ -245,6 +252,14 @@ class ScenePreparer:
         boxes = nus.sample_boxes(self.nusc, sample, poses[index])
         controls = self.control_causes.get(token, ())
         cot_target = format_cot(build_cot(boxes, past, action, self.config.cot, controls)) if action is not None else ""
+        if action is not None:
+            source, kept_template_because = SOURCE_TEMPLATE, None
+            if self.annotated is not None:
+                cot_target, source, kept_template_because = self.annotated.target(token, action, cot_target)
+            if counts is not None:
+                counts[f"cot_source:{source}"] += 1
+                if kept_template_because is not None:
+                    counts[f"cot_template_because:{kept_template_because}"] += 1
         future_agents = []
         for step in range(FUTURE_STEPS):
             frame = index + 1 + step
@@ -265,8 +280,8 @@ class ScenePreparer:
             history_valid=tuple(bool(v) for v in window.history_valid_T),
             ego_future=tuple(tuple(float(v) for v in p) for p in window.future_T2),
             future_valid=tuple(bool(v) for v in window.future_valid_T),
-            velocity=tuple(float(v) for v in window.velocity_2),
-            acceleration=tuple(float(v) for v in window.acceleration_2),
+            velocity=tuple(float(v) for v in velocity),
+            acceleration=tuple(float(v) for v in acceleration),
             meta_action=action,
             past_meta_action=past,
             cot=TextPair(cot_prompt(past), cot_target),
@@ -277,6 +292,21 @@ class ScenePreparer:
             lidar_top_xyz=nus.sample_lidar_top_xyz(self.nusc, sample),
             omnidrive=self.omnidrive.by_sample.get(token, OmniDriveTexts()),
         )
+
+
+def _ego_state(window: EgoWindow, can: ScenePoseMessages | str | None, timestamp_us: int,
+               counts: Counter | None) -> tuple[np.ndarray, np.ndarray]:
+    """The key frame's (velocity, acceleration): the CAN bus's where it has a message within its
+    tolerance, else the poses' backward differences (the reason counted). The labels keep reading the
+    poses' velocity either way (a label is the trajectory's geometry, not the ego state)."""
+    state = None if not isinstance(can, ScenePoseMessages) else can.state_at(timestamp_us)
+    if counts is not None:
+        counts["ego_state_source:" + ("ego_pose" if state is None else "can_bus")] += 1
+        if state is None and can is not None:
+            counts["ego_state_fallback:" + (can if isinstance(can, str) else GAP)] += 1
+    if state is None:
+        return window.velocity_2, window.acceleration_2
+    return state.velocity_2, state.acceleration_2
 
 
 def _scene_poses(nusc, samples: list[dict]) -> tuple[list[nus.EgoPose | None], dict[int, str]]:

@@ -20,6 +20,7 @@ from occvla.sim.scene_sim import (
     FEATURE_CAP_M,
     INTERSECTION_MIN_X_M,
     INTERSECTION_PROB,
+    EgoTrack,
     SceneSim,
     frame_boxes,
     scene_rng,
@@ -75,7 +76,10 @@ def simulate_scene(seed: int, scene_index: int, frames: int, world_version: int 
     intents = [intent_at(ego.log, t) for t in range(frames)]
     for a in agents:
         del a.history[frames:]
-    return SceneSim(scene_index, layout, ego.poses[:frames], speeds[:frames], agents, intents, features[:frames], frames)
+    # the drive starts at the first written frame (no burn-in in version 1)
+    track = EgoTrack(tuple(ego.poses[:frames]), tuple(speeds[:frames]), tuple(s.accel for s in ego.log[:frames]), 0)
+    return SceneSim(scene_index, layout, ego.poses[:frames], speeds[:frames], agents, intents, features[:frames], frames,
+                    ego_track=track)
 
 
 def _features(ego: Ego, agents: list[Agent]) -> dict[str, float]:

@@ -20,7 +20,14 @@ from occvla.sim.agents import BUS, CAR, MOTORCYCLE, TRUCK, Agent, AgentArrays, A
 from occvla.sim.causal_ego import REACT_RANGE_M, SLOW_CLASSES, STOP_POINT_GAP_M, CausalEgo
 from occvla.sim.ego import LC_DURATION_S
 from occvla.sim.intent import intent_at
-from occvla.sim.scene_sim import FEATURE_CAP_M, INTERSECTION_MIN_X_M, INTERSECTION_PROB, SceneSim, scene_rng
+from occvla.sim.scene_sim import (
+    FEATURE_CAP_M,
+    INTERSECTION_MIN_X_M,
+    INTERSECTION_PROB,
+    EgoTrack,
+    SceneSim,
+    scene_rng,
+)
 from occvla.sim.traffic import TrafficStyle, spawn_agents
 from occvla.sim.traffic_control import (
     GREEN_S_RANGE,
@@ -153,8 +160,12 @@ def simulate_causal_scene(seed: int, scene_index: int, frames: int) -> SceneSim:
     keep = slice(burn_in, burn_in + frames)
     for a in agents:
         a.history[:] = a.history[keep]
+    driven = burn_in + frames  # steps 0 .. the last written frame
+    track = EgoTrack(tuple(ego.poses[:driven]), tuple(speeds[:driven]), tuple(s.accel for s in ego.log[:driven]),
+                     burn_in)
     return SceneSim(scene_index, layout, ego.poses[keep], speeds[keep], agents, intents, features[keep], frames,
-                    world_version=2, controls=controls, light_states=lights[keep], causes=causes[keep])
+                    world_version=2, controls=controls, light_states=lights[keep], causes=causes[keep],
+                    ego_track=track)
 
 
 def regulate_agents(agents: list[Agent], controls: Controls, layout: Layout, t_s: float,

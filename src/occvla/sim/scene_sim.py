@@ -19,6 +19,23 @@ INTERSECTION_MIN_X_M = 70.0
 FEATURE_CAP_M = 80.0  # distances in the truth features are capped here ("nothing in view")
 
 
+@dataclass(frozen=True)
+class EgoTrack:
+    """The ego at every simulation step (KEYFRAME_DT_S apart) from the start of its drive through the
+    last written frame: what the CAN bus expansion (sim/can_bus.py) is sampled from. In the causal
+    world the drive starts `first_frame_step` steps (the burn-in) before the first written frame; in
+    version 1 at it (0). Within a step the speed changes at the constant `accels[k]` (never below 0)."""
+
+    poses: tuple[tuple[float, float, float], ...]  # (x, y, yaw) in the layout's frame, one per step
+    speeds: tuple[float, ...]  # m/s along the path, one per step
+    accels: tuple[float, ...]  # m/s^2 applied from step k to k + 1 (the last: from the last frame on)
+    first_frame_step: int
+
+    def __post_init__(self) -> None:
+        assert len(self.poses) == len(self.speeds) == len(self.accels) >= 1
+        assert 0 <= self.first_frame_step < len(self.poses)
+
+
 @dataclass
 class SceneSim:
     scene_index: int
@@ -33,6 +50,7 @@ class SceneSim:
     controls: Controls | None = None  # version 2: speed signs, the light or stop sign
     light_states: list[LightState | None] | None = None  # version 2: per frame, the light's state
     causes: list[StopCause | None] | None = None  # version 2: per frame, what the ego reacted to
+    ego_track: EgoTrack | None = None  # every simulation step, burn-in included (the CAN bus is written from it)
 
 
 def scene_rng(seed: int, scene_index: int) -> np.random.Generator:

@@ -21,13 +21,15 @@ from tqdm import tqdm
 
 from occvla.atomic_write import dir_swapped_in, write_file_atomic
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps, write_marker
-from occvla.sim import hd_map
+from occvla.sim import can_bus, hd_map
 from occvla.sim import nuscenes_tables as nt
 from occvla.sim.rig import make_rig
 from occvla.sim.synth_config import SynthConfig
 from occvla.sim.synth_scene import build_scene, scene_name, sensors_for  # noqa: F401 (scene_name: callers import it here)
 
-SYNTH_VERSION = "occvla-synth-1"
+# 2: the world also writes the nuScenes CAN bus expansion (nuscenes/can_bus/, sim/can_bus.py; meta "can_bus").
+# A world of version 1 has none, and prepare reads its ego state from the poses as before.
+SYNTH_VERSION = "occvla-synth-2"
 NUSCENES_VERSION = "v1.0-synth"
 META_FILE = "synth_meta.json"
 COMMAND = "synth"  # the name in the output folder's marker and lock (occvla/output_dir.py)
@@ -80,6 +82,7 @@ def _write_all(cfg: SynthConfig, tmp: Path, progress: bool) -> dict:
     for ch in nt.CHANNELS:
         (nus / "samples" / ch).mkdir(parents=True)
     (nus / "maps").mkdir()
+    (nus / can_bus.CAN_BUS_DIR).mkdir()
     (nus / NUSCENES_VERSION).mkdir()
     (tmp / "occ3d" / "gts").mkdir(parents=True)
     (tmp / "nuscenes_qa").mkdir()
@@ -148,6 +151,11 @@ def _write_tables(cfg: SynthConfig, tmp: Path, results: list[dict], val: set[int
                    "frames": frames, "annotations": len(tables["sample_annotation"]),
                    "questions": sum(len(r["questions"]) for r in results)},
         "bytes_per_frame_samples_and_labels": round(sum(r["bytes"] for r in results) / max(frames, 1)),
+        "can_bus": {"dir": f"nuscenes/{can_bus.CAN_BUS_DIR}",
+                    "messages": [can_bus.POSE_MESSAGE, can_bus.VEHICLE_MONITOR_MESSAGE],
+                    "pose_hz": 1_000_000 // can_bus.POSE_PERIOD_US,
+                    "scenes": sum(r["can_bus_bytes"] > 0 for r in results),
+                    "bytes": sum(r["can_bus_bytes"] for r in results)},
     }
     write_file_atomic(tmp / META_FILE, lambda part: write_json(part, meta), tmp=tmp / (META_FILE + ".tmp"))
     return meta

@@ -7,6 +7,7 @@ scenes or the worker that builds it.
 from __future__ import annotations
 
 import io
+import json
 import zipfile
 from pathlib import Path
 
@@ -14,8 +15,8 @@ import numpy as np
 from PIL import Image
 
 from occvla.constants import CAMERA_NAMES
+from occvla.sim import can_bus, hd_map
 from occvla.sim import capture_timeline as ct
-from occvla.sim import hd_map
 from occvla.sim import nuscenes_tables as nt
 from occvla.sim.drawn_boxes import frame_drawing
 from occvla.sim.occupancy import global_to_ego_xy, object_voxels, occ3d_labels, voxelise
@@ -100,6 +101,7 @@ def build_scene(cfg: SynthConfig, index: int, root: Path, split: str) -> dict:
         rec["sample_data"].append(c.sample_data)
         rec["ego_pose"].append(c.ego_pose)
     key = {(c.capture.channel, c.capture.frame): c for c in captures if c.capture.is_key_frame}
+    nbytes_can = _write_can_bus(root / "nuscenes" / can_bus.CAN_BUS_DIR, sim, name, origin)
     truth, questions, occ_infos, omnidrive = [], [], {}, {}
     ann_chain: dict[int, list[str]] = {}
     nbytes = 0
@@ -150,7 +152,21 @@ def build_scene(cfg: SynthConfig, index: int, root: Path, split: str) -> dict:
     return {"index": index, "name": name, "records": rec, "scene": scene, "log": log, "truth": truth,
             "questions": questions, "occ_infos": occ_infos, "omnidrive": omnidrive, "lanes": lanes,
             "map": hd_map.scene_map(seed, name, sim.layout, origin), "bytes": nbytes,
-            "frames": sim.num_frames}
+            "frames": sim.num_frames, "can_bus_bytes": nbytes_can}
+
+
+def _write_can_bus(folder: Path, sim: SceneSim, name: str, origin: tuple[float, float]) -> int:
+    """The scene's CAN bus expansion files (sim/can_bus.py); returns their bytes."""
+    if sim.ego_track is None:
+        return 0
+    nbytes = 0
+    for message, rows in ((can_bus.POSE_MESSAGE, can_bus.pose_messages(sim.scene_index, sim.ego_track, origin)),
+                          (can_bus.VEHICLE_MONITOR_MESSAGE, can_bus.vehicle_monitor_messages(sim.scene_index,
+                                                                                             sim.ego_track))):
+        data = (json.dumps(rows, separators=(",", ":")) + "\n").encode()
+        (folder / can_bus.message_filename(name, message)).write_bytes(data)
+        nbytes += len(data)
+    return nbytes
 
 
 def _occ3d_frame_info(sensors: SensorModel, key: dict, f: int, name: str, sample_tokens: list[str]) -> dict:
