@@ -12,6 +12,7 @@ import sys
 _COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("occvla.sim.synth_cli", "write a procedural synthetic world in nuScenes / Occ3D / NuScenes-QA formats"),
     "prepare": ("occvla.data.prepare_cli", "turn a nuScenes + Occ3D + NuScenes-QA source into a prepared split"),
+    "annotate": ("occvla.annotate.annotate_cli", "a vision LLM (GPT-4o / any OpenAI-compatible server) writes checked CoT chains for a prepared split"),
     "viz": ("occvla.viz.viz_cli", "render a prepared frame: 6 views tiled and a BEV of its occupancy"),
     "train": ("occvla.train.train_cli", "train the VQ-VAE or an OccVLA stage (one process or torchrun)"),
     "import-occworld": ("occvla.train.import_occworld_cli", "OccWorld's pretrained scene VQ-VAE checkpoint -> a VQ-VAE run for vqvae_from"),
