@@ -16,6 +16,7 @@ Safety rules, each tested (tests/review/):
 from __future__ import annotations
 
 import datetime
+import functools
 import mimetypes
 import secrets
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from occvla.review.session import FILTERS, ReviewSession
 from occvla.review.templates import TEMPLATES
 
 LIST_PAGE_SIZE = 200
+BEV_CACHE_FRAMES = 256  # ~50 KB each: back and forth over a few hundred frames draws each once
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
 
 
@@ -197,10 +199,14 @@ def create_app(session: ReviewSession, trusted_hosts: tuple[str, ...] | None = L
         return send_file(path, mimetype=mimetypes.guess_type(path.name)[0] or "application/octet-stream",
                          max_age=3600)
 
+    @functools.lru_cache(maxsize=BEV_CACHE_FRAMES)
+    def bev_png(token: str) -> bytes:  # a frame's ground truth does not change while the server runs
+        return render_bev_png(session.index, session.record(token))
+
     @app.get("/frames/<token>/bev.png")
     def bev_image(token: str):
         frame_or_404(token)
-        png = render_bev_png(session.index, session.record(token))
+        png = bev_png(token)
         return png, 200, {"Content-Type": "image/png", "Cache-Control": "max-age=3600"}
 
     return app

@@ -5,7 +5,6 @@ JSON file per frame, each written atomically as it is made (`prepare --cot-from`
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -25,7 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if importlib.util.find_spec("flask") is None:
+    try:
+        import flask  # noqa: F401  (the optional extra; everything below needs it)
+    except ImportError:
         print(MISSING_FLASK, file=sys.stderr)
         return 2
     from werkzeug.serving import make_server

@@ -118,7 +118,7 @@ FRAME = """{% extends "base.html" %}
       return;
     }
     if (ev.ctrlKey || ev.metaKey || ev.altKey) return;
-    const actions = { a: () => press("btn-accept"), r: () => press("btn-reject"), e: () => text.focus(),
+    const actions = { a: () => press("btn-accept"), r: () => press("btn-reject"), e: () => { text.focus(); text.setSelectionRange(text.value.length, text.value.length); },
       j: () => go("next"), n: () => go("next"), k: () => go("prev"), p: () => go("prev"), l: () => go("list"),
       "?": () => document.getElementById("shortcuts").classList.toggle("big") };
     if (actions[ev.key]) { ev.preventDefault(); actions[ev.key](); }
