@@ -3,6 +3,7 @@
     occvla eval --split prep/val --checkpoint runs/stage3 --out runs/eval
     occvla eval ... --max-frames 20 --no-occupancy --batch-size 4
     occvla eval ... --collision uniad   # the field's raster check, comparable with UniAD's tables
+    occvla eval ... --rerun eval.rrd    # and a Rerun recording of every evaluated frame (eval_recording)
 
 Writes DIR/metrics.json, DIR/predictions.jsonl, DIR/report.md and DIR/pictures/ (see
 occvla.eval.evaluate). Exit status: 0 done; 2 refused with a message naming the cause.
@@ -39,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+                        help="after the evaluation, a Rerun recording of every evaluated frame, one time line per "
+                             "scene (needs the rerun extra)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,6 +52,11 @@ def run(args: argparse.Namespace) -> int:
     from occvla.models.checkpoint import CheckpointError
 
     try:
+        if args.rerun is not None:  # refused before the evaluation runs, not after
+            from occvla.viz.rerun_recording import check_rrd_path, import_rerun
+
+            check_rrd_path(args.rerun)
+            import_rerun()
         config = EvalConfig(
             batch_size=args.batch_size, max_frames=args.max_frames, max_questions=args.max_questions,
             with_occupancy=not args.no_occupancy, num_pictures=args.pictures,
@@ -57,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
         trained = load_trained_model(args.checkpoint, split_dir=args.split, tokenizer_dir=args.tokenizer,
                                      device=args.device)
         results = evaluate(trained, args.split, args.out, config, overwrite=args.overwrite)
+        if args.rerun is not None:
+            from occvla.eval.eval_recording import write_eval_recording
+
+            write_eval_recording(args.split, args.out, args.rerun)
     except (DataFormatError, CheckpointError, ValueError, FileExistsError, FileNotFoundError) as exc:
         print(f"occvla eval: error: {exc}", file=sys.stderr)
         return 2
@@ -65,4 +78,6 @@ def run(args: argparse.Namespace) -> int:
              if k in scalars]
     print("occvla eval: " + ", ".join(f"{k}={scalars[k]:.3g}" for k in shown))
     print(f"wrote {args.out / 'report.md'} and {args.out / 'metrics.json'}")
+    if args.rerun is not None:
+        print(f"wrote {args.rerun}")
     return 0

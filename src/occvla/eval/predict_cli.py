@@ -4,6 +4,7 @@
     occvla predict --checkpoint RUN --images front.jpg front_left.jpg front_right.jpg back.jpg back_left.jpg \\
         back_right.jpg --ego-state ego.json --tokenizer PREP/tokenizer
     ... --occupancy --out DIR     # also DIR/labels.npz (Occ3D format) and its pictures
+    ... --rerun FILE.rrd          # a Rerun recording of the frame and the prediction (--split only)
 
 `--images` are given in the order of `occvla.constants.CAMERA_NAMES` (FRONT, FRONT_LEFT,
 FRONT_RIGHT, BACK, BACK_LEFT, BACK_RIGHT); the ego-state JSON is described in occvla.eval.predict.
@@ -34,7 +35,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tokenizer", type=Path, help="tokenizer directory (default: the run's, else the split's)")
     parser.add_argument("--occupancy", action="store_true", help="decode occupancy: DIR/labels.npz + pictures")
     parser.add_argument("--out", type=Path, help="folder for prediction.json (and the occupancy files)")
+    parser.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+                        help="also write a Rerun recording of the frame and the prediction (with --split; "
+                             "needs the rerun extra)")
     parser.add_argument("--device", default="cpu")
+
+
+def _check_rerun(args: argparse.Namespace) -> None:
+    if args.rerun is None:
+        return
+    if args.split is None:
+        raise ValueError("--rerun needs --split PREP --frame ID: the calibrated cameras come from the prepared record")
+    from occvla.viz.rerun_recording import check_rrd_path, import_rerun
+
+    check_rrd_path(args.rerun)
+    import_rerun()
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
@@ -57,6 +72,7 @@ def _check_inputs(args: argparse.Namespace) -> None:
         existing = next(p for p in (args.out, *args.out.parents) if p.exists())
         if not existing.is_dir():
             raise ValueError(f"--out {args.out}: {existing} exists and is not a folder")
+    _check_rerun(args)
 
 
 def predict_from_args(args: argparse.Namespace) -> dict:
@@ -118,5 +134,14 @@ def run(args: argparse.Namespace) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / PREDICTION_FILE
         write_text_atomic(path, text, tmp=hidden_temp(path, "partial", pid=False))
+    if args.rerun is not None:
+        from occvla.eval.eval_recording import write_predict_recording
+
+        try:
+            write_predict_recording(args.split, result, args.rerun)
+        except (DataFormatError, ValueError, OSError) as exc:
+            print(f"occvla predict: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.rerun}", file=sys.stderr)
     print(text)
     return 0
