@@ -8,7 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from occvla.drive.closed_loop import run_route
+from occvla.drive.closed_loop import RouteResult, run_route
 from occvla.drive.drive_policies import DrivePolicy, ExpertPolicy, policy_by_name
 from occvla.drive.drive_results import (
     ROUTES_DIR,
@@ -22,6 +22,7 @@ from occvla.drive.drive_results import (
 from occvla.drive.drive_video import write_route_gif
 from occvla.drive.live_world import RouteStart
 from occvla.drive.routes import Route
+from occvla.sim.world import Layout
 
 VIDEOS_DIR = "videos"
 
@@ -36,6 +37,7 @@ class DriveRun:
     image_wh: tuple[int, int] = (112, 112)
     device: str = "cpu"
     admlp_train_seed: int = 0
+    rerun: Path | None = None  # a Rerun recording of the routes driven (drive_rerun)
 
 
 def policy_factory(spec: str, device: str, admlp_train_seed: int) -> tuple[str, Callable[[RouteStart], DrivePolicy]]:
@@ -52,15 +54,22 @@ def run_drive(run: DriveRun, header: str, log: Callable[[str], None] | None = No
     if (out / ROUTES_DIR).is_dir() and any((out / ROUTES_DIR).iterdir()) and not run.resume:
         raise DriveResultsError(f"{out / ROUTES_DIR} holds finished routes: pass --resume to go on, or a new --out")
     name, make_policy = policy_factory(run.policy, run.device, run.admlp_train_seed)
-    return drive_routes(run.routes, name, make_policy, out, header, run.resume, len(run.routes) if run.video else 0,
-                        run.image_wh, log)
+    video_routes = len(run.routes) if run.video else 0
+    if run.rerun is None:
+        return drive_routes(run.routes, name, make_policy, out, header, run.resume, video_routes, run.image_wh, log)
+    from occvla.drive.drive_rerun import route_recording
+
+    with route_recording(run.rerun, f"occvla drive {name} {out.name}") as recorder:
+        return drive_routes(run.routes, name, make_policy, out, header, run.resume, video_routes, run.image_wh, log,
+                            recorder)
 
 
 def drive_routes(routes: list[Route], name: str, make_policy: Callable[[RouteStart], DrivePolicy], out: Path,
                  header: str, resume: bool = False, video_routes: int = 0, image_wh: tuple[int, int] = (112, 112),
-                 log: Callable[[str], None] | None = None) -> Summary:
+                 log: Callable[[str], None] | None = None,
+                 recorder: Callable[[RouteResult, Layout], None] | None = None) -> Summary:
     """Drive the routes with a built policy (`policy_factory`), results written as each finishes; a GIF
-    of each of the first `video_routes` routes in OUT/videos."""
+    of each of the first `video_routes` routes in OUT/videos; each route driven passed to `recorder`."""
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     records = []
     for i, route in enumerate(routes):
@@ -70,15 +79,18 @@ def drive_routes(routes: list[Route], name: str, make_policy: Callable[[RouteSta
             records.append(done)
             continue
         video = i < video_routes
-        result = run_route(route, make_policy, image_wh, record_video=video)
+        result = run_route(route, make_policy, image_wh, record_video=video or recorder is not None)
         record = route_record(result)
         write_route(out, record, route)
-        if video:
+        if video or recorder is not None:
             from occvla.drive.live_world import start_route_world  # the layout only (cheap: no render)
             from occvla.drive.routes import SCENE_FRAMES
 
             layout = start_route_world(route.world_seed, route.scene_index, SCENE_FRAMES).world.layout
-            write_route_gif(out / VIDEOS_DIR / f"{route.route_id}.gif", result, layout)
+            if video:
+                write_route_gif(out / VIDEOS_DIR / f"{route.route_id}.gif", result, layout)
+            if recorder is not None:
+                recorder(result, layout)
         records.append(record)
         s = record["scores"]
         log(f"[{i + 1}/{len(routes)}] {route.route_id} ({route.scenario}): {result.end.value}, "
