@@ -136,17 +136,21 @@ def read_annotations(path: Path) -> dict[str, AnnotationRecord]:
     if not path.is_file():
         raise DataFormatError(f"{path}: no annotations file")
     records: dict[str, AnnotationRecord] = {}
-    lines = path.read_text(encoding="utf-8").split("\n")
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
+    # Bytes split first, each line decoded alone: a bad byte is named by its line, and a last line torn
+    # inside a multi-byte character is a torn line like any other.
+    lines = path.read_bytes().split(b"\n")
+    for number, raw in enumerate(lines, start=1):
+        if not raw.strip():
             continue
         where = f"{path}:{number}"
         try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as err:
+            obj = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
             if number == len(lines):  # no newline after it: the writer died while writing it
                 break
-            raise DataFormatError(f"{where}: not JSON ({err.msg})") from None
+            why = (f"not UTF-8 ({err.reason} at byte {err.start})" if isinstance(err, UnicodeDecodeError)
+                   else f"not JSON ({err.msg})")
+            raise DataFormatError(f"{where}: {why}") from None
         record = _record_from(obj, where)
         records[record.sample_token] = record
     return records
@@ -187,7 +191,9 @@ def read_decision(folder: Path, sample_token: str) -> ReviewDecision | None:
     if not path.is_file():
         return None
     try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
+        obj = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise DataFormatError(f"{path}: not UTF-8 ({err.reason} at byte {err.start})") from None
     except json.JSONDecodeError as err:
         raise DataFormatError(f"{path}: not JSON ({err.msg})") from None
     decision = _decision_from(obj, str(path))
