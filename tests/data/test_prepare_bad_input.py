@@ -129,7 +129,10 @@ def test_a_one_key_frame_scene_is_prepared_with_no_history_no_future_and_no_labe
     assert summary["num_skipped"] == 0
     content = json.loads((tmp_path / "strict" / "frames" / f"{chain[0]}.json").read_text())
     assert content["history_valid"] == [False] * 4 and content["future_valid"] == [False] * 6
-    assert content["velocity"] == [0.0, 0.0] and content["meta_action"] is None and content["past_meta_action"] is None
+    assert content["meta_action"] is None and content["past_meta_action"] is None
+    # No previous pose, so no pose difference: the speed is the CAN bus's (the world writes it), never
+    # a forward difference; without the expansion it is 0 (tests/data/test_prepare_can_bus.py).
+    assert content["velocity"][0] > 0 and summary["ego_state_source"] == {"can_bus": summary["num_frames"]}
     assert content["cot"]["target"] == "" and content["cot"]["prompt"].startswith("Past meta action: unknown.")
     assert content["description"]["target"].startswith("Scene: ")
 

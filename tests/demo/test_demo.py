@@ -55,16 +55,21 @@ def test_demo_runs_every_phase_and_prints_a_line_when_each_starts_and_ends(demo_
     assert config["steps_per_stage"] == 2 and config["world"]["scenes"] == 2
     # From the shipped base: stage 1 starts from its VLM, stage 2 decodes through its VQ-VAE (not trained here).
     assert config["base"] == str(SHIPPED_BASE) and not (out / "vqvae").exists()
-    for stage in ("stage1", "stage2", "stage3"):
+    for stage in ("stage1", "stage2", "stage3", "stage3_no_visual"):
         assert json.loads((out / stage / "config.json").read_text())["max_steps"] == 2
         assert list((out / stage / "checkpoints").glob("step_00000002/manifest.json"))
     assert json.loads((out / "stage1" / "config.json").read_text())["backbone_dir"] == str(SHIPPED_BASE)
+    control = json.loads((out / "stage3_no_visual" / "config.json").read_text())
+    assert control["use_visual"] is False and control["init_from"] == json.loads(
+        (out / "stage3" / "config.json").read_text())["init_from"]
     assert json.loads((out / "stage2" / "config.json").read_text())["vqvae_from"] == str(SHIPPED_BASE / "vqvae")
     # The targets table ends the printout: each target met, not met or not measured.
     table = printed.split("What the model learnt")[1]
-    # issue 24's ten: frames scored, History copy, both-right vs majority and vs ego state, distinct actions,
-    # per-class precision, L2 vs constant velocity and vs AD-MLP, VQ-VAE reconstruction, car IoU
-    assert len(re.findall(r"\| (met|not met|not measured) \|$", table, re.M)) == 10
+    # issue 24's eleven: frames scored, History copy, both-right vs majority and vs ego state, distinct
+    # actions, per-class precision, L2 vs constant velocity and vs AD-MLP, the head without the visual
+    # vector worse, VQ-VAE reconstruction, car IoU
+    assert len(re.findall(r"\| (met|not met|not measured) \|$", table, re.M)) == 11
+    assert "| the visual vector does work: the head without it is worse (paired per frame) |" in table
     for reference in ("ego state only", "visible scene + ego state", "majority ("):
         assert f"| {reference}" in table
 

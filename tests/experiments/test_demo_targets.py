@@ -3,8 +3,11 @@ rule says, and the per-class precision against the class's share."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from occvla.eval.meta_action_classifiers import ClassifierScore
 from occvla.experiments.demo_targets import References, targets, velocity_precisions
+from occvla.experiments.visual_control import PairedL2
 
 
 def _pred(said: str, truth: str, direction: str = "go straight") -> dict:
@@ -31,8 +34,13 @@ def test_velocity_precision_is_per_class_of_what_the_model_said_and_share_is_of_
     assert abs(rows["keep"].share_pct - 300 / 7) < 1e-9 and abs(rows["accelerate"].share_pct - 100 / 7) < 1e-9
 
 
-def _table(preds, scalars, refs=None) -> dict[str, bool | None]:
-    return {t.name: t.met for t in targets(scalars, preds, refs or _refs())}
+# the head without the visual vector worse on 30 of 40 frames, better on 5: sign test p ~ 1e-5
+VISUAL_HELPS = PairedL2(with_visual_m=0.5, without_visual_m=0.6, frames=40, worse=30, better=5, ties=5)
+VISUAL_TARGET = "the visual vector does work: the head without it is worse (paired per frame)"
+
+
+def _table(preds, scalars, refs=None, visual=VISUAL_HELPS) -> dict[str, bool | None]:
+    return {t.name: t.met for t in targets(scalars, preds, refs or _refs(), visual)}
 
 
 def test_each_target_is_met_exactly_where_its_rule_says():
@@ -51,3 +59,7 @@ def test_each_target_is_met_exactly_where_its_rule_says():
     assert not met["distinct meta actions predicted on val"]
     assert not met["each velocity class's precision above its share"]  # accelerate never said
     assert _table(good, {})["predicted-occupancy car IoU"] is None  # not measured, not "not met"
+    assert _table(good, scalars, visual=None)[VISUAL_TARGET] is None
+    # worse on average but not on significantly more frames (20 vs 15: p ~ 0.25), or better on average
+    assert not _table(good, scalars, visual=replace(VISUAL_HELPS, worse=20, better=15))[VISUAL_TARGET]
+    assert not _table(good, scalars, visual=replace(VISUAL_HELPS, without_visual_m=0.45))[VISUAL_TARGET]

@@ -1,6 +1,12 @@
 """`occvla demo --out RUN`: the whole pipeline on the embedded synthetic default, in one process.
 
-    synth -> prepare (train + val) -> VQ-VAE -> stage 1 -> stage 2 -> stage 3 -> eval -> drive -> report.md
+    synth -> prepare (train + val) -> VQ-VAE -> stage 1 -> stage 2 -> stage 3 -> stage 3 without visual
+    -> eval -> planning without visual -> drive -> report.md
+
+"stage 3 without visual" trains the control of issue 24's "the visual vector does measurable work": the
+same stage 3 (budget, seed, stage 3's cached meta actions) with a planning head that does not read the
+pooled visual vector; "planning without visual" scores it on the evaluation's frames, paired with the
+model (experiments/visual_control.py), and judges the targets.
 
 Each phase is one step of `pipeline.py` and prints one progress line when it starts and one when it
 ends. The run directory records the resolved demo config first (`demo_config.json`), each training
@@ -10,6 +16,7 @@ stage its own resolved config, and `report.md` last: a run without `report.md` d
     RUN/world/             the synthetic nuScenes / Occ3D / NuScenes-QA source
     RUN/prepared/{train,val}/
     RUN/vqvae/ RUN/stage1/ RUN/stage2/ RUN/stage3/   training runs (checkpoints, logs, config.json)
+    RUN/stage3_no_visual/  the control's stage 3 (use_visual=false)
     RUN/eval/              metrics.json, predictions.jsonl, report.md, pictures/
     RUN/drive/             closed-loop routes per policy, the model's first route as a GIF (demo_drive)
     RUN/report.md          phase timings, training summary, the evaluation's tables and pictures
@@ -27,7 +34,7 @@ from occvla.atomic_write import write_text_atomic
 from occvla.eval.results import PREDICTIONS_FILE
 from occvla.experiments import pipeline
 from occvla.experiments.base_check import vqvae_reconstruction
-from occvla.experiments.demo_config import STAGE_DIRS, DemoConfig
+from occvla.experiments.demo_config import NO_VISUAL_KEY, STAGE_DIRS, DemoConfig
 from occvla.experiments.demo_drive import DRIVE_DIR, drive_demo, drive_line
 from occvla.experiments.demo_report import (
     DEMO_CONFIG_FILE,
@@ -38,6 +45,12 @@ from occvla.experiments.demo_report import (
 )
 from occvla.experiments.demo_targets import read_predictions, references, render_targets, targets
 from occvla.experiments.report_paths import portable_path
+from occvla.experiments.visual_control import (
+    NO_VISUAL_SWITCH,
+    VisualControlError,
+    plan_control,
+    seed_plan_cache,
+)
 from occvla.models.stage import Stage
 from occvla.output_dir import check_replaceable, output_lock, remove_stale_temps_within, write_marker
 from occvla.train.run_stage import train_stage
@@ -64,12 +77,14 @@ def phase_prepare(state: DemoState) -> str:
                                   tokenizer_from=None if base is None else Path(base))
 
 
-def _train_stage(state: DemoState, stage_key: str, data: Path, **fields) -> str:
+def _train_stage(state: DemoState, stage_key: str, data: Path, run_key: str | None = None, **fields) -> str:
+    """Train `stage_key`'s stage with its budget into the run folder of `run_key` (default: the stage's)."""
     c = state.config
     config = pipeline.stage_config(c.model_preset, Stage.parse(stage_key), c.budget(stage_key), c.batch,
                                    c.world.seed, **fields)
-    result = train_stage(config, data, state.out / STAGE_DIRS[stage_key], progress=False)
-    state.stage_results[stage_key] = result
+    run_key = run_key or stage_key
+    result = train_stage(config, data, state.out / STAGE_DIRS[run_key], progress=False)
+    state.stage_results[run_key] = result
     val = pipeline.validation_summary(result.validation)
     loss_text = pipeline.loss_change(result) or "no steps"
     return f"{result.final_step} steps, {loss_text}" + (f"; validation: {val}" if val else "")
@@ -111,6 +126,16 @@ def phase_stage3(state: DemoState) -> str:
     return _train_stage(state, "3", state.out / pipeline.PREPARED_DIR, **pipeline.lineage(_run(state, "2")))
 
 
+def phase_stage3_without_visual(state: DemoState) -> str:
+    """Stage 3 again from the same stage 2, its head without the visual input; stage 3's meta-action
+    cache is reused (the same VLM predicts the same actions) and no validation batch is spent: the
+    control is scored by `phase_planning_without_visual`."""
+    shared = seed_plan_cache(_run(state, NO_VISUAL_KEY), _run(state, "3"))
+    summary = _train_stage(state, "3", state.out / pipeline.PREPARED_DIR, run_key=NO_VISUAL_KEY,
+                           **pipeline.lineage(_run(state, "2")), **NO_VISUAL_SWITCH, val_batches=0)
+    return summary + ("; meta-action cache from stage3" if shared else "")
+
+
 def phase_eval(state: DemoState) -> str:
     c = state.config
     val = state.out / pipeline.PREPARED_DIR / "val"
@@ -123,8 +148,23 @@ def phase_eval(state: DemoState) -> str:
     state.references = references(state.out / pipeline.PREPARED_DIR, predictions, c.world.seed,
                                   c.world.frames_per_scene, state.baselines, state.vqvae_reconstruction,
                                   c.world.world_version)
-    state.targets = targets(state.eval_results.scalars(), predictions, state.references)
     return pipeline.scalar_line(state.eval_results, _EVAL_SHOWN)
+
+
+def phase_planning_without_visual(state: DemoState) -> str:
+    """The control planned on the evaluation's frames with its meta actions, paired with the model's
+    plans; then every target is judged."""
+    val = state.out / pipeline.PREPARED_DIR / "val"
+    predictions = read_predictions(state.out / pipeline.EVAL_DIR / PREDICTIONS_FILE)
+    control = pipeline.load_for_eval(_run(state, NO_VISUAL_KEY), val)
+    state.visual_control = plan_control(state.trained, control, val, predictions, state.config.eval.max_frames)
+    paired, scalars = state.visual_control.paired, state.eval_results.scalars()
+    evaluated = scalars.get("l2_mean_upto_avg_m")
+    if evaluated is None or abs(paired.with_visual_m - evaluated) > 1e-6:
+        raise VisualControlError(f"the paired frames' mean L2 with the visual vector ({paired.with_visual_m:.6f} m) "
+                                 f"is not the evaluation's ({evaluated}): the pairing is not over its frames")
+    state.targets = targets(scalars, predictions, state.references, paired)
+    return paired.describe()
 
 
 def phase_drive(state: DemoState) -> str:
@@ -149,7 +189,9 @@ PHASES: tuple[tuple[str, Callable[[DemoState], str]], ...] = (
     ("stage 1", phase_stage1),
     ("stage 2", phase_stage2),
     ("stage 3", phase_stage3),
+    ("stage 3 without visual", phase_stage3_without_visual),
     ("eval", phase_eval),
+    ("planning without visual", phase_planning_without_visual),
     ("drive", phase_drive),
     ("report", phase_report),
 )

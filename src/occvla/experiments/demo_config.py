@@ -18,11 +18,14 @@ from occvla.experiments.pipeline_config import (
     shipped_base,
 )
 
-__all__ = ["SHIPPED_BASE", "STAGE_DIRS", "STAGE_KEYS", "DemoConfig", "DemoDriveSettings"]
+__all__ = ["NO_VISUAL_KEY", "SHIPPED_BASE", "STAGE_DIRS", "STAGE_KEYS", "DemoConfig", "DemoDriveSettings"]
 
 # Stage keys in the order the demo trains them, and each one's run folder under OUT/.
 STAGE_KEYS = ("vqvae", "1", "2", "3")
-STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3"}
+# The control beside stage 3: the same stage 3 (stage 3's budget) with a head that does not read the
+# pooled visual vector (experiments/visual_control.py); its run folder is listed with the stages'.
+NO_VISUAL_KEY = "3 without visual"
+STAGE_DIRS = {"vqvae": "vqvae", "1": "stage1", "2": "stage2", "3": "stage3", NO_VISUAL_KEY: "stage3_no_visual"}
 
 
 ROUTE_FRAMES_MAX = 40  # a route covers at most its scene's 40 logged steps (drive.routes.SCENE_FRAMES)

@@ -11,16 +11,19 @@ from occvla.eval.baselines import BaselineL2, render_baselines_table
 from occvla.eval.report import render_eval_report
 from occvla.eval.results import EvalResults
 from occvla.eval.trained_model import TrainedModel
-from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
+from occvla.experiments.demo_config import NO_VISUAL_KEY, STAGE_DIRS, STAGE_KEYS, DemoConfig
 from occvla.experiments.demo_drive import DemoDrive, render_drive_section
 from occvla.experiments.demo_targets import References, Target, render_targets
 from occvla.experiments.pipeline import EVAL_DIR, PREPARED_DIR, in_step_seconds, validation_summary
 from occvla.experiments.report_paths import portable_path
+from occvla.experiments.visual_control import ControlPlans
 from occvla.train.loop import TrainResult
 
 DEMO_CONFIG_FILE = "demo_config.json"
 REPORT_FILE = "report.md"
-PHASE_OF_STAGE = {"vqvae": "vqvae", "1": "stage 1", "2": "stage 2", "3": "stage 3"}
+PHASE_OF_STAGE = {"vqvae": "vqvae", "1": "stage 1", "2": "stage 2", "3": "stage 3",
+                  NO_VISUAL_KEY: "stage 3 without visual"}
+NO_VISUAL_PLANNER = "OccVLA, head without the visual vector"
 
 
 @dataclass
@@ -44,6 +47,7 @@ class DemoState:
     references: References | None = None  # what needs no model, on the eval's frames
     targets: list[Target] = field(default_factory=list)
     drive: DemoDrive | None = None  # the closed-loop phase (None: skipped)
+    visual_control: ControlPlans | None = None  # the head without the visual vector, on the eval's frames
 
 
 def step_split(result: TrainResult, phase_seconds: float) -> tuple[float, float]:
@@ -88,10 +92,13 @@ def render_demo_report(state: DemoState) -> str:
         lines += ["## What the model learnt, against what needs no model", "",
                   render_targets(state.targets, state.references), ""]
     if state.baselines:
+        control = [] if state.visual_control is None else [BaselineL2(NO_VISUAL_PLANNER, state.visual_control.result)]
         lines += ["## Planning beside kinematic baselines", "",
                   "L2 at waypoint T (UniAD convention) and the ST-P3 average, on the frames the evaluation scores: "
-                  "the model against keeping the current velocity and against standing still.", "",
-                  render_baselines_table("OccVLA", state.eval_results.planning_l2, state.baselines), ""]
+                  "the model against keeping the current velocity and against standing still"
+                  + ("; and the same stage 3 with a head that does not read the pooled visual vector "
+                     f"(`{STAGE_DIRS[NO_VISUAL_KEY]}/`), given the model's meta actions." if control else "."), "",
+                  render_baselines_table("OccVLA", state.eval_results.planning_l2, control + state.baselines), ""]
     if state.drive is not None:
         gif = None if state.drive.gif is None else portable_path(state.drive.gif, state.out)
         lines += render_drive_section(state.drive, gif)

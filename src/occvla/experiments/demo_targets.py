@@ -24,6 +24,7 @@ from occvla.eval.meta_action_classifiers import (
     score_classifier,
     visible_scene_features,
 )
+from occvla.experiments.visual_control import SIGN_TEST_ALPHA, TIE_M, PairedL2
 from occvla.metrics import PlanningL2Metric
 
 HISTORY_COPY_TARGET_PCT = 95.0
@@ -135,8 +136,11 @@ def _m(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f} m"
 
 
-def targets(scalars: Mapping[str, float], predictions: Sequence[dict], refs: References) -> list[Target]:
-    """`scalars`: the evaluation's (EvalResults.scalars()) on the frames of `predictions`."""
+def targets(scalars: Mapping[str, float], predictions: Sequence[dict], refs: References,
+            visual: PairedL2 | None = None) -> list[Target]:
+    """`scalars`: the evaluation's (EvalResults.scalars()) on the frames of `predictions`; `visual`: the
+    model paired frame by frame with its head without the visual vector (experiments/visual_control.py),
+    None: not measured."""
     copy_pct, copy_frames = history_copy(predictions)
     ego_only, majority = refs.classifiers[0], refs.classifiers[-1]
     both = scalars.get("meta_overall_acc_pct")
@@ -173,6 +177,11 @@ def targets(scalars: Mapping[str, float], predictions: Sequence[dict], refs: Ref
                l2 <= (1 - PLANNING_MARGIN) * const if known(l2, const) else None),
         Target("planning L2 (ST-P3 avg) vs the ego-status MLP (AD-MLP)", f"{_m(l2)} vs {_m(mlp)}", "below",
                l2 < mlp if known(l2, mlp) else None),
+        Target("the visual vector does work: the head without it is worse (paired per frame)",
+               "-" if visual is None else visual.describe(),
+               f"mean difference > 0 and without worse on more frames, one-sided sign test p < {SIGN_TEST_ALPHA:g} "
+               f"(ties within {TIE_M * 1000:g} mm dropped)",
+               None if visual is None else visual.without_is_worse),
         Target("VQ-VAE reconstruction mIoU (tiny grid)", f"{_pct(refs.vqvae_miou_pct)} on {refs.vqvae_frames} frames",
                f">= {VQVAE_MIOU_TARGET_PCT:.0f} %",
                refs.vqvae_miou_pct >= VQVAE_MIOU_TARGET_PCT if known(refs.vqvae_miou_pct) else None),

@@ -91,9 +91,9 @@ def stage_config(model_preset: str, stage: Stage, budget: StageBudget, batch: Ba
     are set last."""
     named = resolve_config(model_preset, stage)
     optim = replace(named.optim, warmup_steps=max(1, budget.steps // 10), **({"lr": budget.lr} if budget.lr else {}))
-    return replace(named, max_steps=budget.steps, global_batch_size=batch.global_size,
-                   micro_batch_size=batch.micro_size, seed=seed, checkpoint_every=budget.steps, keep_last=1,
-                   val_every=0, val_batches=1, optim=optim, **fields)
+    settings = dict(max_steps=budget.steps, global_batch_size=batch.global_size, micro_batch_size=batch.micro_size,
+                    seed=seed, checkpoint_every=budget.steps, keep_last=1, val_every=0, val_batches=1, optim=optim)
+    return replace(named, **{**settings, **fields})
 
 
 def cot_mixture(cot_repeats: int) -> dict:

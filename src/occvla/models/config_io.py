@@ -6,6 +6,10 @@ config dataclass tree written field by field (enums as their values, tuples as l
 `model_type` tag; reading it back is strict: an unknown or a missing field is an error naming the file
 and the field's path, and every value goes through the dataclass's own validation. The reading is
 `occvla.config_validation.parse_config` (pydantic), the same as a training YAML's.
+
+The one exception to "missing is an error": a field added to the architecture after checkpoints were
+written (`ADDED_FIELDS`), which a file without it reads as the value that reproduces the model it was
+written for (the behaviour before the field existed), never as whatever the default is today.
 """
 
 from __future__ import annotations
@@ -24,6 +28,14 @@ MODEL_CONFIG_FILE = "config.json"
 _TYPE_KEY = "model_type"
 # The tag written in config.json -> the config class it holds.
 _MODEL_TYPES: dict[str, type] = {"occvla": OccVLAConfig, "scene_vqvae": VQVAEConfig}
+
+
+# model_type -> (path of a field inside the config tree, the value a file written before it existed
+# means). Only fields whose absence has exactly one meaning belong here.
+ADDED_FIELDS: dict[str, tuple[tuple[tuple[str, ...], Any], ...]] = {
+    # Issue 24: before PlanningHeadConfig.use_visual every planning head read the pooled visual vector.
+    "occvla": ((("planning", "use_visual"), True),),
+}
 
 
 class ModelConfigError(ValueError):
@@ -49,8 +61,25 @@ def config_from_dict(data: dict[str, Any], where: str) -> OccVLAConfig | VQVAECo
     if not isinstance(data, dict) or data.get(_TYPE_KEY) not in _MODEL_TYPES:
         found = data.get(_TYPE_KEY) if isinstance(data, dict) else data
         raise ModelConfigError(f"{where}: {_TYPE_KEY} must be one of {', '.join(_MODEL_TYPES)}, got {found!r}")
-    fields = {k: v for k, v in data.items() if k != _TYPE_KEY}
+    fields = _with_added_fields(data[_TYPE_KEY], {k: v for k, v in data.items() if k != _TYPE_KEY})
     return parse_config(_MODEL_TYPES[data[_TYPE_KEY]], fields, where, ModelConfigError, every_field=True)
+
+
+def _with_added_fields(model_type: str, fields: dict[str, Any]) -> dict[str, Any]:
+    """`fields` with every `ADDED_FIELDS` entry it predates filled in (a copy; the input is not changed).
+    A parent that is missing or not a mapping is left as it is, for the strict reading to name."""
+    fields = dict(fields)
+    for path, value in ADDED_FIELDS.get(model_type, ()):
+        *parents, name = path
+        node = fields
+        for key in parents:
+            if not isinstance(node.get(key), dict):
+                break
+            node[key] = dict(node[key])  # copy on the way down: the caller's tree stays as it was
+            node = node[key]
+        else:
+            node.setdefault(name, value)
+    return fields
 
 
 def config_to_json(config: OccVLAConfig | VQVAEConfig) -> str:

@@ -270,21 +270,24 @@ class OccVLA(nn.Module):
                            velocity_B: torch.Tensor, direction_B: torch.Tensor) -> LossOutput:
         """Stage 3's loss given the VLM's side (pooled visual vectors, meta actions): what
         `compute_loss` computes after running the VLM, and what stage 3 computes from its cache of them."""
-        waypoints_BT2 = self._plan(observation, velocity_B, direction_B, pooled_BD)
+        waypoints_BT2 = self.plan(observation, velocity_B, direction_B, pooled_BD)
         # Frames without a meta-action label (too little future, see PrepareConfig.min_future_steps)
         # are not planner training frames; the missing waypoints of the others are masked.
         valid_BT = targets.future_valid_BT & targets.meta_action_valid_B[:, None]
         loss = self.planning_head.loss(waypoints_BT2, targets.ego_future_BT2, valid_BT)
         return LossOutput(total=loss, terms={"plan": loss.detach()})
 
-    def _plan(
+    def plan(
         self,
         observation: Observation,
         velocity_B: torch.Tensor,
         direction_B: torch.Tensor,
         pooled_BD: torch.Tensor,
     ) -> torch.Tensor:
-        """(B, T, 2) waypoints from the meta action, current velocity, pooled visual tokens, ego history."""
+        """(B, T, 2) waypoints from the meta action, current velocity, pooled visual tokens, ego history:
+        what `predict` does after generating. A head without the visual input (`use_visual` off) reads
+        only `pooled_BD`'s shape, so given the meta actions `predict` would parse it plans the same
+        without the VLM (`occvla.experiments.visual_control`)."""
         dtype = next(self.planning_head.parameters()).dtype
         return self.planning_head(
             velocity_B,
@@ -307,7 +310,7 @@ class OccVLA(nn.Module):
         generated = self._generate(observation, max_new_tokens or self.config.max_new_tokens)
         velocity_B, direction_B, actions, parsed = self._parse(generated.texts)
         device = observation.velocity_B2.device
-        waypoints_BT2 = self._plan(observation, velocity_B.to(device), direction_B.to(device), generated.pooled_BD)
+        waypoints_BT2 = self.plan(observation, velocity_B.to(device), direction_B.to(device), generated.pooled_BD)
         occupancy_BXYZ = None
         if with_occupancy:
             hidden_BQD = self.occupancy_from_cache(

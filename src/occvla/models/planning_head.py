@@ -1,6 +1,10 @@
-"""Planning head (paper §3.4): MLP over the meta action, current velocity, pooled visual tokens and
-(switchable, paper Table 5) ego history -> future waypoints, by default as the offset from the
-constant-velocity rollout (see `PlanningHeadConfig.constant_velocity_prior`).
+"""Planning head (paper §3.4): MLP over the meta action, current velocity, pooled visual tokens
+(switchable: `PlanningHeadConfig.use_visual`) and (switchable, paper Table 5) ego history -> future
+waypoints, by default as the offset from the constant-velocity rollout (see
+`PlanningHeadConfig.constant_velocity_prior`).
+
+With `use_visual` off the head keeps its interface (`visual_BD` is still given, and its shape checked:
+it fixes the batch) but builds no parameter that reads it: no LayerNorm for it, no first-layer columns.
 
 Shape legend: B batch; D pooled visual feature width; H history steps (4); T future waypoints (6);
 2 = (x forward, y left) in the current ego frame, metres (velocity: m/s).
@@ -30,7 +34,8 @@ from occvla.constants import KEYFRAME_DT_S
 from occvla.core.meta_action import NUM_DIRECTION_ACTIONS, NUM_VELOCITY_ACTIONS
 from occvla.models.planning_head_config import PlanningHeadConfig, PlanningLoss
 
-__all__ = ["PlanningHead", "PlanningHeadConfig", "PlanningLoss", "ego_input_width", "waypoint_l1", "waypoint_mse"]
+__all__ = ["PlanningHead", "PlanningHeadConfig", "PlanningLoss", "ego_input_width", "visual_input_width", "waypoint_l1",
+           "waypoint_mse"]
 
 XY = 2  # planar coordinates per waypoint / velocity
 # With the constant-velocity prior the output layer starts this small (not zero, so every input
@@ -47,6 +52,11 @@ def ego_input_width(config: PlanningHeadConfig) -> int:
     return XY + h * XY + h + 2 * (h - 1) * XY
 
 
+def visual_input_width(config: PlanningHeadConfig) -> int:
+    """Visual numbers the first layer reads: the pooled vector's D, or none with `use_visual` off."""
+    return config.visual_dim if config.use_visual else 0
+
+
 class PlanningHead(nn.Module):
     def __init__(self, config: PlanningHeadConfig):
         super().__init__()
@@ -54,9 +64,12 @@ class PlanningHead(nn.Module):
         self.velocity_embed = nn.Embedding(NUM_VELOCITY_ACTIONS, config.velocity_embed_dim)
         self.direction_embed = nn.Embedding(NUM_DIRECTION_ACTIONS, config.direction_embed_dim)
         # VLM hidden states have arbitrary scale per channel; normalise before mixing with metres.
-        self.visual_norm = nn.LayerNorm(config.visual_dim)
-        self.visual_dropout = nn.Dropout(config.visual_dropout)
-        in_dim = config.velocity_embed_dim + config.direction_embed_dim + config.visual_dim + ego_input_width(config)
+        # Without the visual input neither is built: the state dict then has no visual_norm.* keys.
+        if config.use_visual:
+            self.visual_norm = nn.LayerNorm(config.visual_dim)
+            self.visual_dropout = nn.Dropout(config.visual_dropout)
+        in_dim = config.velocity_embed_dim + config.direction_embed_dim + visual_input_width(config) \
+            + ego_input_width(config)
         layers: list[nn.Module] = []
         for _ in range(config.num_layers - 1):
             layers += [nn.Linear(in_dim, config.hidden_dim), nn.GELU()]
@@ -86,6 +99,7 @@ class PlanningHead(nn.Module):
 
         With `use_ego_history` off the history and its flags are not read at all (they may be None),
         so the output cannot depend on them; with it on, both are required (bool flags, False = padding).
+        With `use_visual` off `visual_BD`'s values are not read either (only its shape is checked).
         """
         cfg = self.config
         b = visual_BD.shape[0]
@@ -104,7 +118,7 @@ class PlanningHead(nn.Module):
         parts = [
             self.velocity_embed(meta_velocity_B.long()).to(dtype),
             self.direction_embed(meta_direction_B.long()).to(dtype),
-            self.visual_dropout(self.visual_norm(visual_BD)),
+            *([self.visual_dropout(self.visual_norm(visual_BD))] if cfg.use_visual else []),
             self._ego_inputs(velocity_B2, ego_history_BH2, history_valid_BH).to(dtype),
         ]
         out_BK = self.mlp(torch.cat(parts, dim=-1))

@@ -1,5 +1,6 @@
 """Configuration of the planning head (paper §3.4): an MLP from meta action, current velocity,
-pooled visual tokens and (switchable, paper Table 5) ego history to 6 future waypoints."""
+pooled visual tokens (switchable: `use_visual`, the head's own ablation) and (switchable, paper Table 5)
+ego history to 6 future waypoints."""
 
 from __future__ import annotations
 
@@ -29,6 +30,12 @@ class PlanningHeadConfig:
     hidden_dim: int = 256
     num_layers: int = 3  # Linear layers in the MLP, output layer included
     use_ego_history: bool = True
+    # The pooled visual vector as an input. False: the first layer has no columns for it and no
+    # LayerNorm is built for it (a zeroed input would still leave its LayerNorm's bias feeding the
+    # first layer, a learnable constant), so the head plans from the meta action and the ego state
+    # alone: the control that shows whether the visual vector does any work (issue 24). A config.json
+    # written before this field existed reads as True (`occvla.models.config_io.ADDED_FIELDS`).
+    use_visual: bool = True
     num_waypoints: int = FUTURE_STEPS
     history_steps: int = HISTORY_STEPS
     velocity_embed_dim: int = 16  # embedding of the meta action's velocity id
@@ -70,7 +77,7 @@ class PlanningHeadConfig:
             "direction_embed_dim",
         ):
             positive_int(owner, name, getattr(self, name))
-        check_bool_fields(self)  # use_ego_history, constant_velocity_prior
+        check_bool_fields(self)  # use_ego_history, use_visual, constant_velocity_prior
         for name in ("position_scale_m", "velocity_scale_mps", "acceleration_scale_mps2"):
             positive_number(owner, name, getattr(self, name))
         fraction(owner, "visual_dropout", self.visual_dropout)

@@ -5,7 +5,8 @@ The tree is TrainConfig -> OptimConfig, ParallelConfig. The model itself is name
 (`model_preset`), whose architecture lives in `occvla.models.presets`; only training knobs live here,
 plus the two model switches the paper ablates (Tables 4 and 5), which a run may override:
 `occ_loss_weight` (lambda; 0 = no occupancy supervision) and `use_ego_history` (the planning head's
-input). `ModelOverrides.apply(model_config)` is the one place they reach a model config: on the
+input), and a third of the planning head's, `use_visual` (whether it reads the pooled visual vector:
+the control of issue 24's "the visual vector does measurable work"). `ModelOverrides.apply(model_config)` is the one place they reach a model config: on the
 training side via `TrainConfig.model_overrides`, on the evaluation side via
 `ModelOverrides.from_train_dict` on a checkpoint's trainer.json.
 
@@ -143,20 +144,23 @@ class ModelOverrides:
 
     occ_loss_weight: Number | None = None  # lambda in L = L_text + lambda * L_occ
     use_ego_history: bool | None = None  # the planning head reads the 2 s ego history
+    use_visual: bool | None = None  # the planning head reads the pooled visual vector
 
     def __post_init__(self) -> None:
         owner = "TrainConfig"  # the fields are TrainConfig's (and trainer.json's config)
         if self.occ_loss_weight is not None:
             finite_number(owner, "occ_loss_weight", self.occ_loss_weight, 0.0, MAX_OCC_LOSS_WEIGHT)
         optional_bool(owner, "use_ego_history", self.use_ego_history)
+        optional_bool(owner, "use_visual", self.use_visual)
 
     @classmethod
     def from_train_dict(cls, train_config: dict[str, Any], where: str) -> ModelOverrides:
         """From a resolved TrainConfig dict (a run's config.json or a checkpoint's trainer.json); a
-        dict written before the overrides existed has neither key and means the preset itself."""
+        dict written before the overrides existed has none of the keys and means the preset itself."""
         try:
             return cls(occ_loss_weight=train_config.get("occ_loss_weight"),
-                       use_ego_history=train_config.get("use_ego_history"))
+                       use_ego_history=train_config.get("use_ego_history"),
+                       use_visual=train_config.get("use_visual"))
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
 
@@ -166,6 +170,8 @@ class ModelOverrides:
         if self.use_ego_history is not None:
             model_config = replace(model_config, planning=replace(model_config.planning,
                                                                   use_ego_history=self.use_ego_history))
+        if self.use_visual is not None:
+            model_config = replace(model_config, planning=replace(model_config.planning, use_visual=self.use_visual))
         return model_config
 
 
@@ -210,9 +216,11 @@ class TrainConfig:
     # 1.0); DatasetConfig.cot_action_loss_weight. Why: configs/pretrain/README.md.
     cot_action_loss_weight: Number = 1.0
     # Model overrides (None = the preset's value); see ModelOverrides. Part of the model, so a run
-    # initialised from another must agree on use_ego_history unless it trains a fresh planning head.
+    # initialised from another must agree on use_ego_history and use_visual unless it trains a fresh
+    # planning head.
     occ_loss_weight: Number | None = None
     use_ego_history: bool | None = None
+    use_visual: bool | None = None
 
     def __post_init__(self) -> None:
         owner = "TrainConfig"
@@ -246,7 +254,7 @@ class TrainConfig:
             positive_int(owner, "max_text_length", self.max_text_length)
         positive_number(owner, "cot_action_loss_weight", self.cot_action_loss_weight)
         require_enum(owner, "meta_action_source", self.meta_action_source, MetaActionSource)
-        ModelOverrides(self.occ_loss_weight, self.use_ego_history)  # validates both
+        ModelOverrides(self.occ_loss_weight, self.use_ego_history, self.use_visual)  # validates the three
         if self.stage is Stage.VQVAE:
             for name in ("backbone_dir", "vqvae_from"):
                 if getattr(self, name) is not None:
@@ -261,7 +269,8 @@ class TrainConfig:
 
     @property
     def model_overrides(self) -> ModelOverrides:
-        return ModelOverrides(occ_loss_weight=self.occ_loss_weight, use_ego_history=self.use_ego_history)
+        return ModelOverrides(occ_loss_weight=self.occ_loss_weight, use_ego_history=self.use_ego_history,
+                              use_visual=self.use_visual)
 
     def accumulation_steps(self, world_size: int) -> int:
         """Micro-batches per process per optimizer step, so that the global batch is fixed."""

@@ -123,7 +123,8 @@ def _check_vqvae_matches(source: Path, expected: VQVAEConfig) -> None:
 
 def _with_fresh_planning_head(config: TrainConfig, model: OccVLA, weights: dict, source: Path) -> dict:
     """Stage 3 from a run whose planning head never trained (stages 1 and 2 freeze it) and does not fit
-    this model's (the ego-history switch flipped against the source: the Table 5 ablation; or a head of
+    this model's (the ego-history switch flipped against the source: the Table 5 ablation; the visual
+    switch off: the head without the pooled visual vector; or a head of
     another input layout, from before a change to its inputs): this run's freshly initialised head
     replaces it; every other key loads strictly. A trained head (a stage-3 source) that does not fit
     is an error."""
@@ -136,9 +137,10 @@ def _with_fresh_planning_head(config: TrainConfig, model: OccVLA, weights: dict,
         return weights
     where = str(source / TRAINER_FILE)
     if str(load_trainer_state(source).config.get("stage")) == Stage.PLANNING_HEAD.value:
-        history = model.config.planning.use_ego_history
-        raise ValueError(f"{where}: a trained planning head cannot initialise this one (use_ego_history={history}): "
-                         "its parameters have other names or shapes (the ego-history switch, or the head's inputs, differ)")
+        planning = model.config.planning
+        raise ValueError(f"{where}: a trained planning head cannot initialise this one (use_ego_history="
+                         f"{planning.use_ego_history}, use_visual={planning.use_visual}): its parameters have other "
+                         "names or shapes (the ego-history or visual switch, or the head's inputs, differ)")
     kept = {k: v for k, v in weights.items() if not k.startswith(prefix)}
     kept.update(fresh)
     return kept
@@ -254,8 +256,9 @@ def build_occvla_task(config: TrainConfig, info: DistInfo, data: Path) -> StageT
 def _cache_stage3_inputs(task: StageTask, config: TrainConfig, train_set: DrivingDataset,
                          token_of: Callable[[int], str]) -> None:
     """Stage 3 reads two things from the frozen VLM, both computed once before the first step
-    (`task.prepare`): the pooled visual vector of every training frame (`plan_cache.FeatureCache`),
-    which the loss then reads instead of running the VLM, and, with meta_action_source=predicted,
+    (`task.prepare`): the pooled visual vector of every training frame (`plan_cache.FeatureCache`;
+    zeros without a prefill when the head does not read it), which the loss then reads instead of
+    running the VLM, and, with meta_action_source=predicted,
     the meta action the VLM predicts for it (`plan_cache.PlanCache`), swapped into every training
     batch in place of the label."""
     predicted = config.meta_action_source is MetaActionSource.PREDICTED
@@ -267,9 +270,13 @@ def _cache_stage3_inputs(task: StageTask, config: TrainConfig, train_set: Drivin
             holder["actions"] = plan_cache.load_or_build(
                 run_dir, m, train_set, train_set.collate_fn, token_of, device, config.plan_cache_batch_size, source
             )
-        holder["features"] = plan_cache.FeatureCache.build(
-            m, train_set, train_set.collate_fn, token_of, device, config.plan_cache_batch_size
-        )
+        planning = m.config.planning
+        if planning.use_visual:
+            holder["features"] = plan_cache.FeatureCache.build(
+                m, train_set, train_set.collate_fn, token_of, device, config.plan_cache_batch_size
+            )
+        else:  # the head reads no visual vector: none is computed
+            holder["features"] = plan_cache.FeatureCache.unread(len(train_set), token_of, planning.visual_dim, device)
 
     def loss_fn(m: nn.Module, batch: DrivingBatch) -> LossOutput:
         features = holder.get("features")

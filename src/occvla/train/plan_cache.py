@@ -14,7 +14,9 @@ visual vector (the planning head's visual input). Nothing but the head trains in
 frames are not augmented, so the vector of a frame is the same at every step; computing it once
 (one prefill per frame, before the first step) instead of in every step's forward makes a step the
 head's MLP alone, so a schedule of thousands of steps costs what tens did. It lives in memory only
-(a resumed run recomputes it: a prefill per frame, what one epoch of the uncached loss cost).
+(a resumed run recomputes it: a prefill per frame, what one epoch of the uncached loss cost). A head
+that does not read the vector (`PlanningHeadConfig.use_visual` off) gets `FeatureCache.unread`: zeros,
+no prefill.
 """
 
 from __future__ import annotations
@@ -193,6 +195,13 @@ class FeatureCache:
         index_N, features_ND = _gather_features(torch.tensor(mine, dtype=torch.long), local_ND, len(dataset))
         row_of = {token_of(int(i)): row for row, i in enumerate(index_N.tolist())}
         return cls(features_ND.to(device), row_of)
+
+    @classmethod
+    def unread(cls, num_items: int, token_of: Callable[[int], str], width: int, device: torch.device) -> FeatureCache:
+        """Zeros for every item: the vectors of a planning head built without the visual input, which
+        reads only their shape (`PlanningHead.forward`), so no VLM prefill is spent on them."""
+        row_of = {token_of(i): i for i in range(num_items)}
+        return cls(torch.zeros(num_items, width, dtype=torch.float32, device=device), row_of)
 
     def lookup(self, sample_tokens: list[str]) -> torch.Tensor | None:
         """(B, D) float32 on the cache's device, or None when any frame is not cached (a validation

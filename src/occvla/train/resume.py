@@ -4,14 +4,13 @@ a resumed run must share with its checkpoint (or its numbers would mean nothing)
 from __future__ import annotations
 
 import contextlib
-import json
 import shutil
 from pathlib import Path
 
 import torch
 
 from occvla.models.checkpoint import CHECKPOINTS_DIR, CheckpointError, list_checkpoints, resolve_checkpoint
-from occvla.models.config_io import MODEL_CONFIG_FILE
+from occvla.models.config_io import MODEL_CONFIG_FILE, read_model_config
 from occvla.models.config_io import config_to_dict as config_to_dict_of_model
 from occvla.output_dir import OutputBusyError, output_lock, remove_stale_temps_within
 from occvla.train.config import TrainConfig, config_to_dict
@@ -19,8 +18,9 @@ from occvla.train.distributed import DistInfo, comm_device
 
 TRAIN_COMMAND = "train"  # the name in the run directory's lock (occvla/output_dir.py)
 # Config fields a resumed run must share with the checkpoint, or its numbers mean nothing.
-# occ_loss_weight and use_ego_history change what the model is (the ablation switches).
-RESUME_MUST_MATCH = ("stage", "model_preset", "global_batch_size", "seed", "occ_loss_weight", "use_ego_history")
+# occ_loss_weight, use_ego_history and use_visual change what the model is (the ablation switches).
+RESUME_MUST_MATCH = ("stage", "model_preset", "global_batch_size", "seed", "occ_loss_weight", "use_ego_history",
+                     "use_visual")
 
 
 def check_resume_compatible(saved: dict, config: TrainConfig, where: Path) -> None:
@@ -37,7 +37,9 @@ def check_same_architecture(checkpoint: Path, model_config) -> None:
     path = checkpoint / MODEL_CONFIG_FILE
     if not path.is_file():
         return  # written before checkpoints held their config; the weights still load strictly
-    saved, current = json.loads(path.read_text()), config_to_dict_of_model(model_config)
+    # Read back as a config (the fields it predates filled in: config_io.ADDED_FIELDS), so a checkpoint
+    # written before a field existed is compared by what it means, not by its keys.
+    saved, current = config_to_dict_of_model(read_model_config(path)), config_to_dict_of_model(model_config)
     differing = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
     if differing:
         raise CheckpointError(f"{path}: this run builds another model than the checkpoint holds "
