@@ -1,4 +1,5 @@
-"""The three model sizes: `tiny` (CPU tests, demo), `small` (CPU benchmark), `paligemma2-3b-224` (paper).
+"""The three model sizes: `tiny` (CPU tests, demo), `small` (CPU benchmark), `paligemma2-3b-224` (paper),
+and two variants of `tiny`'s view tokens (`tiny-224`, `tiny-p8`) that benchmarks/view_size_curve.py compares.
 
 Plain functions; `ModelPreset` names them (the only spelling of a preset's name) and `preset` builds one.
 """
@@ -6,6 +7,7 @@ Plain functions; `ModelPreset` names them (the only spelling of a preset's name)
 from __future__ import annotations
 
 import enum
+from dataclasses import replace
 
 from occvla.models.config import BackboneConfig, OccVLAConfig
 from occvla.models.occupancy_head_config import OccupancyHeadConfig
@@ -54,6 +56,28 @@ def tiny() -> OccVLAConfig:
         train_text_base=True,
         max_new_tokens=TINY_MAX_NEW_TOKENS,
     )
+
+
+# The view-token variants: 14 x 14 = 196 tokens per view (1,176 image tokens for 6 views) instead of
+# tiny's 7 x 7 = 49, so the context and the local window grow past the image block (both must exceed it).
+_VIEW_VARIANT_CONTEXT = 2048
+
+
+def _tiny_view_variant(image_size: int, patch_size: int) -> OccVLAConfig:
+    config = tiny()
+    backbone = replace(config.backbone, image_size=image_size, patch_size=patch_size,
+                       sliding_window=_VIEW_VARIANT_CONTEXT, max_position_embeddings=_VIEW_VARIANT_CONTEXT)
+    return replace(config, backbone=backbone)
+
+
+def tiny_224() -> OccVLAConfig:
+    """`tiny` on 224-px views, patch 16: 196 tokens per view (1,176 image tokens)."""
+    return _tiny_view_variant(image_size=224, patch_size=16)
+
+
+def tiny_p8() -> OccVLAConfig:
+    """`tiny` on its 112-px views with 8-px patches: 196 tokens per view (1,176 image tokens)."""
+    return _tiny_view_variant(image_size=112, patch_size=8)
 
 
 def small() -> OccVLAConfig:
@@ -111,6 +135,8 @@ class ModelPreset(enum.StrEnum):
     TINY = "tiny"
     SMALL = "small"
     PALIGEMMA2_3B_224 = "paligemma2-3b-224"
+    TINY_224 = "tiny-224"
+    TINY_P8 = "tiny-p8"
 
     @classmethod
     def parse(cls, name: str) -> ModelPreset:
@@ -127,4 +153,8 @@ def preset(name: ModelPreset | str) -> OccVLAConfig:
         return tiny()
     if member is ModelPreset.SMALL:
         return small()
+    if member is ModelPreset.TINY_224:
+        return tiny_224()
+    if member is ModelPreset.TINY_P8:
+        return tiny_p8()
     return paligemma2_3b_224()
