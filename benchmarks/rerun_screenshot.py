@@ -15,7 +15,7 @@ What failed on the 2-core shared CPU (Debian 12, Mesa 22.3.6, rerun 0.47.0):
 
 Needs: apt-get install -y xvfb x11-utils imagemagick mesa-vulkan-drivers libgl1-mesa-dri.
 
-docs/rerun_frame.png was made this way (2-core shared CPU, about 3 minutes in all):
+docs/rerun_frame.png was made this way (2-core shared CPU, about 5 minutes in all):
 
     occvla synth --out /tmp/rrworld --scenes 2 --frames-per-scene 12 --image-size 224 --seed 3 \
         --world-version 2 --workers 1 --no-progress
@@ -23,7 +23,7 @@ docs/rerun_frame.png was made this way (2-core shared CPU, about 3 minutes in al
     occvla viz --split /tmp/rrprep --frame 3 --out /tmp/rrviz --rerun /tmp/frame.rrd
     XDG_RUNTIME_DIR=/tmp/rrshot xvfb-run -a -s "-screen 0 1600x900x24" nice -n 5 .venv/bin/python \
         benchmarks/rerun_screenshot.py /tmp/frame.rrd --out docs/rerun_frame.png \
-        --grab-at-s 30 45 60 75 90 105 120 140
+        --grab-at-s 60 120 160 200 240
 
 Every grab is kept as --grabs-dir/grab_<seconds>.png. The largest grab (the most drawn; a blank
 or crashed page compresses to almost nothing) is written to --out. If it is over --max-kb it is
