@@ -25,6 +25,13 @@ docs/rerun_frame.png was made this way (2-core shared CPU, about 5 minutes in al
         benchmarks/rerun_screenshot.py /tmp/frame.rrd --out docs/rerun_frame.png \
         --grab-at-s 60 120 160 200 240
 
+Chromium opens the viewer as an app window (`--app`: no tab strip or address bar) with `--test-type`
+(no "unsupported command-line flag: --no-sandbox" banner), so the grab is the viewer alone.
+
+--hover-warnings (needs xdotool): after the last grab, the pointer rests on each of the viewer's
+orange warning triangles found in it, and each is grabbed again as hover_<n>.png with its tooltip,
+which is how one reads what a view warns about when the viewer runs only in this browser.
+
 Every grab is kept as --grabs-dir/grab_<seconds>.png. The largest grab (the most drawn; a blank
 or crashed page compresses to almost nothing) is written to --out. If it is over --max-kb it is
 palette-quantised until it fits.
@@ -44,6 +51,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 from PIL import Image
 
 CHROMIUM = "/usr/bin/chromium"
@@ -91,6 +99,32 @@ def stop_group(proc: subprocess.Popen) -> None:
             continue
 
 
+# The viewer's warning triangle (egui's warning colour, as grabbed); a view's icon is ~10 px wide.
+WARNING_RGB = (223, 119, 0)
+WARNING_CELL_PX = 24
+
+
+def warning_icons(png: Path) -> list[tuple[int, int]]:
+    """Screen points of the small warning-coloured spots in a grab (large areas of that colour, such
+    as a voxel class, are not icons)."""
+    rgb = np.asarray(Image.open(png).convert("RGB"), dtype=np.int32)
+    ys, xs = np.nonzero(np.abs(rgb - WARNING_RGB).max(axis=2) <= 8)
+    cells: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for x, y in zip(xs.tolist(), ys.tolist(), strict=True):
+        cells.setdefault((x // WARNING_CELL_PX, y // WARNING_CELL_PX), []).append((x, y))
+    spots: list[tuple[int, int]] = []
+    for pts in cells.values():
+        x, y = int(np.mean([x for x, _ in pts])), int(np.mean([y for _, y in pts]))
+        if 3 <= len(pts) <= 80 and all(abs(x - sx) + abs(y - sy) > WARNING_CELL_PX for sx, sy in spots):
+            spots.append((x, y))  # an icon across a cell boundary counts once
+    return spots
+
+
+def grab(path: Path) -> int:
+    subprocess.run(["import", "-window", "root", str(path)], check=True, timeout=60)
+    return path.stat().st_size
+
+
 def small_png(png: bytes, max_kb: int) -> bytes:
     """The screenshot as it is if it is small enough, otherwise quantised to fewer colours until it is."""
     if len(png) <= max_kb * 1024:
@@ -114,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grab-at-s", type=float, nargs="+", default=[30, 45, 60, 75, 90, 120],
                         help="seconds after Chromium starts at which to grab the screen")
     parser.add_argument("--max-kb", type=int, default=590)
+    parser.add_argument("--hover-warnings", action="store_true",
+                        help="after the last grab, grab each warning icon's tooltip (hover_<n>.png; needs xdotool)")
     parser.add_argument("--grabs-dir", type=Path, default=Path("/tmp/rerun_grabs"),
                         help="where every grab, the logs and Chromium's profile go (emptied first)")
     args = parser.parse_args(argv)
@@ -132,17 +168,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         wait_http(f"http://127.0.0.1:{web_port}/", 60)
         url = f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp://127.0.0.1:{grpc_port}/proxy&renderer=webgl"
-        browser = start_group([CHROMIUM, "--no-sandbox", f"--user-data-dir={grabs / 'profile'}", "--no-first-run",
-                               "--window-position=0,0", f"--window-size={args.width},{args.height}", *GL_FLAGS, url],
+        browser = start_group([CHROMIUM, "--no-sandbox", "--test-type", f"--user-data-dir={grabs / 'profile'}",
+                               "--no-first-run", "--window-position=0,0", f"--window-size={args.width},{args.height}",
+                               *GL_FLAGS, f"--app={url}"],
                               grabs / "chromium.log")
         started = time.monotonic()
         sizes: dict[Path, int] = {}
         for at in sorted(args.grab_at_s):
             time.sleep(max(0.0, started + at - time.monotonic()))
             path = grabs / f"grab_{int(at):03d}.png"
-            subprocess.run(["import", "-window", "root", str(path)], check=True, timeout=60)
-            sizes[path] = path.stat().st_size
+            sizes[path] = grab(path)
             print(f"{path.name}: {sizes[path] / 1024:.0f} KB", flush=True)
+        if args.hover_warnings:
+            for n, (x, y) in enumerate(warning_icons(path)):
+                subprocess.run(["xdotool", "mousemove", str(x), str(y)], check=True, timeout=10)
+                time.sleep(8)  # a software frame or two for the tooltip
+                print(f"hover_{n}.png: the pointer at ({x}, {y})", flush=True)
+                grab(grabs / f"hover_{n}.png")
     finally:
         if browser is not None:
             stop_group(browser)

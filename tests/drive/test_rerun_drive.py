@@ -18,7 +18,7 @@ from occvla.cli import main as occvla_main
 from occvla.drive import drive_rerun
 from occvla.viz import rerun_layers as layers
 
-from ..support.rerun_readback import read_recording
+from ..support.rerun_readback import read_blueprint, read_recording
 
 ROUTE = ["--world-seed", "101", "--routes", "1", "--route-frames", "12", "--policy", "expert"]
 ROUTE_ID = "w101-s0000"
@@ -64,6 +64,13 @@ def test_the_recording_holds_every_driven_step_of_the_route_on_its_time_line(dri
     completion = [v[0] for v in got["/metrics/route_completion_pct"]["Scalars:scalars"]]
     assert completion == sorted(completion) and completion[0] < completion[-1] == 100.0
     assert rrd.stat().st_size > 0
+    # the file's layout: the 3D world (Rerun's eye), the front camera, the texts, the infractions' log, the metrics
+    layout = read_blueprint(rrd)
+    assert {n: (v["class"], v["origin"]) for n, v in layout.items() if n != "panels"} == {
+        "world": ("3D", "world"), "CAM_FRONT": ("2D", f"{layers.EGO}/CAM_FRONT"),
+        "meta_action": ("TextDocument", "text/meta_action"), "chain_of_thought": ("TextDocument", "text/chain_of_thought"),
+        "route": ("TextDocument", "text/route"), "infractions": ("TextLog", drive_rerun.INFRACTIONS),
+        "metrics": ("TimeSeries", "metrics")}
 
 
 def test_the_ego_pose_follows_the_driven_trace_and_the_plan_starts_at_the_ego(driven):

@@ -17,7 +17,7 @@ from occvla.constants import OCC_FREE_CLASS
 from occvla.data.records import read_index, read_record
 from occvla.viz import rerun_layers as layers
 
-from ..support.rerun_readback import read_recording
+from ..support.rerun_readback import read_blueprint, read_recording
 
 FRAMES, IMAGE_PX = 3, 48
 
@@ -58,6 +58,10 @@ def test_eval_recording_logs_every_evaluated_frame_with_its_prediction_on_the_sc
     assert [t[0].splitlines()[0] for t in got["/text/meta_action"]["TextDocument:text"]] == predicted
     # eval keeps no decoded occupancy per frame: the predicted layer is cleared, never a stale grid
     assert got["/" + layers.OCC_PREDICTED]["Clear:is_recursive"] == [[False], [False]]
+    # viz's layout: the 3D world with its eye on the first frame's ego, the cameras, the texts, the metrics
+    layout = read_blueprint(rrd)
+    assert layout["world"]["class"] == "3D" and layout["world"]["eye"] is not None
+    assert {c.name for c in records[0].cameras} | {"meta_action", "chain_of_thought", "metrics"} <= set(layout)
 
 
 def test_predict_recording_holds_the_decoded_occupancy_and_the_plan(setup, tmp_path, capsys):

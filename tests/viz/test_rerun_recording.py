@@ -16,7 +16,7 @@ from occvla.data.records import read_index, read_record
 from occvla.viz import rerun_layers as layers
 from occvla.viz.rerun_recording import rerun_recording
 
-from ..support.rerun_readback import mat3x3, read_recording
+from ..support.rerun_readback import mat3x3, read_blueprint, read_recording
 
 
 @pytest.fixture(scope="module")
@@ -84,6 +84,22 @@ def test_a_frame_recording_holds_the_calibrated_cameras_the_label_voxels_the_lid
     stamps = got["/world/ego_vehicle"][record.scene_name]  # the scene's own time line, the record's timestamp
     assert [int(np.datetime64(t, "us").astype(np.int64)) for t in stamps] == [record.timestamp_us]
     assert got["/text/meta_action"]["TextDocument:text"][0][0].startswith("true: ")
+
+    # The file opens on its own layout: the 3D world from behind and above the ego (20 m or more behind
+    # it along its heading, above it, looking at a point ahead), the six cameras, the texts, the metrics.
+    layout = read_blueprint(path)
+    world = layout["world"]
+    assert (world["class"], world["origin"]) == ("3D", "world")
+    assert world["contents"] == ["+ $origin/**", f"- {layers.OCC_GT_OUTSIDE_MASK}"]
+    ego_xyz = np.asarray(ego_pose["translation"])
+    heading = np.array([1 - 2 * (y * y + z * z), 2 * (w * z + x * y), 0.0])  # the ego's x axis in the world
+    eye, target = np.asarray(world["eye"]["position"]) - ego_xyz, np.asarray(world["eye"]["look_target"]) - ego_xyz
+    assert eye @ heading < -20 and eye[2] > 10 and target @ heading > 0
+    for camera in record.cameras:
+        assert (layout[camera.name]["class"], layout[camera.name]["origin"]) == ("2D", f"world/ego_vehicle/{camera.name}")
+    assert {n: layout[n]["class"] for n in ("meta_action", "chain_of_thought", "metrics")} == {
+        "meta_action": "TextDocument", "chain_of_thought": "TextDocument", "metrics": "TimeSeries"}
+    assert layout["panels"] == {"blueprint_panel": 2, "selection_panel": 2, "time_panel": 2}  # PanelState.Collapsed
 
 
 def test_a_scene_recording_logs_every_key_frame_on_the_scene_time_line(prepared, tmp_path):

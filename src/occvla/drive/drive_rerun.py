@@ -39,6 +39,7 @@ from occvla.sim.drivable_area import drivable_area
 from occvla.sim.rig import make_rig
 from occvla.sim.world import GROUND_TOP_Z, LANE_WIDTH_M, Layout
 from occvla.viz import rerun_layers as layers
+from occvla.viz.rerun_blueprint import recording_blueprint
 from occvla.viz.rerun_recording import import_rerun, rerun_recording
 
 STEP_TIMELINE = "step"
@@ -164,8 +165,11 @@ def log_route(rec, result: RouteResult, layout: Layout, first_step: int = 0) -> 
 
 @contextlib.contextmanager
 def route_recording(path: Path, recording_name: str) -> Iterator[RouteRecorder]:
-    """A recorder to call with each route as it is driven; the file is complete when the block ends."""
-    with rerun_recording(path, recording_name) as rec:
+    """A recorder to call with each route as it is driven; the file is complete when the block ends. Its
+    default layout leaves the 3D eye to Rerun (the routes' poses are not known yet when the file opens)."""
+    blueprint = recording_blueprint([FRONT_CAMERA], ("meta_action", "chain_of_thought", "route"),
+                                    text_logs=(INFRACTIONS.removeprefix(f"{layers.TEXT}/"),))
+    with rerun_recording(path, recording_name, blueprint) as rec:
         layers.log_static(rec)
         next_step = 0
 

@@ -48,10 +48,11 @@ def check_rrd_path(path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def rerun_recording(path: Path, recording_name: str) -> Iterator[object]:
+def rerun_recording(path: Path, recording_name: str, blueprint=None) -> Iterator[object]:
     """Yield a RecordingStream that writes `path`: it is saved to `.<name>.partial-<pid>` beside it and
     renamed only after the stream is flushed and closed, so a crash leaves no file that looks complete.
-    The recording id follows from the name (the same command writes the same recording id)."""
+    The recording id follows from the name (the same command writes the same recording id). `blueprint`
+    (a rerun.blueprint.Blueprint) goes into the file as the layout the viewer opens it with."""
     rr = import_rerun()
     path = check_rrd_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -60,7 +61,7 @@ def rerun_recording(path: Path, recording_name: str) -> Iterator[object]:
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
     rec.set_log_time_enabled(False)  # the records' own time lines only: the wall clock of writing is noise
     try:
-        rec.save(tmp)
+        rec.save(tmp, default_blueprint=blueprint)
         rec.send_recording_name(recording_name)
         yield rec
         rec.flush()

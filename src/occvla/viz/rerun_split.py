@@ -22,11 +22,13 @@ from occvla.data.file_kind import not_a_regular_file
 from occvla.data.occ3d import load_occ3d_label
 from occvla.data.records import FrameRecord, SplitIndex, read_index, read_record
 from occvla.viz import rerun_layers as layers
+from occvla.viz.rerun_blueprint import ego_eye, recording_blueprint
 from occvla.viz.rerun_recording import import_rerun, rerun_recording
 from occvla.viz.sample_poses import SamplePose, read_sample_poses
 
 LIDAR_FLOATS_PER_POINT = 5  # nuScenes .pcd.bin: x, y, z (lidar frame), intensity, ring
 FRAME_TIMELINE = "frame"
+SPLIT_TEXTS = ("meta_action", "chain_of_thought", "chain_of_thought_target")  # the text/* documents, top to bottom
 
 
 @dataclass(frozen=True)
@@ -121,13 +123,18 @@ def scene_tokens(index: SplitIndex, scene_name: str) -> list[str]:
 
 def write_split_recording(split_dir: Path, tokens: Sequence[str], path: Path, recording_name: str,
                           predictions: dict[str, PredictedFrame] | None = None) -> Path:
-    """The recording of `tokens` (frames of the split, logged in scene then frame order) at `path`."""
+    """The recording of `tokens` (frames of the split, logged in scene then frame order) at `path`, its
+    default layout's 3D eye behind the first frame's ego (label voxels outside the camera mask hidden
+    there: they would cover the ones the cameras see)."""
     import_rerun()  # refused before any file is read
     index = read_index(split_dir)
     records = sorted((read_record(split_dir, t) for t in tokens), key=lambda r: (r.scene_name, r.frame_index))
     poses = read_sample_poses(Path(index.nuscenes_dataroot), index.nuscenes_version, {r.sample_token for r in records})
     predictions = predictions or {}
-    with rerun_recording(path, recording_name) as rec:
+    first = poses[records[0].sample_token].ego
+    blueprint = recording_blueprint([c.name for c in records[0].cameras], SPLIT_TEXTS,
+                                    eye=ego_eye(first.translation, first.rotation_wxyz), hidden=[layers.OCC_GT_OUTSIDE_MASK])
+    with rerun_recording(path, recording_name, blueprint) as rec:
         layers.log_static(rec)
         for step, record in enumerate(records):
             log_prepared_frame(rec, index, record, poses[record.sample_token], predictions.get(record.sample_token), step)
