@@ -11,14 +11,12 @@ import io
 import threading
 from pathlib import Path
 
-import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from occvla.constants import OCC_FREE_CLASS
 from occvla.data.occ3d import load_occ3d_label
 from occvla.data.records import FrameRecord, SplitIndex
-from occvla.viz.bev import class_legend_handles, draw_bev, draw_boxes
+from occvla.viz.frame_bev import draw_frame_bev
 
 BEV_FIGSIZE_IN = (5.6, 5.0)
 BEV_DPI = 100
@@ -31,18 +29,7 @@ def render_bev_png(index: SplitIndex, record: FrameRecord) -> bytes:
         fig = Figure(figsize=BEV_FIGSIZE_IN, dpi=BEV_DPI)
         FigureCanvasAgg(fig)
         ax = fig.add_subplot()
-        draw_bev(
-            ax, label.semantics_XYZ, label.mask_camera_XYZ,
-            history_T2=np.asarray(record.ego_history)[np.asarray(record.history_valid)],
-            future_T2=np.asarray(record.ego_future),
-            future_valid_T=np.asarray(record.future_valid), meta_action=record.meta_action,
-            title=f"{record.scene_name} frame {record.frame_index}",
-        )
-        objects = [o for o in record.objects if o.detection_name is not None]
-        draw_boxes(ax, [o.center_xyz[:2] for o in objects], [o.yaw for o in objects],
-                   [o.size_lwh[:2] for o in objects], color="yellow")
-        present = [c for c in np.unique(label.semantics_XYZ) if c != OCC_FREE_CLASS]
-        fig.legend(handles=class_legend_handles(present), loc="center right", fontsize=7)
+        draw_frame_bev(fig, ax, record, label, title=f"{record.scene_name} frame {record.frame_index}")
         fig.subplots_adjust(left=0.02, right=0.74, top=0.92, bottom=0.06)
         out = io.BytesIO()
         fig.savefig(out, format="png")

@@ -16,17 +16,15 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, never a display
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from occvla.atomic_write import hidden_temp, write_file_atomic  # noqa: E402
-from occvla.constants import OCC_FREE_CLASS  # noqa: E402
 from occvla.data.errors import DataFormatError  # noqa: E402
 from occvla.data.images import read_rgb  # noqa: E402
 from occvla.data.occ3d import load_occ3d_label  # noqa: E402
 from occvla.data.records import FrameRecord, SplitIndex, read_index, read_record  # noqa: E402
 from occvla.output_dir import inside  # noqa: E402
-from occvla.viz.bev import class_legend_handles, draw_bev, draw_boxes  # noqa: E402
+from occvla.viz.frame_bev import draw_frame_bev  # noqa: E402
 from occvla.viz.views import tile_views  # noqa: E402
 
 BEV_FIGSIZE_IN = (7.0, 7.0)
@@ -83,19 +81,8 @@ def render_frame(split_dir: Path, record: FrameRecord, index: SplitIndex, out_di
 
     label = load_occ3d_label(Path(index.occ3d_root) / record.occ_path)
     fig, ax = plt.subplots(figsize=BEV_FIGSIZE_IN, dpi=DPI)
-    draw_bev(
-        ax, label.semantics_XYZ, label.mask_camera_XYZ,
-        history_T2=np.asarray(record.ego_history)[np.asarray(record.history_valid)],
-        future_T2=np.asarray(record.ego_future),
-        future_valid_T=np.asarray(record.future_valid), meta_action=record.meta_action,
-        title=f"{record.scene_name} frame {record.frame_index} ({record.sample_token[:8]})",
-    )
-    # The annotated boxes over the voxels: a by-eye check that annotations and occupancy agree.
-    objects = [o for o in record.objects if o.detection_name is not None]
-    draw_boxes(ax, [o.center_xyz[:2] for o in objects], [o.yaw for o in objects],
-               [o.size_lwh[:2] for o in objects], color="yellow")
-    present = [c for c in np.unique(label.semantics_XYZ) if c != OCC_FREE_CLASS]
-    fig.legend(handles=class_legend_handles(present), loc="center right", fontsize=7)
+    draw_frame_bev(fig, ax, record, label,
+                   title=f"{record.scene_name} frame {record.frame_index} ({record.sample_token[:8]})")
     fig.subplots_adjust(right=0.78)
     bev_path = inside(out_dir, out_dir / f"{record.sample_token}_bev.png")
     _save_atomic(bev_path, lambda p: fig.savefig(p, format="png"))
