@@ -3,11 +3,8 @@ and an OccVLA checkpoint driving closed-loop on rendered cameras."""
 
 import dataclasses
 import json
-import shutil
 
 import numpy as np
-import pytest
-import torch
 
 from occvla.cli import main as occvla_main
 from occvla.drive.closed_loop import run_route
@@ -49,22 +46,6 @@ def test_bad_policies_are_clear_errors(tmp_path, capsys):
     assert occvla_main(["drive", *ROUTE, "--policy", "admlp", "--admlp-train-seed", "101",
                         "--out", str(tmp_path / "c")]) == 2
     assert "must differ" in capsys.readouterr().err
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(write_micro_prepared, tmp_path_factory):
-    from occvla.data.tokenizer import load_tokenizer
-    from occvla.eval.trained_model import save_inference_checkpoint
-    from occvla.models.occvla import OccVLA
-    from occvla.models.presets import preset
-
-    _, prepared = write_micro_prepared(2, 8)
-    run = tmp_path_factory.mktemp("drive_ckpt") / "run"
-    torch.manual_seed(0)
-    model = OccVLA(preset("tiny").with_tokenizer(load_tokenizer(prepared / "train" / "tokenizer")))
-    save_inference_checkpoint(model, run, "tiny")
-    shutil.copytree(prepared / "train" / "tokenizer", run / "tokenizer")
-    return run
 
 
 def test_an_occvla_checkpoint_drives_on_rendered_cameras(tiny_checkpoint):

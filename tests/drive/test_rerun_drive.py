@@ -7,12 +7,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import sys
 
 import numpy as np
 import pytest
-import torch
 
 from occvla.cli import main as occvla_main
 from occvla.drive import drive_rerun
@@ -96,22 +94,6 @@ def test_rerun_with_resume_and_without_the_extra_are_refused_before_any_route_is
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "pip install 'occvla[rerun]'" in err
     assert not out.exists() and not (tmp_path / "a.rrd").exists()
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(write_micro_prepared, tmp_path_factory):
-    from occvla.data.tokenizer import load_tokenizer
-    from occvla.eval.trained_model import save_inference_checkpoint
-    from occvla.models.occvla import OccVLA
-    from occvla.models.presets import preset
-
-    _, prepared = write_micro_prepared(2, 8)
-    run = tmp_path_factory.mktemp("rerun_drive_ckpt") / "run"
-    torch.manual_seed(0)
-    model = OccVLA(preset("tiny").with_tokenizer(load_tokenizer(prepared / "train" / "tokenizer")))
-    save_inference_checkpoint(model, run, "tiny")
-    shutil.copytree(prepared / "train" / "tokenizer", run / "tokenizer")
-    return run
 
 
 def test_a_model_policy_s_route_records_its_meta_action_and_chain_of_thought_each_step(tiny_checkpoint, tmp_path):
