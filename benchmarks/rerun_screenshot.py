@@ -23,7 +23,9 @@ docs/rerun_frame.png was made this way (2-core shared CPU, about 5 minutes in al
     occvla viz --split /tmp/rrprep --frame 3 --out /tmp/rrviz --rerun /tmp/frame.rrd
     XDG_RUNTIME_DIR=/tmp/rrshot xvfb-run -a -s "-screen 0 1600x900x24" nice -n 5 .venv/bin/python \
         benchmarks/rerun_screenshot.py /tmp/frame.rrd --out docs/rerun_frame.png \
-        --grab-at-s 60 120 160 200 240
+        --grab-at-s 60 120 160 200 240 --hover-warnings
+
+(every grab was the same by 60 s with the file's own layout; --hover-warnings found no warning icon.)
 
 Chromium opens the viewer as an app window (`--app`: no tab strip or address bar) with `--test-type`
 (no "unsupported command-line flag: --no-sandbox" banner), so the grab is the viewer alone.

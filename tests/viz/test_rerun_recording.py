@@ -69,6 +69,8 @@ def test_a_frame_recording_holds_the_calibrated_cameras_the_label_voxels_the_lid
     assert len(outside["Boxes3D:centers"][0]) == int((occupied & ~label.mask_camera_XYZ).sum()) > 0
     assert sorted(set(in_mask["Boxes3D:class_ids"][0])) == sorted(set(label.semantics_XYZ[occupied & label.mask_camera_XYZ].tolist()))
     assert got["/" + layers.OCC_PREDICTED]["Clear:is_recursive"] == [[False]]  # no prediction: the layer is empty
+    # no class name drawn on each voxel: thousands of label plates hid the 3D view
+    assert in_mask["Boxes3D:show_labels"] == outside["Boxes3D:show_labels"] == [[False]]
 
     sample_data = json.loads((Path(index.nuscenes_dataroot) / index.nuscenes_version / "sample_data.json").read_text())
     lidar = next(r for r in sample_data if r["sample_token"] == record.sample_token and "LIDAR_TOP" in r["filename"]

@@ -92,7 +92,7 @@ def log_route_map(rec, result: RouteResult, layout: Layout) -> None:
         rec.log(STRUCTURES, rr.Boxes3D(
             centers=[(s.cx, s.cy, (s.z0 + s.z1) / 2) for s in structures],
             sizes=[(s.length_x, s.width_y, s.z1 - s.z0) for s in structures],
-            class_ids=[s.cls for s in structures], fill_mode="solid"))
+            class_ids=[s.cls for s in structures], fill_mode="solid", show_labels=False))  # as the voxels
     else:
         rec.log(STRUCTURES, rr.Clear(recursive=False))
     goal = np.asarray(result.route.path_xy)[-1]

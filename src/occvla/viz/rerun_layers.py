@@ -110,8 +110,10 @@ def _voxels(rec, path: str, occ_XYZ: np.ndarray | None) -> int:
         return 0
     centres, classes = voxel_centres(occ_XYZ)
     voxel_m = (np.asarray(OCC_RANGE_MAX_M) - np.asarray(OCC_RANGE_MIN_M)) / np.asarray(occ_XYZ.shape)
+    # show_labels off: the class names (from the AnnotationContext) would otherwise be drawn on every voxel,
+    # thousands of label plates that cover the whole 3D view
     rec.log(path, rr.Boxes3D(centers=centres.astype(np.float32), half_sizes=[(voxel_m / 2).tolist()],
-                             class_ids=classes.astype(np.uint16), fill_mode="solid"))
+                             class_ids=classes.astype(np.uint16), fill_mode="solid", show_labels=False))
     return len(classes)
 
 
