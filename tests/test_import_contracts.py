@@ -23,7 +23,7 @@ def _lint(src: Path) -> subprocess.CompletedProcess:
 def test_the_package_keeps_its_import_contracts():
     result = _lint(REPO / "src")
     assert result.returncode == 0, result.stdout[-3000:]
-    assert "2 kept, 0 broken" in result.stdout
+    assert "3 kept, 0 broken" in result.stdout
 
 
 @pytest.mark.parametrize("module, planted, broken", [
@@ -31,6 +31,9 @@ def test_the_package_keeps_its_import_contracts():
     ("metrics/qa.py", "from occvla.eval.evaluate import evaluate", "Layers point down"),
     # the report and the evaluation importing each other, hidden in a function as it once was
     ("eval/results.py", "from occvla.eval.evaluate import evaluate", "No import cycles"),
+    # the review page reaching for a trainer: allowed by the layers (review sits above train), not by
+    # the contract that keeps the annotation tools off train and eval
+    ("review/app.py", "from occvla.train.run_stage import train_stage", "Annotation and review stay off"),
 ])
 def test_a_planted_back_edge_or_cycle_breaks_a_contract(tmp_path, module, planted, broken):
     src = tmp_path / "src"
