@@ -17,6 +17,7 @@ from occvla.experiments.ablation_plan import plan_runs, seed_dir
 from occvla.experiments.demo_config import STAGE_DIRS, STAGE_KEYS, DemoConfig
 from occvla.experiments.pipeline_config import SHIPPED_BASE, BatchConfig, StageBudget
 from occvla.models.stage import Stage
+from occvla.train.loop import TrainResult
 from occvla.train.stages import resolve_config
 
 
@@ -148,3 +149,14 @@ def test_stage_2_takes_the_bases_occupancy_stream_only_where_the_base_ships_one(
     assert base_stream(tmp_path) == tmp_path / STREAM_DIR
     fields = lineage(tmp_path / "s1", occ_stream_from=base_stream(tmp_path))
     assert fields["occ_stream_from"] == str((tmp_path / STREAM_DIR).resolve()) and "vqvae_from" not in fields
+
+
+def test_the_loss_summary_averages_the_first_and_last_tenth_of_the_steps():
+    # One small batch's loss is noise: a run whose loss halves can end on a batch above its first one,
+    # as seed 0's stage 3 of the v2 ablation did (single steps 0.61 -> 2.21, tenths 1.21 -> 0.66).
+    losses = {step: (3.0 if step % 10 == 0 else 1.0) * (2.0 if step <= 10 else 1.0) for step in range(1, 101)}
+    losses[1], losses[100] = 0.5, 9.0
+    first, last = pipeline.loss_window_means(losses)
+    assert first == pytest.approx((0.5 + 2.0 * 8 + 6.0) / 10) and last == pytest.approx((1.0 * 9 + 9.0) / 10)
+    assert pipeline.loss_window_means({7: 2.5}) == (2.5, 2.5) and pipeline.loss_window_means({}) is None
+    assert pipeline.loss_change(TrainResult(Path("x"), 0, None)) == ""

@@ -14,7 +14,13 @@ from occvla.eval.trained_model import TrainedModel
 from occvla.experiments.demo_config import NO_VISUAL_KEY, STAGE_DIRS, STAGE_KEYS, DemoConfig
 from occvla.experiments.demo_drive import DemoDrive, render_drive_section
 from occvla.experiments.demo_targets import References, Target, render_targets
-from occvla.experiments.pipeline import EVAL_DIR, PREPARED_DIR, in_step_seconds, validation_summary
+from occvla.experiments.pipeline import (
+    EVAL_DIR,
+    PREPARED_DIR,
+    in_step_seconds,
+    loss_window_means,
+    validation_summary,
+)
 from occvla.experiments.report_paths import portable_path
 from occvla.experiments.visual_control import ControlPlans
 from occvla.train.loop import TrainResult
@@ -74,13 +80,12 @@ def render_demo_report(state: DemoState) -> str:
               "Wall seconds per optimizer step (data + forward + backward + update), and the rest of the phase "
               "(model build, stage-3 meta-action cache, validation, checkpoint): phase time at K steps is about "
               "rest + K x per step.", "",
-              "| stage | run | steps | first loss | last loss | s / step | rest (s) | validation |",
+              "| stage | run | steps | loss, first 10 % | loss, last 10 % | s / step | rest (s) | validation |",
               "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
     phase_seconds = {p.name: p.seconds for p in state.phases}
     for key, result in state.stage_results.items():
-        losses = result.train_losses
-        first = f"{losses[min(losses)]:.4g}" if losses else "-"
-        last = f"{losses[max(losses)]:.4g}" if losses else "-"
+        means = loss_window_means(result.train_losses)
+        first, last = (f"{m:.4g}" for m in means) if means else ("-", "-")
         val = validation_summary(result.validation) or "-"
         per_step, rest = step_split(result, phase_seconds[PHASE_OF_STAGE[key]])
         lines.append(f"| {key} | `{STAGE_DIRS[key]}/` | {result.final_step} | {first} | {last} | {per_step:.2f} | "

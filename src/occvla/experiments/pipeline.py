@@ -130,10 +130,27 @@ def seconds_per_step(result: TrainResult) -> float:
     return in_step_seconds(result) / steps if steps else 0.0
 
 
+LOSS_WINDOW_FRACTION = 0.1
+
+
+def loss_window_means(losses: dict[int, float]) -> tuple[float, float] | None:
+    """The mean training loss over the first and over the last tenth of the logged steps (at least one
+    step each); None when no step ran. One step's loss is one small batch's (4 frames in the ablation), so
+    first step against last step can read as a rise on a run whose loss fell by half."""
+    if not losses:
+        return None
+    ordered = [losses[step] for step in sorted(losses)]
+    window = max(1, int(len(ordered) * LOSS_WINDOW_FRACTION))
+    return sum(ordered[:window]) / window, sum(ordered[-window:]) / window
+
+
 def loss_change(result: TrainResult) -> str:
-    """"loss FIRST -> LAST" over the logged training losses; "" when no step ran."""
-    losses = result.train_losses
-    return f"loss {losses[min(losses)]:.4g} -> {losses[max(losses)]:.4g}" if losses else ""
+    """"loss FIRST -> LAST (...)": the windowed means of `loss_window_means`; "" when no step ran."""
+    means = loss_window_means(result.train_losses)
+    if means is None:
+        return ""
+    window = max(1, int(len(result.train_losses) * LOSS_WINDOW_FRACTION))
+    return f"loss {means[0]:.4g} -> {means[1]:.4g} (mean of the first / last {window} steps)"
 
 
 def validation_summary(validation: dict[str, float]) -> str:
