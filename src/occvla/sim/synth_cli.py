@@ -21,8 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-fraction", type=float, default=0.2, help="fraction of scenes in the val split")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     parser.add_argument("--world-version", type=int, default=1, choices=(1, 2),
-                        help="1: the rule ego the shipped base was trained on; 2: the causal world whose ego "
-                             "reacts only to what the cameras show (lights, signs, leads, pedestrians)")
+                        help="1: the rule ego (the default, so older worlds and tests stay comparable); 2: the causal "
+                             "world whose ego reacts only to what the cameras show (lights, signs, leads, "
+                             "pedestrians), the shipped base's and the demo's")
     parser.add_argument("--no-progress", action="store_true")
 
 
