@@ -25,6 +25,7 @@ from occvla.experiments.ablation_report import (
     comparisons,
     constant_meta_actions,
     paired_differences,
+    written_config,
 )
 from occvla.experiments.ablation_scores import DRIVE_DIR, SCORES_FILE
 from occvla.train.metrics_log import read_metrics
@@ -281,6 +282,14 @@ def test_a_config_written_before_world_version_reads_as_world_1(tmp_path):
     future.write_text(json.dumps({**json.loads(shipped.read_text()), "warp": 9}))
     with pytest.raises(ValueError, match="unknown AblationConfig field.*warp"):
         read_written_config(future)
+
+
+def test_the_committed_version_2_result_is_what_the_readmes_command_runs():
+    # results/ablation_v2 (session 12) is quoted in the README as `occvla ablation --out runs/ablation_v2
+    # --world-version 2`: its config is that command's, with today's defaults, so a re-run reproduces it.
+    shipped = read_written_config(CHECKOUT / "results" / "ablation_v2" / "ablation_config.json")
+    expected = json.loads(json.dumps(written_config(CHECKOUT / "runs" / "ablation_v2", AblationConfig(world_version=2))))
+    assert shipped == expected
 
 
 def test_config_is_validated():

@@ -1,4 +1,4 @@
-"""The committed reports and results (results/ablation_small/, the base's card and records) name no
+"""The committed reports and results (results/ablation_small/ and ablation_v2/, the base's card and records) name no
 absolute path of the machine they were made on: their paths are relative to their run folder or to the
 checkout (occvla.experiments.report_paths)."""
 
@@ -12,7 +12,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 # An absolute path of a machine: a POSIX root folder a checkout or a temporary directory lives under.
 MACHINE_PATH = re.compile(r"(?<![\w.~-])/(?:home|work|tmp|root|Users|mnt|private|var|opt|srv|scratch)/")
-COMMITTED = [REPO / "results" / "ablation_small" / name
+COMMITTED = [REPO / "results" / report / name for report in ("ablation_small", "ablation_v2")
              for name in ("ablation.md", "ablation.json", "ablation_config.json", "progress.log")]
 COMMITTED += [REPO / "base" / "tiny-synthetic" / name for name in ("README.md", "check_slice.json")]
 COMMITTED += sorted((REPO / "base" / "tiny-synthetic" / "vqvae").rglob("*.json"))
