@@ -140,8 +140,13 @@ def loss_window_means(losses: dict[int, float]) -> tuple[float, float] | None:
     if not losses:
         return None
     ordered = [losses[step] for step in sorted(losses)]
-    window = max(1, int(len(ordered) * LOSS_WINDOW_FRACTION))
+    window = loss_window(len(ordered))
     return sum(ordered[:window]) / window, sum(ordered[-window:]) / window
+
+
+def loss_window(steps: int) -> int:
+    """How many logged steps each end of `loss_window_means` averages."""
+    return max(1, int(steps * LOSS_WINDOW_FRACTION))
 
 
 def loss_change(result: TrainResult) -> str:
@@ -149,8 +154,8 @@ def loss_change(result: TrainResult) -> str:
     means = loss_window_means(result.train_losses)
     if means is None:
         return ""
-    window = max(1, int(len(result.train_losses) * LOSS_WINDOW_FRACTION))
-    return f"loss {means[0]:.4g} -> {means[1]:.4g} (mean of the first / last {window} steps)"
+    return (f"loss {means[0]:.4g} -> {means[1]:.4g} "
+            f"(mean of the first / last {loss_window(len(result.train_losses))} steps)")
 
 
 def validation_summary(validation: dict[str, float]) -> str:
